@@ -1,0 +1,8 @@
+"""bikc_lite: a notebook-first, educational reproduction of BiKC.
+
+BiKC (Yu et al.): a keypose-conditioned consistency policy for bimanual manipulation.
+The modules follow the data flow of the project:
+sim -> demos on disk -> keyposes -> datasets -> trained policies -> evaluation.
+"""
+
+__version__ = "0.1.0"

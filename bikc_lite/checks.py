@@ -1,0 +1,231 @@
+"""Exercise checkers for the notebooks.
+
+Usage in a notebook (ARENA style)::
+
+    def scalings(sigma, sigma_data=0.5, sigma_min=0.002):
+        raise NotImplementedError   # the learner fills this in
+
+    scalings = checks.check_scalings(scalings)
+
+A checker calls the learner's function and the reference on fixed cases and
+
+- prints ``PASS`` when every case matches;
+- prints a readable difference (the case, expected, got, the largest deviation) when one
+  does not, and hands back the reference so the rest of the notebook stays correct;
+- prints a banner and hands back the reference when the stub still raises
+  ``NotImplementedError``, so an unsolved notebook runs top to bottom.
+
+The function handed back carries ``.check`` (a :class:`CheckResult`). Set
+``BIKC_LITE_STRICT_CHECKS=1`` (or pass ``strict=True``) to raise instead of falling back,
+e.g. when grading.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import os
+from dataclasses import dataclass
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+
+
+@dataclass
+class CheckResult:
+    """Outcome of one checker call."""
+
+    name: str
+    """The exercise name."""
+    status: str
+    """'pass', 'fail' or 'unsolved'."""
+    message: str
+    """What was printed."""
+
+    @property
+    def passed(self) -> bool:
+        return self.status == "pass"
+
+
+class CheckFailed(AssertionError):
+    """Raised instead of falling back in strict mode."""
+
+
+def _banner(lines: Sequence[str]) -> str:
+    width = max(len(s) for s in lines) + 2
+    bar = "=" * width
+    return "\n".join([bar, *[f" {s}" for s in lines], bar])
+
+
+def _to_numpy(v):
+    if isinstance(v, torch.Tensor):
+        return v.detach().cpu().double().numpy()
+    if isinstance(v, np.ndarray):
+        return v.astype(np.float64) if v.dtype != object else v
+    return v
+
+
+def compare(expected, got, atol: float, rtol: float, path: str = "output") -> str | None:
+    """Return None when ``got`` matches ``expected`` (recursively), else a readable reason."""
+    if isinstance(expected, (tuple, list)):
+        if not isinstance(got, (tuple, list)) or len(got) != len(expected):
+            return f"{path}: expected a sequence of {len(expected)} items, got {type(got).__name__}" + (
+                f" of {len(got)}" if isinstance(got, (tuple, list)) else "")
+        for i, (e, g) in enumerate(zip(expected, got)):
+            why = compare(e, g, atol, rtol, f"{path}[{i}]")
+            if why:
+                return why
+        return None
+    if isinstance(expected, dict):
+        if not isinstance(got, dict) or set(got) != set(expected):
+            return f"{path}: expected a dict with keys {sorted(expected)}, got {got!r:.200}"
+        for key in expected:
+            why = compare(expected[key], got[key], atol, rtol, f"{path}[{key!r}]")
+            if why:
+                return why
+        return None
+    e, g = _to_numpy(expected), _to_numpy(got)
+    if isinstance(e, np.ndarray) or isinstance(g, np.ndarray):
+        if g is None or not hasattr(g, "shape") and not isinstance(g, (int, float)):
+            return f"{path}: expected an array of shape {np.shape(e)}, got {type(got).__name__}"
+        e, g = np.asarray(e, dtype=np.float64), np.asarray(g, dtype=np.float64)
+        if e.shape != g.shape:
+            return f"{path}: expected shape {e.shape}, got shape {g.shape}"
+        if not np.allclose(g, e, atol=atol, rtol=rtol, equal_nan=True):
+            dev = np.abs(g - e)
+            i = np.unravel_index(np.nanargmax(dev), dev.shape) if dev.size else ()
+            return (f"{path}: values differ; largest deviation {dev[i]:.3g} at index {tuple(int(j) for j in i)} "
+                    f"(expected {e[i]:.6g}, got {g[i]:.6g})\n   expected: {np.array2string(e, precision=5, threshold=12)}"
+                    f"\n   got:      {np.array2string(g, precision=5, threshold=12)}")
+        return None
+    if isinstance(e, bool) or isinstance(g, bool):
+        return None if e == g else f"{path}: expected {e!r}, got {g!r}"
+    if isinstance(e, (int, float)):
+        if not isinstance(g, (int, float, np.floating, np.integer)):
+            return f"{path}: expected a number, got {type(got).__name__}"
+        if isinstance(e, int) and isinstance(g, (int, np.integer)) and not isinstance(e, bool):
+            return None if int(g) == e else f"{path}: expected {e}, got {int(g)}"
+        return None if math.isclose(float(g), float(e), rel_tol=rtol, abs_tol=atol) else \
+            f"{path}: expected {float(e):.6g}, got {float(g):.6g}"
+    return None if e == g else f"{path}: expected {e!r}, got {g!r}"
+
+
+def _describe(args, kwargs) -> str:
+    def short(v):
+        if isinstance(v, torch.Tensor):
+            return f"tensor{tuple(v.shape)}" if v.numel() > 6 else f"tensor({v.tolist()})"
+        if isinstance(v, np.ndarray):
+            return f"array{v.shape}"
+        return repr(v)
+    parts = [short(a) for a in args] + [f"{k}={short(v)}" for k, v in kwargs.items()]
+    return ", ".join(parts)
+
+
+def run_check(name: str, user_fn: Callable, reference: Callable, cases: Sequence[tuple[tuple, dict]],
+              *, atol: float = 1e-6, rtol: float = 1e-5, strict: bool | None = None) -> Callable:
+    """Compare ``user_fn`` with ``reference`` on ``cases`` = [(args, kwargs), ...].
+
+    Returns the function to use from here on (the learner's on a pass, the reference
+    otherwise), with ``.check`` set to the :class:`CheckResult`.
+    """
+    if strict is None:
+        strict = os.environ.get("BIKC_LITE_STRICT_CHECKS", "") not in ("", "0")
+    status, message = "pass", ""
+    for args, kwargs in cases:
+        try:
+            got = user_fn(*args, **kwargs)
+        except NotImplementedError:
+            status = "unsolved"
+            message = _banner([f"{name}: not solved yet (the stub raises NotImplementedError).",
+                               "Using the REFERENCE solution so the notebook keeps running."])
+            break
+        except Exception as exc:  # the learner's code crashed: say how, fall back
+            status = "fail"
+            message = _banner([f"{name}: FAILED, your function raised {type(exc).__name__}: {exc}",
+                               f"  on input ({_describe(args, kwargs)})",
+                               "Using the REFERENCE solution from here on."])
+            break
+        expected = reference(*args, **kwargs)
+        why = compare(expected, got, atol, rtol)
+        if why:
+            status = "fail"
+            message = _banner([f"{name}: FAILED on input ({_describe(args, kwargs)})",
+                               *why.splitlines(),
+                               "Using the REFERENCE solution from here on."])
+            break
+    if status == "pass":
+        message = f"PASS {name}: {len(cases)} cases match the reference."
+    print(message)
+    if strict and status != "pass":
+        raise CheckFailed(message)
+    chosen = user_fn if status == "pass" else reference
+
+    @functools.wraps(chosen)
+    def wrapper(*a, **k):
+        return chosen(*a, **k)
+
+    wrapper.check = CheckResult(name, status, message)
+    return wrapper
+
+
+# ---------------------------------------------------------------------------
+# Notebook 01: consistency models
+# ---------------------------------------------------------------------------
+
+def _sig(*vals):
+    return torch.tensor(vals, dtype=torch.float64)
+
+
+def check_karras_sigmas(fn: Callable, **kw) -> Callable:
+    """Exercise: ``karras_sigmas(n, sigma_min, sigma_max, rho) -> (n,) ascending``."""
+    from .consistency import karras_sigmas
+
+    cases = [((11, 0.002, 80.0, 7.0), {}), ((161, 0.002, 80.0, 7.0), {}), ((5, 0.01, 10.0, 3.0), {})]
+    return run_check("karras_sigmas", fn, karras_sigmas, cases, atol=1e-8, rtol=1e-6, **kw)
+
+
+def check_scalings(fn: Callable, **kw) -> Callable:
+    """Exercise: ``scalings(sigma, sigma_data, sigma_min) -> (c_skip, c_out, c_in)``."""
+    from .consistency import scalings
+
+    cases = [((_sig(0.002, 0.01, 0.5, 1.0, 80.0), 0.5, 0.002), {}),
+             ((_sig(0.05, 3.0, 20.0), 1.0, 0.05), {})]
+    return run_check("scalings", fn, scalings, cases, atol=1e-9, rtol=1e-7, **kw)
+
+
+def check_curriculum_n(fn: Callable, **kw) -> Callable:
+    """Exercise: ``curriculum_n(k, total_steps, s0, s1) -> int``."""
+    from .consistency import curriculum_n
+
+    cases = [((k, 1000, 10, 160), {}) for k in (0, 199, 200, 399, 400, 799, 800, 999)]
+    cases += [((k, 6000, 10, 1280), {}) for k in (0, 749, 750, 5999)]
+    cases += [((k, 7, 10, 160), {}) for k in (0, 1, 6)]
+    return run_check("curriculum_n", fn, curriculum_n, cases, **kw)
+
+
+def reference_ct_loss_from_outputs(student: torch.Tensor, target: torch.Tensor,
+                                   sigma_n: torch.Tensor, sigma_next: torch.Tensor,
+                                   c: float) -> torch.Tensor:
+    """Reference: mean over the batch of lambda(sigma_n) * pseudo_huber(student, target).
+
+    student, target: ``(B, ...)``; sigma_n, sigma_next: ``(B,)``; lambda = 1/(sigma_next - sigma_n).
+    """
+    from .consistency import pseudo_huber
+
+    return (pseudo_huber(student, target, c) / (sigma_next - sigma_n)).mean()
+
+
+def check_ct_loss(fn: Callable, **kw) -> Callable:
+    """Exercise: the weighted pseudo-Huber CT loss from the two networks' outputs."""
+    g = torch.Generator().manual_seed(7)
+    cases = []
+    for shape in ((4, 2), (3, 16, 14)):
+        s = torch.randn(shape, generator=g, dtype=torch.float64)
+        t = s + 0.1 * torch.randn(shape, generator=g, dtype=torch.float64)
+        lo = torch.rand(shape[0], generator=g, dtype=torch.float64) + 0.01
+        hi = lo + torch.rand(shape[0], generator=g, dtype=torch.float64) + 0.01
+        c = 0.00054 * math.sqrt(s[0].numel())
+        cases.append(((s, t, lo, hi, c), {}))
+    return run_check("ct_loss_from_outputs", fn, reference_ct_loss_from_outputs, cases,
+                     atol=1e-9, rtol=1e-7, **kw)

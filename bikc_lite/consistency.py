@@ -1,0 +1,225 @@
+"""Consistency models trained from scratch (consistency training, CT).
+
+Implements the pieces BiKC's trajectory generator uses (paper Sec. 3 eq. cm_loss,
+Sec. 4.2 eq. traj_loss, Sec. 4.3, Appendix A), following improved consistency
+training (iCT, Song & Dhariwal 2023) where the paper defers to it:
+
+- :func:`karras_sigmas`: the Karras discretization sigma_1 < ... < sigma_N.
+- :func:`curriculum_n`: the step-shaped curriculum N(k) (Appendix A).
+- :func:`scalings`: c_skip, c_out, c_in so that f(x, sigma_min) = x exactly.
+- :func:`pseudo_huber`: d(x, y) = sqrt(||x - y||^2 + c^2) - c on the per-sample vector.
+- :func:`ct_loss`: E[lambda(sigma_n) d(f_theta(x + sigma_{n+1} z, sigma_{n+1}),
+  f_theta-(x + sigma_n z, sigma_n))], lambda = 1 / (sigma_{n+1} - sigma_n), mu = 0.
+- :func:`sample_onestep`, :func:`sample_multistep`.
+
+Everything is generic over a network ``F(x_in, noise, cond) -> tensor like x_in``:
+``x_in`` is ``c_in(sigma) * x`` with the shape of a batch of samples ``(B, ...)``,
+``noise`` is the ``(B,)`` noise-level input ``noise_input_scale * ln(sigma)`` and
+``cond`` is whatever conditioning the network takes (or None).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+
+from .config import ConsistencyConfig
+
+Network = Callable[[torch.Tensor, torch.Tensor, object], torch.Tensor]
+
+
+def karras_sigmas(n: int, sigma_min: float = 0.002, sigma_max: float = 80.0,
+                  rho: float = 7.0, *, dtype=torch.float64) -> torch.Tensor:
+    """Karras et al. (2022) noise levels, ascending, shape ``(n,)``.
+
+    sigma_i = (sigma_min^(1/rho) + (i-1)/(n-1) (sigma_max^(1/rho) - sigma_min^(1/rho)))^rho,
+    i = 1..n, so sigma_1 = sigma_min and sigma_n = sigma_max (Appendix A).
+    """
+    if n < 2:
+        raise ValueError(f"karras_sigmas needs n >= 2 points, got n={n}")
+    if not 0 < sigma_min < sigma_max:
+        raise ValueError(f"expected 0 < sigma_min < sigma_max, got {sigma_min}, {sigma_max}")
+    ramp = torch.arange(n, dtype=dtype) / (n - 1)
+    lo, hi = sigma_min ** (1 / rho), sigma_max ** (1 / rho)
+    return (lo + ramp * (hi - lo)) ** rho
+
+
+def curriculum_interval(total_steps: int, s0: int = 10, s1: int = 160) -> int:
+    """K' = floor(K / (log2(floor(s1/s0)) + 1)): training steps between doublings (Appendix A).
+
+    Never less than 1, so very short runs still walk through the stages.
+    """
+    if total_steps < 1:
+        raise ValueError(f"total_steps (K) must be >= 1, got {total_steps}")
+    if s0 < 1 or s1 < s0:
+        raise ValueError(f"expected 1 <= s0 <= s1, got s0={s0}, s1={s1}")
+    stages = math.log2(s1 // s0) + 1
+    return max(1, math.floor(total_steps / stages))
+
+
+def curriculum_n(k: int, total_steps: int, s0: int = 10, s1: int = 160) -> int:
+    """Number of discretization points N(k) = min(s0 * 2^floor(k / K'), s1) + 1 (Appendix A).
+
+    ``k`` is the 0-based training step and ``total_steps`` is K, the actual number of
+    training steps of the run.
+    """
+    kp = curriculum_interval(total_steps, s0, s1)
+    return min(s0 * 2 ** (k // kp), s1) + 1
+
+
+def scalings(sigma: torch.Tensor, sigma_data: float = 0.5, sigma_min: float = 0.002):
+    """Boundary-condition scalings (Appendix A, "Parameterization").
+
+    c_skip = sd^2 / ((sigma - sigma_min)^2 + sd^2)
+    c_out  = sd (sigma - sigma_min) / sqrt(sd^2 + sigma^2)
+    c_in   = 1 / sqrt(sigma^2 + sd^2)
+    so c_skip(sigma_min) = 1 and c_out(sigma_min) = 0 exactly. Shapes follow ``sigma``.
+    """
+    sigma = torch.as_tensor(sigma)
+    sd2 = sigma_data ** 2
+    c_skip = sd2 / ((sigma - sigma_min) ** 2 + sd2)
+    c_out = sigma_data * (sigma - sigma_min) / torch.sqrt(sd2 + sigma ** 2)
+    c_in = 1.0 / torch.sqrt(sigma ** 2 + sd2)
+    return c_skip, c_out, c_in
+
+
+def huber_c(dim: int, scale: float = 0.00054) -> float:
+    """iCT's pseudo-Huber constant c = scale * sqrt(dim) for samples of ``dim`` elements."""
+    return scale * math.sqrt(dim)
+
+
+def pseudo_huber(x: torch.Tensor, y: torch.Tensor, c: float) -> torch.Tensor:
+    """Pseudo-Huber distance per sample: sqrt(||x - y||_2^2 + c^2) - c, shape ``(B,)``.
+
+    ``x`` and ``y`` are ``(B, ...)``; the norm runs over all non-batch elements.
+    NOTE(bikc): applied to the per-sample vector as the paper's formula and iCT state, not
+    per element as much public code does; the two differ (per element it is a sum of
+    scalar Huber terms). c = 0.00054*sqrt(dim) (iCT) rather than the paper's fixed 0.0064,
+    so that c scales with the sample size (224 action elements give 0.0081, as the
+    official code computes).
+    """
+    diff = (x - y).flatten(1)
+    return torch.sqrt(diff.pow(2).sum(dim=1) + c * c) - c
+
+
+def _bcast(v: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    return v.reshape(-1, *([1] * (like.dim() - 1)))
+
+
+def denoise(net: Network, x: torch.Tensor, sigma: torch.Tensor, cond=None,
+            cfg: ConsistencyConfig = ConsistencyConfig()) -> torch.Tensor:
+    """The consistency function f_theta(x, sigma) = c_skip x + c_out F(c_in x, c_noise, cond).
+
+    x: ``(B, ...)``; sigma: ``(B,)`` (or a float, broadcast). Returns ``(B, ...)``.
+    """
+    sigma = torch.as_tensor(sigma, dtype=x.dtype, device=x.device)
+    if sigma.dim() == 0:
+        sigma = sigma.expand(x.shape[0])
+    c_skip, c_out, c_in = scalings(sigma, cfg.sigma_data, cfg.sigma_min)
+    noise = cfg.noise_input_scale * torch.log(sigma)
+    out = net(_bcast(c_in, x) * x, noise, cond)
+    return _bcast(c_skip, x) * x + _bcast(c_out, x) * out
+
+
+def index_probabilities(sigmas: torch.Tensor, cfg: ConsistencyConfig) -> torch.Tensor:
+    """Probabilities of the pair indices n = 0..N-2 (pairs sigma_n < sigma_{n+1}), shape ``(N-1,)``.
+
+    'uniform': n ~ U{0, ..., N-2} (paper, Appendix A). 'lognormal': iCT's
+    p(n) proportional to erf((ln sigma_{n+1} - P_mean)/(sqrt2 P_std)) - erf((ln sigma_n - P_mean)/(sqrt2 P_std)).
+    """
+    if cfg.index_sampling == "uniform":
+        return torch.full((len(sigmas) - 1,), 1.0 / (len(sigmas) - 1), dtype=torch.float64)
+    if cfg.index_sampling == "lognormal":
+        z = (torch.log(sigmas.double()) - cfg.lognormal_mean) / (math.sqrt(2) * cfg.lognormal_std)
+        e = torch.erf(z)
+        p = e[1:] - e[:-1]
+        return p / p.sum()
+    raise ValueError(f"unknown index_sampling {cfg.index_sampling!r}; valid: 'uniform', 'lognormal'")
+
+
+@dataclass
+class CTLossInfo:
+    """What one consistency-training loss evaluation used (for plots and logs)."""
+
+    n_points: int
+    """N(k), the number of discretization points at this step."""
+    mean_weight: float
+    """Mean of lambda(sigma_n) over the batch."""
+    per_sample: torch.Tensor
+    """(B,) weighted distances (detached)."""
+
+
+def ct_loss(net: Network, x: torch.Tensor, cond, k: int, total_steps: int,
+            cfg: ConsistencyConfig = ConsistencyConfig(), *,
+            generator: torch.Generator | None = None,
+            target_net: Network | None = None) -> tuple[torch.Tensor, CTLossInfo]:
+    """Consistency-training loss at training step ``k`` of ``total_steps`` (eq. cm_loss / traj_loss).
+
+    x: ``(B, ...)`` clean data (normalized to about [-1, 1]). One z ~ N(0, I) is shared by
+    the two points x + sigma_{n+1} z (student, with gradients) and x + sigma_n z (target,
+    no gradients). The target network theta^- = stopgrad(theta) (mu = 0): by default the
+    same ``net`` evaluated under ``torch.no_grad``; pass ``target_net`` for an EMA copy.
+    Returns the batch mean of lambda(sigma_n) d(., .) and a :class:`CTLossInfo`.
+    """
+    n_points = curriculum_n(k, total_steps, cfg.s0, cfg.s1)
+    sigmas = karras_sigmas(n_points, cfg.sigma_min, cfg.sigma_max, cfg.rho)
+    probs = index_probabilities(sigmas, cfg)
+    b = x.shape[0]
+    idx = torch.multinomial(probs, b, replacement=True, generator=generator)
+    sig_lo = sigmas[idx].to(x.dtype).to(x.device)
+    sig_hi = sigmas[idx + 1].to(x.dtype).to(x.device)
+    z = torch.randn(x.shape, generator=generator, dtype=x.dtype).to(x.device)
+    student = denoise(net, x + _bcast(sig_hi, x) * z, sig_hi, cond, cfg)
+    with torch.no_grad():
+        target = denoise(target_net if target_net is not None else net, x + _bcast(sig_lo, x) * z, sig_lo, cond, cfg)
+    weight = 1.0 / (sig_hi - sig_lo)
+    dim = x[0].numel()
+    per = weight * pseudo_huber(student, target, huber_c(dim, cfg.huber_c_scale))
+    info = CTLossInfo(n_points, float(weight.mean()), per.detach())
+    return per.mean(), info
+
+
+@torch.no_grad()
+def sample_onestep(net: Network, shape: tuple, cond=None,
+                   cfg: ConsistencyConfig = ConsistencyConfig(), *,
+                   generator: torch.Generator | None = None, device=None,
+                   clip: bool = False) -> torch.Tensor:
+    """One network call: x = f_theta(sigma_max z, sigma_max), z ~ N(0, I); shape ``shape``."""
+    return sample_multistep(net, shape, [cfg.sigma_max], cond, cfg, generator=generator,
+                            device=device, clip=clip)
+
+
+@torch.no_grad()
+def sample_multistep(net: Network, shape: tuple, sigmas, cond=None,
+                     cfg: ConsistencyConfig = ConsistencyConfig(), *,
+                     generator: torch.Generator | None = None, device=None,
+                     clip: bool = False, return_path: bool = False):
+    """Multistep consistency sampling (Song et al. 2023, Algorithm 1).
+
+    ``sigmas`` is descending and starts at sigma_max: x0 = f(sigma_0 z, sigma_0), then for
+    each later sigma_i: x = x0 + sqrt(sigma_i^2 - sigma_min^2) z, x0 = f(x, sigma_i).
+    ``len(sigmas)`` network calls. Returns ``(B, ...)``, or with ``return_path`` also the
+    list of (noisy input, denoised output) pairs per step.
+    """
+    sigmas = [float(s) for s in sigmas]
+    if not sigmas or any(a <= b for a, b in zip(sigmas, sigmas[1:])):
+        raise ValueError(f"sigmas must be a non-empty strictly descending list, got {sigmas}")
+    if any(s <= cfg.sigma_min or s > cfg.sigma_max for s in sigmas):
+        raise ValueError(f"every sigma must lie in ({cfg.sigma_min}, {cfg.sigma_max}], got {sigmas}")
+    x = torch.randn(shape, generator=generator) * sigmas[0]
+    if device is not None:
+        x = x.to(device)
+    path = []
+    x0 = denoise(net, x, torch.full((shape[0],), sigmas[0], device=x.device), cond, cfg)
+    path.append((x, x0))
+    for s in sigmas[1:]:
+        z = torch.randn(shape, generator=generator).to(x0.device)
+        x = x0 + math.sqrt(s * s - cfg.sigma_min ** 2) * z
+        x0 = denoise(net, x, torch.full((shape[0],), s, device=x.device), cond, cfg)
+        path.append((x, x0))
+    if clip:
+        x0 = x0.clamp(-1.0, 1.0)
+    return (x0, path) if return_path else x0
