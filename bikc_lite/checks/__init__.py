@@ -1,0 +1,10 @@
+"""Exercise checkers for the notebooks (one module per notebook, one shared mechanism).
+
+``from bikc_lite import checks`` then ``fn = checks.check_xxx(fn)``. The mechanism
+(:func:`run_check`) is documented in :mod:`bikc_lite.checks.core`.
+"""
+
+from .core import CheckFailed, CheckResult, compare, run_check  # noqa: F401
+from .nb01 import *  # noqa: F401,F403
+from .nb02 import *  # noqa: F401,F403
+from .nb03 import *  # noqa: F401,F403
