@@ -16,6 +16,7 @@ import sys
 COMMANDS = {
     "toy": ("bikc_lite.toys", "train consistency (CT) and DDPM models on a 2-D toy and compare samplers"),
     "demos": ("bikc_lite.sim.scripted", "record scripted ALOHA demonstrations as HDF5 episodes"),
+    "keyposes": ("bikc_lite.keyposes", "find per-arm and merged bimanual keyposes in demo episodes"),
     "notebooks": ("bikc_lite.run_notebooks", "execute every notebook in order (the main job)"),
 }
 
