@@ -1,0 +1,440 @@
+"""The two training sets of BiKC (paper Sec. 4.1 eq. keypose_dataset, Sec. 4.2 eq. traj_dataset).
+
+Given demonstrations tau^i = {(o_t, a_t)}_{t=0}^{T_i-1} and their merged keypose steps
+t_0 = 0 < t_1 < ... < t_M (stored by ``python -m bikc_lite keyposes``), with keyposes
+k_j = q_{t_j}:
+
+- :class:`KeyposeDataset`, T_keypose = U_i U_j U_{t=t_j}^{t_{j+1}-1} {(o_t, k_j, k_{j+1})}:
+  every timestep, not only the keypose steps, paired with the keypose before it (the
+  last keypose, an input of the predictor) and after it (the target).
+- :class:`TrajectoryDataset`, T_traj = U_i U_j U_{t=t_j}^{t_{j+1}-1} {(o_{t-H_o+1..t}, k_{j+1}, a_{t..t+H-1})}:
+  an observation history of H_o steps (padded at the episode start by repeating o_0),
+  the target keypose and H actions, where actions past the stage's end are padded with
+  a_{t_{j+1}-1} "to keep the system staying at the keypose" (paper Sec. 4.2).
+
+Stage bookkeeping (:func:`stage_table`): the stored keyposes end with T-1 (the last
+recorded step); the paper writes t_M = T. The last stage therefore runs to T-1
+inclusive, targets k_M = q_{T-1} and pads with a_{T-1}.
+
+Also here: :class:`Normalizer` (per-dimension min/max to [-1, 1], fitted on the
+training episodes only, saved with any model trained on them) and
+:func:`split_episodes` (train/validation split by episode, never by step).
+
+The episode-file I/O lives in :mod:`bikc_lite.data`; this module holds the learning datasets.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from .keyposes import QPOS_DIM, KeyposeConfig, check_joint_arrays
+
+NORMALIZED_KEYS = ("qpos", "qvel", "action", "object_poses")
+"""Low-dimensional arrays the :class:`Normalizer` fits; keyposes use the 'qpos' statistics."""
+
+
+# --------------------------------------------------------------------------- episodes in memory
+
+
+@dataclass
+class DemoEpisode:
+    """One demonstration in memory, the part the datasets use."""
+
+    qpos: np.ndarray
+    """``(T, 14)`` joint positions q_t (the keyposes are rows of it)."""
+    action: np.ndarray
+    """``(T, 14)`` actions a_t."""
+    keyposes: np.ndarray
+    """``(M+1,)`` merged keypose steps, t_0 = 0 < ... < t_M = T-1."""
+    obs: dict = field(default_factory=dict)
+    """Extra observation arrays by name, each ``(T, ...)``: 'qvel', 'object_poses', 'images/<camera>'."""
+    name: str = ""
+    """Where it came from (file name), for error messages."""
+
+    def __post_init__(self):
+        self.qpos, self.action = check_joint_arrays(self.qpos, self.action, min_steps=1)
+        T = len(self.qpos)
+        for key, arr in self.obs.items():
+            if len(arr) != T:
+                raise ValueError(f"episode {self.name!r}: observation {key!r} has {len(arr)} steps, qpos has {T}")
+        self.keyposes = check_keyposes(self.keyposes, T, self.name)
+
+    @property
+    def length(self) -> int:
+        return len(self.qpos)
+
+    def observation(self, key: str) -> np.ndarray:
+        """The ``(T, ...)`` array of observation ``key`` ('qpos' or a key of :attr:`obs`)."""
+        if key == "qpos":
+            return self.qpos
+        if key not in self.obs:
+            raise KeyError(f"episode {self.name!r} has no observation {key!r}; it has: qpos, {', '.join(self.obs) or '-'}")
+        return self.obs[key]
+
+
+def check_keyposes(keyposes, length: int, name: str = "") -> np.ndarray:
+    """Validate merged keypose steps: ints, strictly increasing, first 0, last T-1, at least 2."""
+    k = np.asarray(keyposes)
+    where = f"episode {name!r}: " if name else ""
+    if k.ndim != 1 or k.size < 2:
+        raise ValueError(f"{where}keyposes must be a 1-D array of at least 2 steps (0 and T-1), got shape {k.shape}")
+    if not np.issubdtype(k.dtype, np.integer):
+        if not np.all(k == np.round(k)):
+            raise ValueError(f"{where}keyposes must be integer steps, got {k.tolist()}")
+        k = k.astype(np.int64)
+    k = k.astype(np.int64)
+    if np.any(np.diff(k) <= 0):
+        raise ValueError(f"{where}keyposes must be strictly increasing, got {k.tolist()}")
+    if k[0] != 0 or k[-1] != length - 1:
+        raise ValueError(f"{where}keyposes must start at 0 and end at T-1 = {length - 1}, got {k.tolist()}")
+    return k
+
+
+# --------------------------------------------------------------------------- indexing
+
+
+def stage_table(keyposes: np.ndarray, length: int) -> dict[str, np.ndarray]:
+    """Per-step stage bookkeeping of one episode, each array ``(T,)`` of ints.
+
+    For step t in stage j (t_j <= t < t_{j+1}; the last stage also holds T-1):
+    ``stage`` = j, ``last`` = t_j (step of k_j), ``target`` = t_{j+1} (step of k_{j+1}),
+    ``end`` = the exclusive end of the stage: t_{j+1}, or T for the last stage.
+    """
+    k = check_keyposes(keyposes, length)
+    t = np.arange(length)
+    stage = np.clip(np.searchsorted(k, t, side="right") - 1, 0, len(k) - 2)
+    end = k[stage + 1].copy()
+    # NOTE(bikc): the last stored keypose is step T-1 (there is no q_T); the last stage keeps step T-1 and ends at the paper's t_M = T.
+    end[stage == len(k) - 2] = length
+    return {"stage": stage, "last": k[stage], "target": k[stage + 1], "end": end}
+
+
+def trajectory_indices(keyposes: np.ndarray, length: int, obs_horizon: int = 2,
+                       horizon: int = 16) -> dict[str, np.ndarray]:
+    """Index arrays of every T_traj sample of one episode (sample t = step t).
+
+    Returns ``obs`` ``(T, H_o)``: max(t - H_o + 1 + i, 0), the history padded with o_0;
+    ``action`` ``(T, H)``: min(t + i, e_j - 1), actions past the stage end e_j padded with
+    a_{e_j - 1} = a_{t_{j+1}-1}; ``is_pad`` ``(T, H)``: t + i >= e_j; ``target`` ``(T,)``:
+    the step of k_{j+1}.
+    """
+    if obs_horizon < 1 or horizon < 1:
+        raise ValueError(f"obs_horizon and horizon must be >= 1, got {obs_horizon}, {horizon}")
+    st = stage_table(keyposes, length)
+    t = np.arange(length)[:, None]
+    obs = np.maximum(t - obs_horizon + 1 + np.arange(obs_horizon)[None], 0)
+    raw = t + np.arange(horizon)[None]
+    end = st["end"][:, None]
+    # NOTE(bikc): padding with a_{t_{j+1}-1} as the paper states; the official code pads with the keypose frame.
+    return {"obs": obs, "action": np.minimum(raw, end - 1), "is_pad": raw >= end, "target": st["target"]}
+
+
+# --------------------------------------------------------------------------- normalization
+
+
+class Normalizer:
+    """Per-dimension min/max normalization to [-1, 1] (Diffusion Policy convention).
+
+    y = (x - c) * s with c = (max + min) / 2 and s = 2 / (max - min), so min -> -1 and
+    max -> +1; a dimension whose range is below ``eps`` gets s = 1 (y = x - c, 0 on the
+    training data). Inverse: x = y / s + c. Works on NumPy arrays and torch tensors whose
+    last axis is the feature axis.
+    """
+
+    def __init__(self, stats: dict[str, dict[str, np.ndarray]] | None = None, eps: float = 1e-6):
+        self.eps = float(eps)
+        self.stats: dict[str, dict[str, np.ndarray]] = {}
+        for key, st in (stats or {}).items():
+            lo, hi = np.asarray(st["min"], dtype=np.float64), np.asarray(st["max"], dtype=np.float64)
+            if lo.shape != hi.shape or lo.ndim != 1:
+                raise ValueError(f"Normalizer stats for {key!r}: min {lo.shape} and max {hi.shape} must be equal 1-D shapes")
+            if np.any(hi < lo):
+                raise ValueError(f"Normalizer stats for {key!r}: max < min in some dimension")
+            self.stats[key] = {"min": lo, "max": hi}
+
+    @classmethod
+    def fit(cls, data: dict[str, Sequence[np.ndarray] | np.ndarray], eps: float = 1e-6) -> "Normalizer":
+        """Fit min/max per key over arrays ``(N, D)`` (or a list of ``(T_i, D)`` arrays)."""
+        stats = {}
+        for key, arrays in data.items():
+            arrays = [arrays] if isinstance(arrays, np.ndarray) else list(arrays)
+            if not arrays:
+                raise ValueError(f"Normalizer.fit: no data for {key!r}")
+            x = np.concatenate([np.asarray(a, dtype=np.float64).reshape(len(a), -1) for a in arrays])
+            if not np.all(np.isfinite(x)):
+                raise ValueError(f"Normalizer.fit: {key!r} contains NaN or inf")
+            stats[key] = {"min": x.min(0), "max": x.max(0)}
+        return cls(stats, eps)
+
+    def _params(self, key: str):
+        if key not in self.stats:
+            raise KeyError(f"Normalizer has no statistics for {key!r}; it has {sorted(self.stats)}")
+        lo, hi = self.stats[key]["min"], self.stats[key]["max"]
+        rng = hi - lo
+        scale = np.where(rng < self.eps, 1.0, 2.0 / np.where(rng < self.eps, 1.0, rng))
+        return (hi + lo) / 2.0, scale
+
+    def _apply(self, key, x, inverse: bool):
+        center, scale = self._params(key)
+        if x.shape[-1] != center.shape[0]:
+            raise ValueError(f"Normalizer[{key!r}] expects last dimension {center.shape[0]}, got shape {tuple(x.shape)}")
+        if isinstance(x, torch.Tensor):
+            c = torch.as_tensor(center, dtype=x.dtype, device=x.device)
+            s = torch.as_tensor(scale, dtype=x.dtype, device=x.device)
+        else:
+            x = np.asarray(x, dtype=np.float64)
+            c, s = center, scale
+        return x / s + c if inverse else (x - c) * s
+
+    def normalize(self, key: str, x):
+        """Map raw values of ``key`` (``(..., D)``) to the normalized space."""
+        return self._apply(key, x, inverse=False)
+
+    def unnormalize(self, key: str, y):
+        """Inverse of :meth:`normalize`."""
+        return self._apply(key, y, inverse=True)
+
+    def keys(self) -> list[str]:
+        return list(self.stats)
+
+    def state_dict(self) -> dict:
+        """JSON-ready statistics, stored inside checkpoints."""
+        return {"eps": self.eps, "stats": {k: {"min": v["min"].tolist(), "max": v["max"].tolist()}
+                                           for k, v in self.stats.items()}}
+
+    @classmethod
+    def from_state_dict(cls, state: dict) -> "Normalizer":
+        if "stats" not in state:
+            raise ValueError("not a Normalizer state: missing 'stats'")
+        return cls(state["stats"], state.get("eps", 1e-6))
+
+    def save(self, path) -> Path:
+        """Write the statistics as JSON, atomically."""
+        from .utils import write_json
+        return write_json(path, {"normalizer": self.state_dict()})
+
+    @classmethod
+    def load(cls, path) -> "Normalizer":
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"normalizer file {path} does not exist")
+        with open(path) as f:
+            obj = json.load(f)
+        if "normalizer" not in obj:
+            raise ValueError(f"{path} holds no 'normalizer' entry")
+        return cls.from_state_dict(obj["normalizer"])
+
+
+def fit_normalizer(episodes: Sequence[DemoEpisode], obs_keys: Sequence[str] = ("qpos",)) -> Normalizer:
+    """Min/max of qpos, action and every low-dimensional observation key over ``episodes``."""
+    if not episodes:
+        raise ValueError("fit_normalizer: no episodes to fit on")
+    keys = ["qpos", "action", *[k for k in obs_keys if k != "qpos" and not k.startswith("images/")]]
+    return Normalizer.fit({k: [ep.action if k == "action" else ep.observation(k) for ep in episodes] for k in keys})
+
+
+# --------------------------------------------------------------------------- split
+
+
+def split_episodes(items: Sequence, val_fraction: float = 0.1, seed: int = 0) -> tuple[list, list]:
+    """Split episodes (paths or objects) into (train, validation) lists, by episode.
+
+    A seeded permutation picks round(n * val_fraction) validation episodes (at least one
+    when n >= 2 and val_fraction > 0, never all of them); both lists keep the input order.
+    """
+    items = list(items)
+    n = len(items)
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
+    if n == 0:
+        raise ValueError("split_episodes: no episodes")
+    n_val = int(round(n * val_fraction))
+    if val_fraction > 0 and n >= 2:
+        n_val = min(max(n_val, 1), n - 1)
+    else:
+        n_val = 0
+    val_idx = set(np.random.default_rng(seed).permutation(n)[:n_val].tolist())
+    return [x for i, x in enumerate(items) if i not in val_idx], [x for i, x in enumerate(items) if i in val_idx]
+
+
+# --------------------------------------------------------------------------- datasets
+
+
+def _obs_tensor(key: str, x: np.ndarray, normalizer: Normalizer | None) -> torch.Tensor:
+    if key.startswith("images/"):
+        # (..., H, W, 3) uint8 -> (..., 3, H, W) float in [0, 1]
+        t = torch.from_numpy(np.ascontiguousarray(x)).float() / 255.0
+        return t.movedim(-1, -3)
+    if normalizer is not None:
+        x = normalizer.normalize(key, x)
+    return torch.as_tensor(np.asarray(x, dtype=np.float32))
+
+
+class _StepDataset(Dataset):
+    def __init__(self, episodes: Sequence[DemoEpisode], obs_keys: Sequence[str], normalizer: Normalizer | None,
+                 min_length: int):
+        self.episodes = list(episodes)
+        if not self.episodes:
+            raise ValueError(f"{type(self).__name__}: no episodes")
+        self.obs_keys = tuple(obs_keys)
+        self.normalizer = normalizer
+        for ep in self.episodes:
+            if ep.length < min_length:
+                raise ValueError(f"episode {ep.name!r} has {ep.length} steps; {type(self).__name__} needs at least "
+                                 f"{min_length} (one full window)")
+            for key in self.obs_keys:
+                ep.observation(key)  # raises a clear KeyError when missing
+        lengths = np.array([ep.length for ep in self.episodes])
+        self._offsets = np.concatenate([[0], np.cumsum(lengths)])
+
+    def __len__(self) -> int:
+        return int(self._offsets[-1])
+
+    def locate(self, index: int) -> tuple[int, int]:
+        """(episode number, step t) of sample ``index``."""
+        if index < 0:
+            index += len(self)
+        if not 0 <= index < len(self):
+            raise IndexError(f"index {index} out of range for {len(self)} samples")
+        e = int(np.searchsorted(self._offsets, index, side="right") - 1)
+        return e, int(index - self._offsets[e])
+
+    def _qpos(self, x: np.ndarray) -> torch.Tensor:
+        if self.normalizer is not None:
+            x = self.normalizer.normalize("qpos", x)
+        return torch.as_tensor(np.asarray(x, dtype=np.float32))
+
+
+class KeyposeDataset(_StepDataset):
+    """T_keypose (eq. keypose_dataset): one sample per timestep t of every episode.
+
+    Sample: ``{"obs": {key: (...)}, "last_keypose": (14,), "target_keypose": (14,),
+    "episode", "t", "stage"}`` with last_keypose = k_j = q_{t_j} and target_keypose =
+    k_{j+1} = q_{t_{j+1}} for t_j <= t < t_{j+1}. qpos-like values (observation 'qpos' and
+    both keyposes) use the normalizer's 'qpos' statistics when a normalizer is given.
+    """
+
+    def __init__(self, episodes: Sequence[DemoEpisode], obs_keys: Sequence[str] = ("qpos",),
+                 normalizer: Normalizer | None = None):
+        super().__init__(episodes, obs_keys, normalizer, min_length=2)
+        self._tables = [stage_table(ep.keyposes, ep.length) for ep in self.episodes]
+
+    def __getitem__(self, index: int) -> dict:
+        e, t = self.locate(index)
+        ep, st = self.episodes[e], self._tables[e]
+        return {"obs": {k: _obs_tensor(k, ep.observation(k)[t], self.normalizer) for k in self.obs_keys},
+                "last_keypose": self._qpos(ep.qpos[st["last"][t]]),
+                "target_keypose": self._qpos(ep.qpos[st["target"][t]]),
+                "episode": e, "t": t, "stage": int(st["stage"][t])}
+
+
+class TrajectoryDataset(_StepDataset):
+    """T_traj (eq. traj_dataset): one window per timestep t of every episode.
+
+    Sample: ``{"obs": {key: (H_o, ...)}, "target_keypose": (14,), "action": (H, 14),
+    "action_is_pad": (H,) bool, "episode", "t", "stage"}``: observations o_{t-H_o+1..t}
+    (o_0 repeated before the start), k_{j+1} and a_{t..t+H-1} with the steps past the
+    stage end replaced by a_{t_{j+1}-1} (see :func:`trajectory_indices`). An episode needs
+    at least H steps.
+    """
+
+    def __init__(self, episodes: Sequence[DemoEpisode], obs_keys: Sequence[str] = ("qpos",),
+                 normalizer: Normalizer | None = None, obs_horizon: int = 2, horizon: int = 16):
+        super().__init__(episodes, obs_keys, normalizer, min_length=max(horizon, obs_horizon, 2))
+        self.obs_horizon, self.horizon = int(obs_horizon), int(horizon)
+        self._index = [trajectory_indices(ep.keyposes, ep.length, obs_horizon, horizon) for ep in self.episodes]
+        self._stage = [stage_table(ep.keyposes, ep.length)["stage"] for ep in self.episodes]
+
+    def __getitem__(self, index: int) -> dict:
+        e, t = self.locate(index)
+        ep, ix = self.episodes[e], self._index[e]
+        act = ep.action[ix["action"][t]]
+        if self.normalizer is not None:
+            act = self.normalizer.normalize("action", act)
+        return {"obs": {k: _obs_tensor(k, ep.observation(k)[ix["obs"][t]], self.normalizer) for k in self.obs_keys},
+                "target_keypose": self._qpos(ep.qpos[ix["target"][t]]),
+                "action": torch.as_tensor(np.asarray(act, dtype=np.float32)),
+                "action_is_pad": torch.as_tensor(ix["is_pad"][t]),
+                "episode": e, "t": t, "stage": int(self._stage[e][t])}
+
+
+# --------------------------------------------------------------------------- from files
+
+
+def load_demo_episodes(paths: Sequence, obs_keys: Sequence[str] = ("qpos",), cfg: KeyposeConfig | None = None,
+                       task: str | None = None) -> list[DemoEpisode]:
+    """Read episode files into :class:`DemoEpisode` s with their merged keyposes.
+
+    Keyposes come from the file (stored by ``python -m bikc_lite keyposes``) or, when
+    missing, are computed with ``cfg`` (default :meth:`KeyposeConfig.for_task`) without
+    writing anything. ``obs_keys``: 'qpos', 'qvel', 'object_poses', 'images/<camera>'.
+    """
+    from .data import read_episode
+    from .keyposes import episode_keyposes, load_keyposes
+
+    out = []
+    for path in paths:
+        ep = read_episode(path)
+        stored = load_keyposes(path)
+        if stored is not None:
+            kp = stored["merged"]
+        else:
+            kp = episode_keyposes(ep, cfg or KeyposeConfig.for_task(task)).merged
+        obs = {}
+        for key in obs_keys:
+            if key == "qpos":
+                continue
+            if key.startswith("images/"):
+                cam = key.split("/", 1)[1]
+                images = getattr(ep, "images", None) or {}
+                if cam not in images:
+                    raise ValueError(f"{path}: no images from camera {cam!r}; it has {sorted(images) or 'no images'}")
+                obs[key] = np.asarray(images[cam])
+            else:
+                arr = getattr(ep, key, None)
+                if arr is None:
+                    raise ValueError(f"{path}: no {key!r} array (observation {key!r} requested)")
+                obs[key] = np.asarray(arr, dtype=np.float64).reshape(len(arr), -1)
+        out.append(DemoEpisode(ep.qpos, ep.action, kp, obs, name=Path(path).name))
+    return out
+
+
+def make_datasets(demos: str | Path, obs_keys: Sequence[str] = ("qpos",), val_fraction: float = 0.1,
+                  seed: int = 0, obs_horizon: int = 2, horizon: int = 16, task: str | None = None,
+                  cfg: KeyposeConfig | None = None) -> dict:
+    """Both datasets for the episodes of a folder, split by episode, normalized by training stats.
+
+    Returns ``{"normalizer", "train_files", "val_files", "keypose": (train, val),
+    "traj": (train, val)}`` (a validation dataset is None when the split leaves no episode).
+    """
+    from .keyposes import _episode_files
+
+    files = _episode_files(Path(demos))
+    if not files:
+        raise FileNotFoundError(f"no episode_*.hdf5 files in {demos}")
+    train_files, val_files = split_episodes(files, val_fraction, seed)
+    train = load_demo_episodes(train_files, obs_keys, cfg, task)
+    val = load_demo_episodes(val_files, obs_keys, cfg, task) if val_files else []
+    norm = fit_normalizer(train, obs_keys)
+
+    def both(eps):
+        if not eps:
+            return None, None
+        return (KeyposeDataset(eps, obs_keys, norm),
+                TrajectoryDataset(eps, obs_keys, norm, obs_horizon, horizon))
+
+    (ktr, ttr), (kva, tva) = both(train), both(val)
+    return {"normalizer": norm, "train_files": train_files, "val_files": val_files,
+            "keypose": (ktr, kva), "traj": (ttr, tva)}
+
+
+__all__ = ["DemoEpisode", "KeyposeDataset", "TrajectoryDataset", "Normalizer", "split_episodes",
+           "stage_table", "trajectory_indices", "check_keyposes", "fit_normalizer", "load_demo_episodes",
+           "make_datasets", "NORMALIZED_KEYS", "QPOS_DIM"]

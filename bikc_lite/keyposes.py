@@ -1,0 +1,656 @@
+"""Bimanual keypose identification (paper Sec. 4.1, "Bimanual Keypose Identification").
+
+A keypose is a timestep where an arm reaches a state every demonstration of a task
+shares: the gripper begins to open or finishes closing, the arm stalls, or a
+task-specific geometric condition holds. The paper scans each arm separately with three
+families of heuristics and merges the two arms' keypose steps:
+
+1. **contact-mode change** (:func:`contact_mode_keyposes`): from the normalized gripper
+   position (smoothed by a moving average) and the gripper command; a keypose at the
+   onset of every opening and at the end of every closing (FACTS.md Sec. 2: none at the
+   onset of closing);
+2. **motion stall** (:func:`motion_stall_keyposes`): the end-effector speed drops
+   through a threshold; end-effector positions come from MuJoCo forward kinematics of
+   the recorded joint positions (``bikc_lite.sim.ee_positions``);
+3. **case-specific rules** (:func:`proximity_keyposes`, :func:`height_keyposes`): the
+   distance between the two grippers, or a gripper's height above the table, drops
+   below a threshold.
+
+The first and the last step are always keyposes. The bimanual keyposes are
+(paper, equation after Fig. 3)::
+
+    sort(unique(t^l_1, t^l_2, ..., t^r_1, t^r_2, ...))
+
+followed by a minimum-gap rule (:func:`enforce_min_gap`) that merges keyposes closer
+than ``merge_gap`` steps. Every threshold lives in :class:`KeyposeConfig`
+(:meth:`KeyposeConfig.for_task` gives the per-task defaults) and every heuristic can be
+switched off.
+
+Command line: ``python -m bikc_lite keyposes --demos DIR [--task T] [--json PATH]``.
+
+Joint layout (ACT/ALOHA): ``qpos[:, 0:6]`` left arm joints, ``qpos[:, 6]`` left gripper,
+``qpos[:, 7:13]`` right arm joints, ``qpos[:, 13]`` right gripper; the gripper entries
+are normalized positions (0 closed, 1 open). ``action`` has the same layout with the
+commanded gripper value.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+ARMS = ("left", "right")
+"""The two arms, in qpos order."""
+GRIPPER_INDEX = {"left": 6, "right": 13}
+"""Column of each arm's gripper in the 14-D qpos / action vectors."""
+QPOS_DIM = 14
+"""Width of the bimanual joint vector: 2 x (6 joints + 1 gripper)."""
+DT = 0.02
+"""Control period of the ALOHA simulation (50 Hz)."""
+KEYPOSE_EXTRA = "keyposes"
+"""Name of the group that stores keyposes inside an episode file."""
+
+
+# --------------------------------------------------------------------------- config
+
+
+@dataclass(frozen=True)
+class KeyposeConfig:
+    """Thresholds and switches of the keypose heuristics (one per task, see :meth:`for_task`)."""
+
+    task: str = "generic"
+    """Task these settings are meant for ('transfer_cube', 'insertion' or 'generic')."""
+    dt: float = DT
+    """Seconds per step; rates and speeds below are per second."""
+
+    contact: bool = True
+    """Use heuristic (1), contact-mode change from the gripper."""
+    contact_arms: tuple[str, ...] = ARMS
+    """Arms heuristic (1) is applied to."""
+    smooth_window: int = 5
+    """Moving-average window (steps, odd) of the normalized gripper position (official: 5)."""
+    gripper_rate_threshold: float = 0.2
+    """|d gripper / dt| above this (normalized units per second) counts as opening/closing."""
+    use_command: bool = True
+    """A closing ends only once the gripper command is below ``closed_command`` as well."""
+    closed_command: float = 0.1
+    """Gripper command (normalized, 0 = closed) below which the gripper counts as commanded closed."""
+
+    stall: bool = False
+    """Use heuristic (2), motion stall of the end effector."""
+    stall_arms: tuple[str, ...] = ()
+    """Arms heuristic (2) is applied to (official code: left arm, insertion only)."""
+    stall_speed: float = 0.05
+    """A keypose where the end-effector speed (m/s) drops from above to at/below this value."""
+    stall_window: int = 1
+    """Moving-average window (steps) of the end-effector speed; 1 = raw finite differences."""
+
+    proximity: bool = False
+    """Use case-specific rule (3a): the distance between the two grippers drops below a threshold."""
+    proximity_arms: tuple[str, ...] = ARMS
+    """Arms that get a keypose from rule (3a)."""
+    proximity_distance: float = 0.1
+    """Gripper-to-gripper distance (m) of rule (3a)."""
+
+    height: bool = False
+    """Use case-specific rule (3b): a gripper's height above the table drops below a threshold."""
+    height_arms: tuple[str, ...] = ARMS
+    """Arms rule (3b) is applied to."""
+    height_threshold: float = 0.05
+    """Height (m) above the table top of rule (3b)."""
+    table_height: float = 0.0
+    """World z of the table top (m); :meth:`for_task` takes ``bikc_lite.sim.TABLE_HEIGHT`` when available."""
+
+    merge_gap: int = 5
+    """Merged keyposes closer than this many steps are merged into one (official: 5)."""
+
+    def __post_init__(self):
+        for name in ("contact_arms", "stall_arms", "proximity_arms", "height_arms"):
+            arms = getattr(self, name)
+            if isinstance(arms, str):
+                arms = (arms,)
+                object.__setattr__(self, name, arms)
+            bad = [a for a in arms if a not in ARMS]
+            if bad:
+                raise ValueError(f"KeyposeConfig.{name}: unknown arm(s) {bad}; expected a subset of {ARMS}")
+        if self.smooth_window < 1 or self.stall_window < 1:
+            raise ValueError("KeyposeConfig: smooth_window and stall_window must be >= 1 steps")
+        if self.merge_gap < 1:
+            raise ValueError(f"KeyposeConfig.merge_gap must be >= 1 step, got {self.merge_gap}")
+        if self.dt <= 0:
+            raise ValueError(f"KeyposeConfig.dt must be positive, got {self.dt}")
+
+    @classmethod
+    def for_task(cls, task: str | None = None, **overrides) -> "KeyposeConfig":
+        """Per-task defaults; ``overrides`` replace single fields.
+
+        - 'transfer_cube': contact-mode changes of both grippers (FACTS.md Sec. 2).
+        - 'insertion': the same plus the left arm's end-effector speed drop through
+          0.05 m/s (FACTS.md Sec. 2).
+        - anything else / None: 'generic', contact-mode changes only.
+        """
+        name = canonical_task(task) if task else "generic"
+        base = dict(task=name, table_height=_table_height())
+        if name == "insertion":
+            base.update(stall=True, stall_arms=("left",))
+        base.update(overrides)
+        return cls(**base)
+
+    def replace(self, **changes) -> "KeyposeConfig":
+        """A copy with some fields replaced."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        """Plain-dict form (stored beside the keyposes it produced)."""
+        return dataclasses.asdict(self)
+
+    @property
+    def needs_ee(self) -> bool:
+        """Whether any enabled heuristic needs end-effector positions (forward kinematics)."""
+        return bool((self.stall and self.stall_arms) or (self.proximity and self.proximity_arms)
+                    or (self.height and self.height_arms))
+
+
+def canonical_task(task: str) -> str:
+    """Map a task name (ours, ACT's 'sim_transfer_cube_scripted', a folder name) to ours."""
+    t = str(task).lower()
+    if "transfer" in t:
+        return "transfer_cube"
+    if "insertion" in t:
+        return "insertion"
+    if t == "generic":
+        return t
+    raise ValueError(f"unknown task {task!r}; expected 'transfer_cube', 'insertion' or 'generic'")
+
+
+def _table_height() -> float:
+    try:
+        from .sim import TABLE_HEIGHT  # provided by the simulation package
+        return float(TABLE_HEIGHT)
+    except Exception:  # the simulation is optional for the pure-array heuristics
+        return 0.0
+
+
+# --------------------------------------------------------------------------- signals
+
+
+def moving_average(x: np.ndarray, window: int) -> np.ndarray:
+    """Centered moving average of ``x`` ``(T,)`` over ``window`` steps, edges padded by repetition.
+
+    y_t = mean(x_{t-w//2}, ..., x_{t+w//2}), with x_s = x_0 for s < 0 and x_{T-1} for s > T-1.
+    An even window is made odd (window + 1) so the average stays centered.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim != 1:
+        raise ValueError(f"moving_average expects a 1-D signal (T,), got shape {x.shape}")
+    window = int(window)
+    if window <= 1 or x.size == 0:
+        return x.copy()
+    if window % 2 == 0:
+        window += 1
+    half = window // 2
+    padded = np.pad(x, half, mode="edge")
+    csum = np.concatenate([[0.0], np.cumsum(padded)])
+    return (csum[window:] - csum[:-window]) / window
+
+
+def gripper_rate(position: np.ndarray, dt: float = DT, window: int = 5) -> np.ndarray:
+    """Rate of the smoothed gripper position, ``(T,)`` in normalized units per second.
+
+    r_t = (s_{t+1} - s_t) / dt with s = moving_average(position, window); r_{T-1} = 0.
+    A forward difference, so r_t > 0 means the gripper opens between t and t+1 and t is
+    the last step before the motion.
+    """
+    s = moving_average(position, window)
+    r = np.zeros_like(s)
+    r[:-1] = np.diff(s) / dt
+    return r
+
+
+def contact_mode_keyposes(position: np.ndarray, command: np.ndarray | None = None, *,
+                          dt: float = DT, window: int = 5, rate_threshold: float = 0.2,
+                          closed_command: float = 0.1) -> dict[str, np.ndarray]:
+    """Heuristic (1), contact-mode change, for one gripper.
+
+    position: ``(T,)`` normalized gripper position (0 closed, 1 open);
+    command: ``(T,)`` normalized gripper command, or None to use the position alone.
+    With r = :func:`gripper_rate` (position smoothed over ``window`` steps), a step is
+    *opening* when r_t > rate_threshold, *closing* when r_t < -rate_threshold, *still*
+    otherwise. Returns ``{"open_onset": steps, "close_end": steps}`` (sorted int arrays):
+
+    - open_onset: the first step of each opening (the gripper begins to open);
+    - close_end: the first step, after a closing began, at which the gripper is still
+      again and (when ``command`` is given) the command is below ``closed_command``
+      (the gripper finishes closing). If the command never gets there before the next
+      opening or the episode's end, the closing ends where the gripper first stood still.
+
+    The onset of closing is not a keypose (FACTS.md Sec. 2).
+    """
+    position = np.asarray(position, dtype=np.float64)
+    if position.ndim != 1:
+        raise ValueError(f"gripper position must be (T,), got shape {position.shape}")
+    if command is not None:
+        command = np.asarray(command, dtype=np.float64)
+        if command.shape != position.shape:
+            raise ValueError(f"gripper command shape {command.shape} differs from position shape {position.shape}")
+    r = gripper_rate(position, dt, window)
+    opens, closes = [], []
+    state, stood_still = "still", None
+    for t in range(len(r)):
+        up, down = r[t] > rate_threshold, r[t] < -rate_threshold
+        if state == "still":
+            if up:
+                opens.append(t)
+                state = "opening"
+            elif down:
+                state, stood_still = "closing", None
+        elif state == "opening":
+            if down:
+                state, stood_still = "closing", None
+            elif not up:
+                state = "still"
+        else:  # closing
+            if not up and not down:
+                if stood_still is None:
+                    stood_still = t
+                # NOTE(bikc): the official code ends a closing on the command alone (|cmd| < 0.1); here the fingers must also have stopped.
+                if command is None or command[t] < closed_command:
+                    closes.append(t)
+                    state = "still"
+            elif up:  # opens again before the command said closed
+                if stood_still is not None:
+                    closes.append(stood_still)
+                opens.append(t)
+                state = "opening"
+            else:  # still closing (again): an earlier pause was not the end
+                stood_still = None
+    if state == "closing" and stood_still is not None:
+        closes.append(stood_still)
+    return {"open_onset": np.asarray(opens, dtype=np.int64), "close_end": np.asarray(closes, dtype=np.int64)}
+
+
+def drops_through(signal: np.ndarray, threshold: float) -> np.ndarray:
+    """Steps t >= 1 where ``signal`` ``(T,)`` crosses from above ``threshold`` to at/below it.
+
+    {t : signal_{t-1} > threshold >= signal_t}, as a sorted int array.
+    """
+    s = np.asarray(signal, dtype=np.float64)
+    if s.ndim != 1:
+        raise ValueError(f"expected a 1-D signal (T,), got shape {s.shape}")
+    return (np.nonzero((s[:-1] > threshold) & (s[1:] <= threshold))[0] + 1).astype(np.int64)
+
+
+def _check_points(p: np.ndarray, name: str) -> np.ndarray:
+    p = np.asarray(p, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"{name} must be end-effector positions of shape (T, 3), got {p.shape}")
+    return p
+
+
+def ee_speed(ee_pos: np.ndarray, dt: float = DT, window: int = 1) -> np.ndarray:
+    """End-effector speed ``(T,)`` in m/s from positions ``(T, 3)``.
+
+    v_t = ||p_{t+1} - p_t|| / dt (forward difference, v_{T-1} = v_{T-2}), then a centered
+    moving average over ``window`` steps.
+    """
+    p = _check_points(ee_pos, "ee_pos")
+    if len(p) < 2:
+        return np.zeros(len(p))
+    v = np.linalg.norm(np.diff(p, axis=0), axis=1) / dt
+    v = np.append(v, v[-1])
+    return moving_average(v, window)
+
+
+def motion_stall_keyposes(ee_pos: np.ndarray, *, dt: float = DT, speed_threshold: float = 0.05,
+                          window: int = 1) -> np.ndarray:
+    """Heuristic (2), motion stall: steps where the end-effector speed drops through a threshold.
+
+    ee_pos: ``(T, 3)`` positions (m). Returns {t : v_{t-1} > speed_threshold >= v_t} with
+    v = :func:`ee_speed` (m/s), sorted.
+    """
+    return drops_through(ee_speed(ee_pos, dt, window), speed_threshold)
+
+
+def proximity_keyposes(ee_left: np.ndarray, ee_right: np.ndarray, *, distance: float = 0.1) -> np.ndarray:
+    """Case-specific rule (3a): steps where ||p^l_t - p^r_t|| drops through ``distance`` (m).
+
+    ee_left, ee_right: ``(T, 3)``. Returns {t : d_{t-1} > distance >= d_t}, sorted.
+    """
+    a, b = _check_points(ee_left, "ee_left"), _check_points(ee_right, "ee_right")
+    if a.shape != b.shape:
+        raise ValueError(f"ee_left {a.shape} and ee_right {b.shape} must have the same shape")
+    return drops_through(np.linalg.norm(a - b, axis=1), distance)
+
+
+def height_keyposes(ee_pos: np.ndarray, *, table_height: float = 0.0, height: float = 0.05) -> np.ndarray:
+    """Case-specific rule (3b): steps where the gripper's height above the table drops through ``height``.
+
+    ee_pos: ``(T, 3)``; h_t = z_t - table_height. Returns {t : h_{t-1} > height >= h_t}.
+    """
+    p = _check_points(ee_pos, "ee_pos")
+    return drops_through(p[:, 2] - table_height, height)
+
+
+# --------------------------------------------------------------------------- merging
+
+
+def enforce_min_gap(steps: Sequence[int], min_gap: int) -> np.ndarray:
+    """Merge keyposes closer than ``min_gap`` steps; the input is sorted and made unique first.
+
+    Scanning from the last keypose backwards, a keypose is kept when it lies at least
+    ``min_gap`` steps before the last kept one; otherwise it is dropped and the later one
+    survives. The first keypose (step 0 of an episode) always survives: when it is closer
+    than ``min_gap`` to the earliest kept keypose, it replaces that one. Result: sorted,
+    unique, consecutive differences >= min_gap, first and last input kept, every input
+    within min_gap - 1 steps of a kept keypose; applying it twice changes nothing.
+    """
+    s = np.unique(np.asarray(steps, dtype=np.int64))
+    if s.size <= 1 or min_gap <= 1:
+        return s
+    kept = [int(s[-1])]
+    for t in s[-2::-1]:
+        # NOTE(bikc): of two keyposes closer than merge_gap the later survives (official code), except that step 0 always survives.
+        if kept[-1] - t >= min_gap:
+            kept.append(int(t))
+    first = int(s[0])
+    if kept[-1] != first:
+        if len(kept) > 1:
+            kept[-1] = first  # the earliest kept one was within min_gap of the first step
+        else:
+            kept.append(first)  # only the last survived; the first stays too
+    return np.asarray(kept[::-1], dtype=np.int64)
+
+
+def merge_keyposes(left: Sequence[int], right: Sequence[int], min_gap: int = 5,
+                   length: int | None = None) -> np.ndarray:
+    """Bimanual keyposes: ``enforce_min_gap(sort(unique(left U right)), min_gap)`` (paper Sec. 4.1).
+
+    left, right: each arm's keypose steps. With ``length`` (= T) the steps must lie in
+    [0, T) and 0 and T-1 are added, as the first and last steps are always keyposes.
+    Returns a sorted int array.
+    """
+    steps = np.union1d(np.asarray(left, dtype=np.int64).ravel(), np.asarray(right, dtype=np.int64).ravel())
+    if length is not None:
+        length = int(length)
+        if length < 1:
+            raise ValueError(f"episode length must be >= 1, got {length}")
+        bad = steps[(steps < 0) | (steps >= length)]
+        if bad.size:
+            raise ValueError(f"keypose steps {bad.tolist()} lie outside the episode [0, {length - 1}]")
+        steps = np.union1d(steps, [0, length - 1])
+    return enforce_min_gap(steps, min_gap)
+
+
+# --------------------------------------------------------------------------- one episode
+
+
+@dataclass
+class KeyposeResult:
+    """Keyposes of one episode."""
+
+    left: np.ndarray
+    """Left arm keypose steps (sorted, unique, with 0 and T-1), before merging."""
+    right: np.ndarray
+    """Right arm keypose steps (sorted, unique, with 0 and T-1), before merging."""
+    merged: np.ndarray
+    """Bimanual keypose steps t_0 = 0 < t_1 < ... < t_M = T-1 after the merge and the gap rule."""
+    events: dict = field(default_factory=dict)
+    """{arm: {heuristic: steps}}: which rule produced which step (for plots)."""
+    length: int = 0
+    """T, the episode length."""
+
+    def to_dict(self) -> dict:
+        """JSON-ready form: ``{"left", "right", "merged"}`` as lists plus the events."""
+        return {"left": self.left.tolist(), "right": self.right.tolist(), "merged": self.merged.tolist(),
+                "events": {a: {k: v.tolist() for k, v in ev.items()} for a, ev in self.events.items()},
+                "length": int(self.length)}
+
+
+def check_joint_arrays(qpos: np.ndarray, action: np.ndarray | None = None, *, min_steps: int = 2) -> tuple:
+    """Validate ``qpos`` ``(T, 14)`` and ``action`` ``(T, 14)``; return them as float64 arrays.
+
+    Raises ValueError naming what is wrong: not 2-D, a width other than 14 (so no gripper
+    columns 6 and 13), fewer than ``min_steps`` steps, mismatched lengths, NaN/inf.
+    """
+    out = []
+    for name, x in (("qpos", qpos), ("action", action)):
+        if x is None:
+            out.append(None)
+            continue
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != QPOS_DIM:
+            raise ValueError(f"{name} has shape {x.shape}; expected (T, {QPOS_DIM}) = 2 arms x (6 joints + "
+                             f"gripper), with the grippers in columns 6 and 13 (no gripper channel found)")
+        if len(x) < min_steps:
+            raise ValueError(f"{name} has {len(x)} steps; keypose identification needs at least {min_steps}")
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"{name} contains NaN or inf values")
+        out.append(x)
+    if out[1] is not None and len(out[1]) != len(out[0]):
+        raise ValueError(f"qpos has {len(out[0])} steps but action has {len(out[1])}; expected the same T")
+    return tuple(out)
+
+
+def find_keyposes(qpos: np.ndarray, action: np.ndarray | None = None, ee: np.ndarray | None = None,
+                  cfg: KeyposeConfig | None = None) -> KeyposeResult:
+    """Per-arm and merged keyposes of one episode.
+
+    qpos: ``(T, 14)`` recorded joint positions; action: ``(T, 14)`` commands (the gripper
+    command is ``action[:, 6]`` / ``action[:, 13]``; None = position only); ee: ``(T, 2, 3)``
+    left/right end-effector positions, needed only when a stall or case-specific rule is
+    on (computed by :func:`bikc_lite.sim.ee_positions` from qpos when None).
+    """
+    cfg = cfg or KeyposeConfig()
+    qpos, action = check_joint_arrays(qpos, action)
+    T = len(qpos)
+    if cfg.needs_ee:
+        if ee is None:
+            from .sim import ee_positions
+            ee = ee_positions(qpos, task=cfg.task if cfg.task != "generic" else "transfer_cube")
+        ee = np.asarray(ee, dtype=np.float64)
+        if ee.shape != (T, 2, 3):
+            raise ValueError(f"ee has shape {ee.shape}; expected (T, 2, 3) = (steps, left/right, xyz) with T = {T}")
+    per_arm, events = {}, {}
+    for k, arm in enumerate(ARMS):
+        ev: dict[str, np.ndarray] = {}
+        g = GRIPPER_INDEX[arm]
+        if cfg.contact and arm in cfg.contact_arms:
+            cm = contact_mode_keyposes(qpos[:, g], None if (action is None or not cfg.use_command) else action[:, g],
+                                       dt=cfg.dt, window=cfg.smooth_window,
+                                       rate_threshold=cfg.gripper_rate_threshold, closed_command=cfg.closed_command)
+            ev.update(cm)
+        if cfg.stall and arm in cfg.stall_arms:
+            ev["stall"] = motion_stall_keyposes(ee[:, k], dt=cfg.dt, speed_threshold=cfg.stall_speed,
+                                                window=cfg.stall_window)
+        if cfg.proximity and arm in cfg.proximity_arms:
+            ev["proximity"] = proximity_keyposes(ee[:, 0], ee[:, 1], distance=cfg.proximity_distance)
+        if cfg.height and arm in cfg.height_arms:
+            ev["height"] = height_keyposes(ee[:, k], table_height=cfg.table_height, height=cfg.height_threshold)
+        steps = [np.array([0, T - 1], dtype=np.int64), *ev.values()]
+        per_arm[arm] = np.unique(np.concatenate(steps))
+        events[arm] = ev
+    merged = merge_keyposes(per_arm["left"], per_arm["right"], cfg.merge_gap, length=T)
+    return KeyposeResult(per_arm["left"], per_arm["right"], merged, events, T)
+
+
+def episode_keyposes(episode, cfg: KeyposeConfig | None = None, ee: np.ndarray | None = None) -> KeyposeResult:
+    """:func:`find_keyposes` on an episode object (``.qpos``, ``.action``; see ``bikc_lite.data``)."""
+    qpos = getattr(episode, "qpos", None)
+    if qpos is None:
+        raise ValueError(f"episode {getattr(episode, 'path', '')} has no qpos array")
+    return find_keyposes(qpos, getattr(episode, "action", None), ee, cfg)
+
+
+# --------------------------------------------------------------------------- files
+
+
+def _episode_files(folder: Path) -> list[Path]:
+    try:
+        from .data import list_episodes
+        files = [Path(p) for p in list_episodes(folder)]
+    except ImportError:
+        files = sorted(folder.glob("episode_*.hdf5"), key=_episode_number)
+    return files
+
+
+def _episode_number(p: Path) -> tuple:
+    stem = Path(p).stem
+    tail = stem.rsplit("_", 1)[-1]
+    return (int(tail), stem) if tail.isdigit() else (10**9, stem)
+
+
+def store_keyposes(path, result: KeyposeResult, cfg: KeyposeConfig) -> None:
+    """Store keyposes inside the episode file (group ``keyposes``) without touching its arrays."""
+    from .data import write_extra
+    arrays = {"left": result.left, "right": result.right, "merged": result.merged,
+              "config_json": np.frombuffer(json.dumps(cfg.to_dict()).encode(), dtype=np.uint8)}
+    write_extra(path, KEYPOSE_EXTRA, arrays)
+
+
+def load_keyposes(path) -> dict | None:
+    """Keyposes stored by :func:`store_keyposes` (``{"left", "right", "merged"}`` int arrays), or None."""
+    from .data import read_extra
+    try:
+        extra = read_extra(path, KEYPOSE_EXTRA)
+    except (KeyError, FileNotFoundError):
+        return None
+    if not extra or "merged" not in extra:
+        return None
+    return {k: np.asarray(extra[k], dtype=np.int64) for k in ("left", "right", "merged") if k in extra}
+
+
+def count_histogram(counts: Sequence[int]) -> dict[str, int]:
+    """{number of merged keyposes: number of episodes}, keys ascending."""
+    c = Counter(int(n) for n in counts)
+    return {str(k): c[k] for k in sorted(c)}
+
+
+def keyposes_for_folder(demos: str | Path, task: str | None = None, cfg: KeyposeConfig | None = None,
+                        store: bool = True, verbose: bool = False) -> dict:
+    """Keyposes of every episode in ``demos``; optionally stored inside each episode file.
+
+    Returns ``{"task", "config", "episodes": [{"file", "left", "right", "merged", "events",
+    "length"}], "count_histogram": {count: episodes}}``.
+    """
+    from .data import read_episode
+
+    folder = Path(demos)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"demo folder {folder} does not exist")
+    files = _episode_files(folder)
+    if not files:
+        raise FileNotFoundError(f"no episode_*.hdf5 files in {folder}")
+    if task is None:
+        task = _infer_task(folder, read_episode(files[0]))
+    cfg = cfg or KeyposeConfig.for_task(task)
+    episodes = []
+    for path in files:
+        ep = read_episode(path)
+        res = episode_keyposes(ep, cfg)
+        if store:
+            store_keyposes(path, res, cfg)
+        episodes.append({"file": Path(path).name, **res.to_dict()})
+        if verbose:
+            print(f"  {Path(path).name}: {len(res.merged)} keyposes at {res.merged.tolist()}")
+    return {"task": cfg.task, "config": cfg.to_dict(), "episodes": episodes,
+            "count_histogram": count_histogram(len(e["merged"]) for e in episodes)}
+
+
+def _infer_task(folder: Path, episode) -> str:
+    attrs = getattr(episode, "attrs", {}) or {}
+    for key in ("task", "task_name", "sim_task"):
+        if key in attrs:
+            try:
+                return canonical_task(attrs[key].decode() if isinstance(attrs[key], bytes) else attrs[key])
+            except ValueError:
+                pass
+    for part in (folder.name, *[p.name for p in folder.parents]):
+        try:
+            return canonical_task(part)
+        except ValueError:
+            continue
+    return "generic"
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``python -m bikc_lite keyposes``."""
+    parser.add_argument("--demos", required=True, help="folder of episode_*.hdf5 files")
+    parser.add_argument("--task", default=None,
+                        help="transfer_cube | insertion | generic (default: from the episode attributes or the folder name)")
+    parser.add_argument("--json", default=None, help="write the keyposes of every episode to this JSON file")
+    parser.add_argument("--no-store", action="store_true",
+                        help="do not store the keyposes inside the episode files")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                        help="override a KeyposeConfig field, e.g. --set merge_gap=10 --set stall=false")
+    parser.add_argument("--verbose", action="store_true", help="print each episode's keyposes")
+
+
+def _parse_override(text: str, cfg: KeyposeConfig) -> tuple[str, object]:
+    if "=" not in text:
+        raise ValueError(f"--set expects FIELD=VALUE, got {text!r}")
+    name, value = (s.strip() for s in text.split("=", 1))
+    fields = {f.name: f for f in dataclasses.fields(KeyposeConfig)}
+    if name not in fields:
+        raise ValueError(f"--set: unknown KeyposeConfig field {name!r}; fields: {', '.join(fields)}")
+    current = getattr(cfg, name)
+    if isinstance(current, bool):
+        if value.lower() not in ("1", "0", "true", "false", "yes", "no", "on", "off"):
+            raise ValueError(f"--set {name}: expected true/false, got {value!r}")
+        return name, value.lower() in ("1", "true", "yes", "on")
+    if isinstance(current, tuple):
+        return name, tuple(a for a in value.replace(" ", "").split(",") if a)
+    try:
+        return name, type(current)(value)
+    except ValueError:
+        raise ValueError(f"--set {name}: expected a {type(current).__name__}, got {value!r}") from None
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run the keyposes command; print the per-episode counts and the count histogram."""
+    from .utils import write_json
+
+    folder = Path(args.demos)
+    task = canonical_task(args.task) if args.task else None
+    cfg = None
+    if task is not None or args.set:
+        if task is None:
+            from .data import read_episode
+            files = _episode_files(folder)
+            if not files:
+                raise FileNotFoundError(f"no episode_*.hdf5 files in {folder}")
+            task = _infer_task(folder, read_episode(files[0]))
+        cfg = KeyposeConfig.for_task(task)
+        changes = dict(_parse_override(s, cfg) for s in args.set)
+        cfg = cfg.replace(**changes) if changes else cfg
+    t0 = time.perf_counter()
+    summary = keyposes_for_folder(folder, task, cfg, store=not args.no_store, verbose=args.verbose)
+    elapsed = time.perf_counter() - t0
+    n = len(summary["episodes"])
+    print(f"task {summary['task']}: {n} episodes in {folder} ({elapsed:.1f} s)")
+    counts = [len(e["merged"]) for e in summary["episodes"]]
+    print("merged keyposes per episode: " + " ".join(str(c) for c in counts))
+    print("count histogram (keyposes: episodes): "
+          + ", ".join(f"{k}: {v}" for k, v in summary["count_histogram"].items()))
+    mode = Counter(counts).most_common(1)[0][0]
+    typical = [e["merged"] for e in summary["episodes"] if len(e["merged"]) == mode]
+    steps = np.asarray(typical)
+    print(f"steps of the {mode} keyposes (min/median/max over {len(typical)} episodes):")
+    for j in range(mode):
+        print(f"  k_{j}: {steps[:, j].min()} / {int(np.median(steps[:, j]))} / {steps[:, j].max()}")
+    if not args.no_store:
+        print(f"stored in each episode file under '{KEYPOSE_EXTRA}'")
+    if args.json:
+        write_json(args.json, {k: summary[k] for k in ("task", "config", "episodes", "count_histogram")})
+        print(f"wrote {args.json}")
+    return 0
