@@ -1,0 +1,181 @@
+"""T_keypose and T_traj against brute-force constructions; normalization; the episode split."""
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from bikc_lite import datasets as ds
+
+
+def make_episode(T, keyposes, seed=0, with_objects=True):
+    rng = np.random.default_rng(seed)
+    obs = {"object_poses": rng.normal(size=(T, 7))} if with_objects else {}
+    return ds.DemoEpisode(rng.normal(size=(T, 14)), rng.normal(size=(T, 14)), np.asarray(keyposes), obs,
+                          name=f"ep{seed}")
+
+
+EPISODES = [make_episode(60, [0, 5, 23, 24, 40, 59], 0), make_episode(30, [0, 29], 1),
+            make_episode(45, [0, 12, 44], 2)]
+
+
+def brute_force_keypose_samples(ep):
+    """Eq. keypose_dataset, written out: for j < M, for t_j <= t < t_{j+1}: (o_t, k_j, k_{j+1}); T-1 in the last stage."""
+    k = list(ep.keyposes)
+    out = []
+    for j in range(len(k) - 1):
+        stop = k[j + 1] if j < len(k) - 2 else ep.length  # the last stage also holds T-1
+        for t in range(k[j], stop):
+            out.append((t, ep.qpos[k[j]], ep.qpos[k[j + 1]], j))
+    return out
+
+
+def brute_force_traj_window(ep, t, H_o, H):
+    """Eq. traj_dataset for one t, by looping: the stage holding t, its end, padded actions."""
+    k = list(ep.keyposes)
+    j = max(i for i in range(len(k) - 1) if k[i] <= t)
+    end = k[j + 1] if j < len(k) - 2 else ep.length
+    obs = [ep.qpos[max(s, 0)] for s in range(t - H_o + 1, t + 1)]
+    acts, pads = [], []
+    for s in range(t, t + H):
+        if s >= end:
+            acts.append(ep.action[end - 1])  # pad with a_{t_{j+1}-1}
+            pads.append(True)
+        else:
+            acts.append(ep.action[s])
+            pads.append(False)
+    return np.array(obs), ep.qpos[k[j + 1]], np.array(acts), np.array(pads), j
+
+
+def test_keypose_dataset_matches_equation():
+    d = ds.KeyposeDataset(EPISODES, obs_keys=("qpos", "object_poses"))
+    expected = [(e, s) for e, ep in enumerate(EPISODES) for s in brute_force_keypose_samples(ep)]
+    assert len(d) == len(expected) == sum(ep.length for ep in EPISODES)
+    for i, (e, (t, k_last, k_next, j)) in enumerate(expected):
+        item = d[i]
+        assert (item["episode"], item["t"], item["stage"]) == (e, t, j)
+        np.testing.assert_allclose(item["last_keypose"].numpy(), k_last, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(item["target_keypose"].numpy(), k_next, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(item["obs"]["qpos"].numpy(), EPISODES[e].qpos[t], rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(item["obs"]["object_poses"].numpy(), EPISODES[e].obs["object_poses"][t],
+                                   rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("H_o,H", [(2, 16), (1, 8), (3, 20)])
+def test_traj_dataset_matches_brute_force(H_o, H):
+    d = ds.TrajectoryDataset(EPISODES, obs_horizon=H_o, horizon=H)
+    i = 0
+    for e, ep in enumerate(EPISODES):
+        for t in range(ep.length):
+            obs, target, acts, pads, j = brute_force_traj_window(ep, t, H_o, H)
+            item = d[i]
+            assert (item["episode"], item["t"], item["stage"]) == (e, t, j)
+            assert item["obs"]["qpos"].shape == (H_o, 14) and item["action"].shape == (H, 14)
+            np.testing.assert_allclose(item["obs"]["qpos"].numpy(), obs, rtol=1e-6, atol=1e-6)
+            np.testing.assert_allclose(item["target_keypose"].numpy(), target, rtol=1e-6, atol=1e-6)
+            np.testing.assert_allclose(item["action"].numpy(), acts, rtol=1e-6, atol=1e-6)
+            assert item["action_is_pad"].numpy().tolist() == pads.tolist()
+            i += 1
+    assert i == len(d)
+
+
+def test_traj_window_padding_example():
+    # stage [5, 23): the window at t = 20 holds a_20, a_21, a_22 then a_22 repeated
+    ep = EPISODES[0]
+    idx = ds.trajectory_indices(ep.keyposes, ep.length, 2, 16)
+    assert idx["action"][20].tolist() == [20, 21, 22] + [22] * 13
+    assert idx["is_pad"][20].tolist() == [False] * 3 + [True] * 13
+    assert idx["target"][20] == 23 and idx["obs"][0].tolist() == [0, 0] and idx["obs"][7].tolist() == [6, 7]
+    # the last stage [40, 60) pads with the final action a_59 and targets q_59
+    assert idx["action"][55].tolist() == [55, 56, 57, 58, 59] + [59] * 11 and idx["target"][59] == 59
+
+
+def test_normalized_datasets_use_training_stats():
+    norm = ds.fit_normalizer(EPISODES, ("qpos", "object_poses"))
+    d = ds.TrajectoryDataset(EPISODES, ("qpos", "object_poses"), norm)
+    obs, target, acts, _, _ = brute_force_traj_window(EPISODES[2], 10, 2, 16)
+    item = d[60 + 30 + 10]
+    np.testing.assert_allclose(item["action"].numpy(), norm.normalize("action", acts), atol=1e-5)
+    np.testing.assert_allclose(item["target_keypose"].numpy(), norm.normalize("qpos", target), atol=1e-5)
+    np.testing.assert_allclose(item["obs"]["qpos"].numpy(), norm.normalize("qpos", obs), atol=1e-5)
+    all_actions = np.concatenate([ep.action for ep in EPISODES])
+    y = norm.normalize("action", all_actions)
+    assert y.min() == pytest.approx(-1.0) and y.max() == pytest.approx(1.0)
+
+
+def test_dataloader_batches():
+    d = ds.TrajectoryDataset(EPISODES, ("qpos", "object_poses"))
+    batch = next(iter(torch.utils.data.DataLoader(d, batch_size=8, shuffle=True)))
+    assert batch["action"].shape == (8, 16, 14) and batch["obs"]["object_poses"].shape == (8, 2, 7)
+
+
+# ---------------------------------------------------------------- normalizer
+
+
+@given(hnp.arrays(np.float64, st.tuples(st.integers(1, 30), st.integers(1, 6)),
+                  elements=st.floats(-1e3, 1e3, allow_nan=False)))
+@settings(max_examples=80, deadline=None)
+def test_normalizer_round_trip(x):
+    norm = ds.Normalizer.fit({"a": x})
+    y = norm.normalize("a", x)
+    assert np.all(y >= -1 - 1e-9) and np.all(y <= 1 + 1e-9)
+    np.testing.assert_allclose(norm.unnormalize("a", y), x, atol=1e-9 * (1 + np.abs(x).max()))
+    yt = norm.normalize("a", torch.as_tensor(x))
+    np.testing.assert_allclose(yt.numpy(), y, atol=1e-9)
+    rng = x.max(0) - x.min(0)
+    wide = rng > 1e-3
+    if wide.any():  # min -> -1, max -> +1 where the range is not degenerate
+        np.testing.assert_allclose(y.min(0)[wide], -1.0, atol=1e-9)
+        np.testing.assert_allclose(y.max(0)[wide], 1.0, atol=1e-9)
+
+
+def test_normalizer_constant_dimension_and_save_load(tmp_path):
+    x = np.stack([np.linspace(0, 2, 11), np.full(11, 3.0)], 1)
+    norm = ds.Normalizer.fit({"qpos": x})
+    y = norm.normalize("qpos", x)
+    np.testing.assert_allclose(y[:, 0], np.linspace(-1, 1, 11))
+    np.testing.assert_allclose(y[:, 1], 0.0)
+    path = norm.save(tmp_path / "norm.json")
+    back = ds.Normalizer.load(path)
+    np.testing.assert_allclose(back.normalize("qpos", x), y)
+    assert ds.Normalizer.from_state_dict(norm.state_dict()).keys() == ["qpos"]
+    with pytest.raises(KeyError, match="no statistics"):
+        norm.normalize("action", x)
+    with pytest.raises(ValueError, match="last dimension 2"):
+        norm.normalize("qpos", np.zeros((3, 5)))
+
+
+# ---------------------------------------------------------------- split and errors
+
+
+@given(st.integers(1, 60), st.floats(0.0, 0.9), st.integers(0, 5))
+@settings(max_examples=80, deadline=None)
+def test_split_by_episode(n, frac, seed):
+    items = [f"episode_{i}.hdf5" for i in range(n)]
+    train, val = ds.split_episodes(items, frac, seed)
+    assert sorted(train + val) == sorted(items) and not set(train) & set(val)
+    assert train == [x for x in items if x in train]  # order kept
+    assert len(train) >= 1
+    if n >= 2 and frac > 0:
+        assert 1 <= len(val) <= n - 1
+        assert len(val) == min(max(int(round(n * frac)), 1), n - 1)
+    else:
+        assert val == []
+    assert ds.split_episodes(items, frac, seed) == (train, val)  # deterministic
+
+
+def test_clear_errors():
+    with pytest.raises(ValueError, match="needs at least 16"):
+        ds.TrajectoryDataset([make_episode(10, [0, 9])], horizon=16)
+    with pytest.raises(ValueError, match="start at 0 and end at T-1"):
+        make_episode(20, [0, 10])
+    with pytest.raises(ValueError, match="strictly increasing"):
+        make_episode(20, [0, 10, 10, 19])
+    with pytest.raises(ValueError, match="no gripper channel"):
+        ds.DemoEpisode(np.zeros((20, 12)), np.zeros((20, 12)), np.array([0, 19]))
+    with pytest.raises(KeyError, match="no observation 'images/top'"):
+        ds.KeyposeDataset([make_episode(20, [0, 19])], obs_keys=("qpos", "images/top"))
+    with pytest.raises(ValueError, match="val_fraction"):
+        ds.split_episodes([1, 2], 1.0)

@@ -1,0 +1,235 @@
+"""Keypose heuristics on synthetic trajectories with known events; merge properties."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from bikc_lite import keyposes as kp
+
+DT = 0.02
+
+
+def ramp(T, t0, t1, a, b):
+    """Piecewise-linear signal: a before t0, b after t1, linear in between."""
+    t = np.arange(T, dtype=np.float64)
+    return a + (b - a) * np.clip((t - t0) / (t1 - t0), 0.0, 1.0)
+
+
+def lagged(x, alpha=0.3):
+    """First-order lag: what a position-controlled finger does with a ramped command."""
+    y = np.empty_like(x)
+    y[0] = x[0]
+    for i in range(1, len(x)):
+        y[i] = y[i - 1] + alpha * (x[i] - y[i - 1])
+    return y
+
+
+# ---------------------------------------------------------------- signals
+
+
+@given(st.lists(st.floats(-10, 10), min_size=1, max_size=40), st.integers(1, 9))
+@settings(max_examples=60, deadline=None)
+def test_moving_average_matches_brute_force(values, window):
+    x = np.asarray(values)
+    w = window + 1 if window % 2 == 0 else window
+    h = w // 2
+    expected = [np.mean([x[min(max(s, 0), len(x) - 1)] for s in range(t - h, t + h + 1)]) for t in range(len(x))]
+    np.testing.assert_allclose(kp.moving_average(x, window), expected, atol=1e-9)
+
+
+@given(st.lists(st.floats(-5, 5), min_size=2, max_size=50), st.floats(-5, 5))
+@settings(max_examples=60, deadline=None)
+def test_drops_through_brute_force(values, thr):
+    s = np.asarray(values)
+    expected = [t for t in range(1, len(s)) if s[t - 1] > thr and s[t] <= thr]
+    assert kp.drops_through(s, thr).tolist() == expected
+
+
+# ---------------------------------------------------------------- (1) contact mode
+
+
+def test_contact_mode_open_onset_and_close_end_on_object():
+    T = 300
+    # command: open over 20..60, close over 120..160 (object blocks the fingers at 0.3), open again 220..260
+    cmd = np.minimum(ramp(T, 20, 60, 0, 1), ramp(T, 120, 160, 1, 0)) + ramp(T, 220, 260, 0, 1)
+    pos = lagged(np.maximum(cmd, 0.3 * (np.arange(T) >= 100)))  # blocked by the object after 100
+    pos[:100] = lagged(cmd)[:100]
+    ev = kp.contact_mode_keyposes(pos, cmd, dt=DT, window=5, rate_threshold=0.2, closed_command=0.1)
+    # the first opening starts at 20: onset within the smoothing half-window before it
+    assert len(ev["open_onset"]) == 2
+    assert 17 <= ev["open_onset"][0] <= 21
+    # second opening: the fingers only move once the command passes the blocked 0.3, at 220 + 0.3*40 = 232
+    assert 228 <= ev["open_onset"][1] <= 234
+    # closing ends once the fingers stopped (blocked at 0.3 from about 148) and the command is < 0.1 (step > 156)
+    first_cmd_closed = int(np.argmax(cmd[100:] < 0.1)) + 100
+    assert ev["close_end"].tolist() and first_cmd_closed <= ev["close_end"][0] <= first_cmd_closed + 3
+    assert len(ev["close_end"]) == 1
+
+
+def test_contact_mode_without_command_ends_where_fingers_stop():
+    T = 200
+    cmd = ramp(T, 50, 90, 1, 0)
+    pos = lagged(np.maximum(cmd, 0.4))  # fingers stop at 0.4, reached at step 50 + 0.6*40 = 74
+    ev = kp.contact_mode_keyposes(pos, None, dt=DT)
+    assert ev["open_onset"].size == 0
+    assert len(ev["close_end"]) == 1 and 74 <= ev["close_end"][0] <= 84
+    # with the command, the end waits for the command to be closed (< 0.1 from step 87)
+    ev_cmd = kp.contact_mode_keyposes(pos, cmd, dt=DT)
+    assert 86 <= ev_cmd["close_end"][0] <= 90
+
+
+@pytest.mark.parametrize("rate,expect", [(0.1, 0), (0.5, 1)])
+def test_contact_mode_rate_threshold(rate, expect):
+    # an opening at `rate` per second: below 0.2/s it is not a contact-mode change
+    T = 400
+    steps = int(round(1.0 / (rate * DT)))
+    pos = ramp(T, 100, 100 + min(steps, 250), 0.0, min(1.0, 250 * rate * DT))
+    ev = kp.contact_mode_keyposes(pos, None, rate_threshold=0.2)
+    assert len(ev["open_onset"]) == expect
+
+
+def test_contact_mode_constant_gripper_has_no_events():
+    ev = kp.contact_mode_keyposes(np.full(100, 0.5), np.full(100, 0.5))
+    assert ev["open_onset"].size == 0 and ev["close_end"].size == 0
+
+
+# ---------------------------------------------------------------- (2) motion stall, (3) case-specific
+
+
+def test_motion_stall_at_known_stop():
+    T = 200
+    p = np.zeros((T, 3))
+    # 0.1 m/s along x until step 100, then still; then 0.03 m/s (below threshold) from 150
+    v = np.zeros(T)
+    v[:100] = 0.1
+    v[150:] = 0.03
+    p[1:, 0] = np.cumsum(v[:-1] * DT)
+    got = kp.motion_stall_keyposes(p, dt=DT, speed_threshold=0.05)
+    assert got.tolist() == [100]
+    speed = kp.ee_speed(p, DT)
+    np.testing.assert_allclose(speed[:99], 0.1, atol=1e-9)
+
+
+def test_proximity_and_height_closed_form():
+    T = 300
+    t = np.arange(T)
+    left = np.stack([-0.25 + 0.001 * t, np.full(T, 0.5), np.full(T, 0.15)], 1)
+    right = np.stack([0.25 - 0.001 * t, np.full(T, 0.5), 0.3 - 0.001 * t], 1)
+    d = np.linalg.norm(left - right, axis=1)
+    assert d.min() < 0.1 < d[0]
+    first = int(np.argmax(d <= 0.1))
+    assert kp.proximity_keyposes(left, right, distance=0.1).tolist() == [first]
+    # right gripper height above a table at z = 0.02: 0.28 - 0.001 t drops through 0.05 at t = 230
+    h = right[:, 2] - 0.02
+    assert kp.height_keyposes(right, table_height=0.02, height=0.05).tolist() == [int(np.argmax(h <= 0.05))]
+    assert kp.height_keyposes(left, table_height=0.02, height=0.05).size == 0
+
+
+# ---------------------------------------------------------------- merge
+
+
+def test_merge_hand_worked():
+    assert kp.merge_keyposes([0, 3, 170, 399], [0, 173, 310, 399], 5, length=400).tolist() == [0, 173, 310, 399]
+    assert kp.enforce_min_gap([0, 2, 4, 6, 8, 10, 12], 5).tolist() == [0, 6, 12]
+    # the first step survives even when a later keypose is within the gap
+    assert kp.enforce_min_gap([0, 4, 50], 5).tolist() == [0, 50]
+    # gap 1: exactly the paper's sort(unique(left U right))
+    assert kp.merge_keyposes([5, 1, 9], [9, 3], 1).tolist() == [1, 3, 5, 9]
+
+
+steps_lists = st.lists(st.integers(0, 199), max_size=15)
+
+
+@given(steps_lists, steps_lists, st.integers(1, 30))
+@settings(max_examples=200, deadline=None)
+def test_merge_properties(left, right, gap):
+    T = 200
+    m = kp.merge_keyposes(left, right, gap, length=T)
+    union = set(left) | set(right) | {0, T - 1}
+    assert m.tolist() == sorted(set(m.tolist()))  # sorted and unique
+    assert set(m.tolist()) <= union  # nothing invented
+    assert m[0] == 0 and m[-1] == T - 1  # first and last steps always
+    assert np.all(np.diff(m) >= gap) or len(m) == 2  # gap rule (0 and T-1 stay even if T-1 < gap)
+    for t in union:  # every arm's keypose is represented up to the gap rule
+        assert np.min(np.abs(m - t)) < gap
+    assert kp.merge_keyposes(m, [], gap, length=T).tolist() == m.tolist()  # idempotent
+    assert kp.merge_keyposes(right, left, gap, length=T).tolist() == m.tolist()  # symmetric in the arms
+    if gap == 1:
+        assert m.tolist() == sorted(union)
+
+
+def test_merge_rejects_steps_outside_episode():
+    with pytest.raises(ValueError, match="outside the episode"):
+        kp.merge_keyposes([0, 400], [], 5, length=400)
+
+
+# ---------------------------------------------------------------- one bimanual episode
+
+
+def synthetic_transfer(T=400):
+    """A transfer-like episode: known gripper schedule (FACTS.md Sec. 1), joints static."""
+    qpos = np.zeros((T, 14))
+    action = np.zeros((T, 14))
+    # right: open 0..90, close 130..170 on the cube (blocked at 0.1), open 220..310
+    rc = np.minimum(ramp(T, 0, 90, 0, 1), ramp(T, 130, 170, 1, 0)) + ramp(T, 220, 310, 0, 1)
+    rp = lagged(np.maximum(rc, np.where(np.arange(T) > 150, 0.1, 0.0)))
+    # left: open 0..100, close 260..310 on the cube (blocked at 0.1)
+    lc = np.minimum(ramp(T, 0, 100, 0, 1), ramp(T, 260, 310, 1, 0))
+    lp = lagged(np.maximum(lc, np.where(np.arange(T) > 280, 0.1, 0.0)))
+    qpos[:, 6], qpos[:, 13], action[:, 6], action[:, 13] = lp, rp, lc, rc
+    return qpos, action
+
+
+def test_find_keyposes_synthetic_transfer():
+    qpos, action = synthetic_transfer()
+    res = kp.find_keyposes(qpos, action, cfg=kp.KeyposeConfig.for_task("transfer_cube"))
+    m = res.merged.tolist()
+    # start, right grasp (~170), right release onset (~229 when the command passes 0.1), left grasp (~306), end
+    assert len(m) == 5 and m[0] == 0 and m[-1] == 399
+    assert 166 <= m[1] <= 174 and 224 <= m[2] <= 232 and 302 <= m[3] <= 312
+    assert set(res.events["right"]) == {"open_onset", "close_end"}
+    # switching the left arm's rule off removes the left grasp
+    res_r = kp.find_keyposes(qpos, action, cfg=kp.KeyposeConfig.for_task("transfer_cube", contact_arms=("right",)))
+    assert len(res_r.merged) == 4
+
+
+def test_find_keyposes_stall_uses_given_ee():
+    qpos, action = synthetic_transfer()
+    T = len(qpos)
+    ee = np.zeros((T, 2, 3))
+    v = np.where(np.arange(T) < 250, 0.1, 0.0)  # left arm stops at 250
+    ee[1:, 0, 0] = np.cumsum(v[:-1] * DT)
+    cfg = kp.KeyposeConfig.for_task("insertion")
+    assert cfg.stall and cfg.stall_arms == ("left",)
+    res = kp.find_keyposes(qpos, action, ee=ee, cfg=cfg)
+    assert res.events["left"]["stall"].tolist() == [250]
+    assert 250 in res.merged.tolist() and "stall" not in res.events["right"]
+    cfg_off = cfg.replace(stall=False)
+    assert 250 not in kp.find_keyposes(qpos, action, ee=ee, cfg=cfg_off).merged.tolist()
+
+
+def test_bad_inputs_are_named():
+    qpos, action = synthetic_transfer()
+    with pytest.raises(ValueError, match="no gripper channel"):
+        kp.find_keyposes(qpos[:, :12], action[:, :12])
+    with pytest.raises(ValueError, match="at least 2"):
+        kp.find_keyposes(qpos[:1], action[:1])
+    with pytest.raises(ValueError, match="same T"):
+        kp.find_keyposes(qpos, action[:-1])
+    bad = qpos.copy()
+    bad[3, 6] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        kp.find_keyposes(bad, action)
+    with pytest.raises(ValueError, match=r"\(T, 2, 3\)"):
+        kp.find_keyposes(qpos, action, ee=np.zeros((len(qpos), 3)), cfg=kp.KeyposeConfig.for_task("insertion"))
+    with pytest.raises(ValueError, match="unknown arm"):
+        kp.KeyposeConfig(stall_arms=("middle",))
+    with pytest.raises(ValueError, match="unknown task"):
+        kp.KeyposeConfig.for_task("juggling")
+
+
+def test_canonical_task_names():
+    assert kp.canonical_task("sim_transfer_cube_scripted") == "transfer_cube"
+    assert kp.canonical_task("sim_insertion_human") == "insertion"
+    assert kp.KeyposeConfig.for_task("transfer_cube", merge_gap=9).merge_gap == 9
