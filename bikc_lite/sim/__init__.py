@@ -1,0 +1,31 @@
+"""The ALOHA bimanual simulation (ACT's Transfer Cube and Insertion) and its scripted demos.
+
+- :mod:`bikc_lite.sim.tasks`: the two tasks on gym-aloha's MJCF assets, joint-space and
+  mocap (end-effector) variants, seeded resets, staged reward, fast rendering, forward
+  kinematics of the end effectors.
+- :mod:`bikc_lite.sim.scripted`: the waypoint demonstrators, episode recording, the
+  ``demos`` command line and :func:`~bikc_lite.sim.scripted.ensure_demos`.
+- :mod:`bikc_lite.sim.gl`: headless OpenGL backend selection (``MUJOCO_GL=egl`` by default
+  on headless Linux) and the error raised when rendering is impossible.
+"""
+
+from .gl import configure_default_backend
+
+configure_default_backend()  # before mujoco is imported by .tasks
+
+from .tasks import (  # noqa: E402
+    CAMERAS, DT, EPISODE_LEN, GRIPPER_POSITION_CLOSE, GRIPPER_POSITION_OPEN, MAX_REWARD, N_SUBSTEPS,
+    REWARD_LABELS, STAGE_NAMES, STAGE_REWARDS, START_ARM_POSE, TABLE_HEIGHT, TASKS, AlohaTask, Physics,
+    asset_dir, ee_point_in_gripper_frame, ee_positions, load_model, make_task, normalize_gripper_position,
+    normalize_gripper_velocity, qpos14_from_raw, qpos_raw_from14, sample_object_poses, stage_success,
+    staged_reward, unnormalize_gripper_position,
+)
+
+__all__ = [
+    "CAMERAS", "DT", "EPISODE_LEN", "GRIPPER_POSITION_CLOSE", "GRIPPER_POSITION_OPEN", "MAX_REWARD",
+    "N_SUBSTEPS", "REWARD_LABELS", "STAGE_NAMES", "STAGE_REWARDS", "START_ARM_POSE", "TABLE_HEIGHT", "TASKS",
+    "AlohaTask", "Physics", "asset_dir", "ee_point_in_gripper_frame", "ee_positions", "load_model",
+    "make_task", "normalize_gripper_position", "normalize_gripper_velocity", "qpos14_from_raw",
+    "qpos_raw_from14", "sample_object_poses", "stage_success", "staged_reward",
+    "unnormalize_gripper_position",
+]

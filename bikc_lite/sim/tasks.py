@@ -1,0 +1,536 @@
+"""ACT's two ALOHA simulation tasks, Transfer Cube and Insertion (paper Sec. 5.1, Fig. 4).
+
+The physics comes from the MJCF assets shipped by the installed ``gym-aloha`` package
+(loaded from the package folder, never copied). Each task exists in two variants:
+
+- joint space (``mocap=False``): what policies control. Action ``(14,)`` =
+  ``[left 6 joint angles, left gripper, right 6 joint angles, right gripper]``, gripper
+  values normalized (0 closed, 1 open), absolute position targets of the position
+  actuators, 50 Hz (10 physics substeps of 2 ms);
+- end effector (``mocap=True``): what the scripted demonstrator controls. Action
+  ``(16,)`` = ``[left xyz, left quat wxyz, left gripper, right xyz, right quat wxyz,
+  right gripper]``; each gripper body is welded to a mocap body that follows the pose.
+
+The staged reward 0..4 has ACT's meaning (contacts of one finger per gripper, the object
+and the table); success = reward 4 at some step. Observations are ``qpos (14,)``,
+``qvel (14,)``, ``object_poses (7,)`` or ``(14,)`` and, only when asked, camera images.
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+import importlib.resources
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+from .gl import configure_default_backend
+
+configure_default_backend()
+
+import mujoco  # noqa: E402  (after the GL backend is chosen)
+import numpy as np  # noqa: E402
+
+TASKS = ("transfer_cube", "insertion")
+DT = 0.02
+"""Control period in seconds (50 Hz)."""
+N_SUBSTEPS = 10
+"""Physics steps of 2 ms per control step."""
+EPISODE_LEN = 400
+"""Control steps of one scripted episode (both tasks)."""
+MAX_REWARD = 4
+TABLE_HEIGHT = 0.0
+"""World z of the table top (the ``table`` mesh geom's highest vertex), metres."""
+CAMERAS = ("top", "angle", "front_close", "left_pillar", "right_pillar", "left_wrist", "right_wrist")
+
+GRIPPER_POSITION_CLOSE = 0.01844
+"""Finger slide position (m) that normalizes to 0 (ACT's PUPPET_GRIPPER_POSITION_CLOSE)."""
+GRIPPER_POSITION_OPEN = 0.05800
+"""Finger slide position (m) that normalizes to 1 (ACT's PUPPET_GRIPPER_POSITION_OPEN)."""
+
+START_ARM_POSE = np.array([0.0, -0.96, 1.16, 0.0, -0.3, 0.0, 0.02239, -0.02239] * 2)
+"""(16,) start configuration: per arm 6 joint angles and the two finger slides."""
+
+STAGE_NAMES = {
+    "transfer_cube": ("To grasp", "Lifting", "Transferring"),
+    "insertion": ("To grasp", "To contact", "To insert"),
+}
+"""Sub-stage names of the paper's Table 1."""
+# NOTE(bikc): the paper (Table 1) names three sub-stages "defined as in ACT" but gives no
+# NOTE(bikc): reward mapping; here a stage counts as reached when max reward >= STAGE_REWARDS[i].
+STAGE_REWARDS = {"transfer_cube": (1, 2, 4), "insertion": (2, 3, 4)}
+"""Minimum staged reward that marks each sub-stage of :data:`STAGE_NAMES` as reached."""
+REWARD_LABELS = {
+    "transfer_cube": ("nothing", "right finger touches cube", "cube lifted by right gripper",
+                      "left finger touches cube", "cube held by left gripper, off the table"),
+    "insertion": ("nothing", "both grippers touch their objects", "both objects lifted",
+                  "peg touches socket (both off the table)", "peg touches pin (inserted)"),
+}
+"""What each reward level 0..4 means, per task."""
+
+_XML = {
+    ("transfer_cube", False): "bimanual_viperx_transfer_cube.xml",
+    ("transfer_cube", True): "bimanual_viperx_end_effector_transfer_cube.xml",
+    ("insertion", False): "bimanual_viperx_insertion.xml",
+    ("insertion", True): "bimanual_viperx_end_effector_insertion.xml",
+}
+# Object pose sampling ranges (ACT): low/high of x, y, z; identity orientation always.
+_CUBE_RANGE = np.array([[0.0, 0.4, 0.05], [0.2, 0.6, 0.05]])
+_PEG_RANGE = np.array([[0.1, 0.4, 0.05], [0.2, 0.6, 0.05]])
+_SOCKET_RANGE = np.array([[-0.2, 0.4, 0.05], [-0.1, 0.6, 0.05]])
+_IDENTITY_QUAT = np.array([1.0, 0.0, 0.0, 0.0])
+WELD_TORQUESCALE = 5.0
+"""Torque scale of the mocap welds (see the NOTE in :func:`load_model`)."""
+
+
+# ----------------------------------------------------------------------------- gripper
+def normalize_gripper_position(x):
+    """Finger slide position (m) -> normalized gripper value (0 closed, 1 open); any shape."""
+    return (np.asarray(x, dtype=np.float64) - GRIPPER_POSITION_CLOSE) / (GRIPPER_POSITION_OPEN - GRIPPER_POSITION_CLOSE)
+
+
+def unnormalize_gripper_position(g):
+    """Normalized gripper value -> finger slide position (m); inverse of :func:`normalize_gripper_position`."""
+    return np.asarray(g, dtype=np.float64) * (GRIPPER_POSITION_OPEN - GRIPPER_POSITION_CLOSE) + GRIPPER_POSITION_CLOSE
+
+
+def normalize_gripper_velocity(v):
+    """Finger slide velocity (m/s) -> normalized gripper velocity (1/s); positive = opening."""
+    return np.asarray(v, dtype=np.float64) / (GRIPPER_POSITION_OPEN - GRIPPER_POSITION_CLOSE)
+
+
+def qpos14_from_raw(qpos_raw: np.ndarray) -> np.ndarray:
+    """MuJoCo robot qpos ``(..., 16)`` (two finger slides per arm) -> ``(..., 14)`` with normalized grippers."""
+    q = np.asarray(qpos_raw, dtype=np.float64)
+    return np.concatenate([q[..., 0:6], normalize_gripper_position(q[..., 6:7]),
+                           q[..., 8:14], normalize_gripper_position(q[..., 14:15])], axis=-1)
+
+
+def qpos_raw_from14(qpos14: np.ndarray) -> np.ndarray:
+    """``(..., 14)`` joint vector with normalized grippers -> MuJoCo robot qpos ``(..., 16)``.
+
+    Each gripper value becomes the left-finger slide ``x`` and the right-finger slide ``-x``.
+    """
+    q = np.asarray(qpos14, dtype=np.float64)
+    gl, gr = unnormalize_gripper_position(q[..., 6:7]), unnormalize_gripper_position(q[..., 13:14])
+    return np.concatenate([q[..., 0:6], gl, -gl, q[..., 7:13], gr, -gr], axis=-1)
+
+
+def _check_task(name: str) -> str:
+    if name not in TASKS:
+        raise ValueError(f"unknown task {name!r}; expected one of {', '.join(TASKS)}")
+    return name
+
+
+# ----------------------------------------------------------------------------- models
+def asset_dir() -> Path:
+    """Folder of gym-aloha's MJCF assets inside the installed package."""
+    try:
+        root = importlib.resources.files("gym_aloha") / "assets"
+    except ModuleNotFoundError as exc:
+        raise FileNotFoundError("the gym-aloha package is not installed; it provides the ALOHA "
+                                "MJCF assets (pip install -r environment.txt)") from exc
+    path = Path(str(root))
+    if not (path / "scene.xml").is_file():
+        raise FileNotFoundError(f"gym-aloha's assets are not at {path} (expected scene.xml there)")
+    return path
+
+
+@functools.lru_cache(maxsize=None)
+def _compiled(name: str, mocap: bool) -> mujoco.MjModel:
+    model = mujoco.MjModel.from_xml_path(str(asset_dir() / _XML[(name, mocap)]))
+    # NOTE(bikc): MuJoCo >= 3.8 enables multi-CCD by default; ACT's assets were tuned without
+    # NOTE(bikc): it (joint-space insertion replay fails ~half the time with it), so it is disabled.
+    model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_MULTICCD)
+    if mocap:
+        # NOTE(bikc): MuJoCo >= 3.0 weakened the weld's rotational part (mujoco#1483); with the
+        # NOTE(bikc): stock torquescale 1 ACT's scripted EE rollouts fail, so it is raised to 5.
+        model.eq_data[:, 10] = WELD_TORQUESCALE
+    return model
+
+
+def load_model(name: str, mocap: bool = False) -> mujoco.MjModel:
+    """A fresh ``MjModel`` of task ``name`` (joint-space or mocap variant) with the fixes applied.
+
+    Fixes for MuJoCo 3/4 (FACTS.md §1): multi-CCD collision off on both variants, weld
+    torquescale 5 on the mocap variant. Each call returns an independent copy.
+    """
+    return copy.deepcopy(_compiled(_check_task(name), bool(mocap)))
+
+
+def sample_object_poses(name: str, seed: int) -> np.ndarray:
+    """Object pose(s) of an episode, drawn from ``seed`` alone in ACT's ranges.
+
+    Returns ``(7,)`` (cube xyz + quat wxyz) for transfer_cube and ``(14,)`` (peg, then
+    socket) for insertion. Orientation is always the identity.
+    """
+    # NOTE(bikc): drawn with np.random.RandomState(seed).uniform in the same order as
+    # NOTE(bikc): gym-aloha/LeRobot, so a seed gives the same object poses as their envs.
+    _check_task(name)
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    rng = np.random.RandomState(int(seed))
+    if name == "transfer_cube":
+        return np.concatenate([rng.uniform(_CUBE_RANGE[0], _CUBE_RANGE[1]), _IDENTITY_QUAT])
+    peg = rng.uniform(_PEG_RANGE[0], _PEG_RANGE[1])
+    socket = rng.uniform(_SOCKET_RANGE[0], _SOCKET_RANGE[1])
+    return np.concatenate([peg, _IDENTITY_QUAT, socket, _IDENTITY_QUAT])
+
+
+@dataclass(frozen=True)
+class Physics:
+    """The raw MuJoCo objects behind a task."""
+
+    model: mujoco.MjModel
+    data: mujoco.MjData
+
+
+# ----------------------------------------------------------------------------- the task
+class AlohaTask:
+    """One ALOHA task (joint-space or mocap variant) on plain ``mujoco`` bindings.
+
+    Use :func:`make_task`. Attributes: ``name``, ``mocap``, ``model``, ``data``,
+    ``physics``, ``stage_names``, ``stage_rewards``, ``max_reward`` (4), ``episode_len``
+    (400), ``dt`` (0.02 s), ``n_substeps`` (10), ``action_dim`` (14 or 16),
+    ``object_dim`` (7 or 14), ``cameras`` (images put into every observation) and
+    ``image_size`` ((H, W) of those images).
+    """
+
+    def __init__(self, name: str, *, mocap: bool = False, cameras: Sequence[str] = (),
+                 image_size: tuple[int, int] = (240, 320), shadows: bool = False,
+                 multisample: bool = False):
+        self.name = _check_task(name)
+        self.mocap = bool(mocap)
+        self.model = load_model(name, self.mocap)
+        self.data = mujoco.MjData(self.model)
+        self.physics = Physics(self.model, self.data)
+        self.stage_names = STAGE_NAMES[name]
+        self.stage_rewards = STAGE_REWARDS[name]
+        self.reward_labels = REWARD_LABELS[name]
+        self.max_reward = MAX_REWARD
+        self.episode_len = EPISODE_LEN
+        self.dt = DT
+        self.n_substeps = N_SUBSTEPS
+        self.action_dim = 16 if self.mocap else 14
+        self.object_dim = 7 if name == "transfer_cube" else 14
+        self.cameras = tuple(self._check_camera(c) for c in cameras)
+        self.image_size = _check_size(image_size)
+        if not shadows:
+            # NOTE(bikc): ACT renders with 4096 shadow maps and 4x MSAA; off by default here
+            # NOTE(bikc): (about 8x faster on CPU, ~2/255 mean pixel change); switchable.
+            self.model.vis.quality.shadowsize = 0
+        if not multisample:
+            self.model.vis.quality.offsamples = 0
+        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self._seed: int | None = None
+        self.steps = 0
+        m = self.model
+        gid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)  # noqa: E731
+        self._g_left = np.array([gid("vx300s_left/10_left_gripper_finger")])
+        self._g_right = np.array([gid("vx300s_right/10_right_gripper_finger")])
+        self._g_table = np.array([gid("table")])
+        if name == "transfer_cube":
+            self._g_cube = np.array([gid("red_box")])
+        else:
+            self._g_peg = np.array([gid("red_peg")])
+            self._g_socket = np.array([gid(f"socket-{i}") for i in range(1, 5)])
+            self._g_pin = np.array([gid("pin")])
+        self._gripper_links = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"vx300s_{s}/gripper_link")
+                               for s in ("left", "right")]
+
+    # -- helpers ------------------------------------------------------------------
+    def _check_camera(self, camera: str) -> str:
+        if mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0:
+            raise ValueError(f"unknown camera {camera!r}; expected one of {', '.join(CAMERAS)}")
+        return camera
+
+    @property
+    def seed(self) -> int | None:
+        """Seed of the current episode (None before the first reset or after set_state)."""
+        return self._seed
+
+    @property
+    def object_poses(self) -> np.ndarray:
+        """Current object pose(s) ``(7,)`` or ``(14,)``: xyz + quat wxyz per object."""
+        return self.data.qpos[16:16 + self.object_dim].copy()
+
+    # -- reset / step -------------------------------------------------------------
+    def reset(self, seed: int, *, object_poses: np.ndarray | None = None) -> dict:
+        """Start an episode: arms at the start pose, objects drawn from ``seed``; return the observation.
+
+        ``object_poses`` ``(7,)``/``(14,)`` overrides the sampled poses (e.g. to replay an
+        episode recorded elsewhere). The same seed always gives the same episode.
+        """
+        poses = sample_object_poses(self.name, seed) if object_poses is None else \
+            _check_array("object_poses", object_poses, (self.object_dim,))
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        d.qpos[:16] = START_ARM_POSE
+        d.qpos[16:16 + self.object_dim] = poses
+        if self.mocap:
+            # ACT's convention: each mocap body starts at its gripper_link's position in the
+            # start pose with identity orientation; the weld then settles in the first steps.
+            mujoco.mj_kinematics(m, d)
+            d.mocap_pos[:] = d.xpos[self._gripper_links]
+            d.mocap_quat[:] = _IDENTITY_QUAT
+            d.ctrl[:] = [GRIPPER_POSITION_CLOSE, -GRIPPER_POSITION_CLOSE] * 2
+        else:
+            d.ctrl[:] = START_ARM_POSE
+        mujoco.mj_forward(m, d)
+        self._seed = int(seed)
+        self.steps = 0
+        return self.observation()
+
+    def apply_action(self, action: np.ndarray) -> None:
+        """Write ``action`` ((14,) joint or (16,) mocap, see the module doc) into ctrl / mocap."""
+        a = _check_array("action", action, (self.action_dim,))
+        d = self.data
+        if self.mocap:
+            for arm, off in ((0, 0), (1, 8)):
+                d.mocap_pos[arm] = a[off:off + 3]
+                d.mocap_quat[arm] = a[off + 3:off + 7]
+            gl, gr = unnormalize_gripper_position(a[7]), unnormalize_gripper_position(a[15])
+            d.ctrl[:] = [gl, -gl, gr, -gr]
+        else:
+            d.ctrl[:] = qpos_raw_from14(a)
+
+    def step(self, action: np.ndarray, *, images: bool = True) -> tuple[dict, int]:
+        """Apply ``action`` for one control step (10 substeps); return ``(obs, reward)``.
+
+        Stepping matches dm_control's ``Physics.step``: ``mj_step2``, ``n-1`` full steps,
+        then ``mj_step1`` so that contacts and positions describe the new state when the
+        reward and observation are read. ``images=False`` skips the task's cameras.
+        """
+        self.apply_action(action)
+        m, d = self.model, self.data
+        mujoco.mj_step2(m, d)
+        mujoco.mj_step(m, d, self.n_substeps - 1)
+        mujoco.mj_step1(m, d)
+        self.steps += 1
+        return self.observation(cameras=None if images else ()), self.reward()
+
+    # -- state --------------------------------------------------------------------
+    def get_state(self) -> dict:
+        """Full simulator state (copies): ``qpos``, ``qvel``, ``act``, ``ctrl``, ``mocap_pos``, ``mocap_quat``, ``time``."""
+        d = self.data
+        return {"qpos": d.qpos.copy(), "qvel": d.qvel.copy(), "act": d.act.copy(), "ctrl": d.ctrl.copy(),
+                "mocap_pos": d.mocap_pos.copy(), "mocap_quat": d.mocap_quat.copy(), "time": float(d.time)}
+
+    def set_state(self, state: dict) -> None:
+        """Restore a state from :meth:`get_state` (missing keys keep their values) and recompute derived quantities."""
+        d = self.data
+        for key in ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat"):
+            if key in state:
+                target = getattr(d, key)
+                target[...] = _check_array(key, state[key], target.shape)
+        if "time" in state:
+            d.time = float(state["time"])
+        mujoco.mj_forward(self.model, d)
+        self._seed = None
+
+    def set_kinematic_state(self, qpos14: np.ndarray, object_poses: np.ndarray | None = None) -> None:
+        """Pose the robot from a recorded ``(14,)`` joint vector (and objects from ``(D,)``), for rendering.
+
+        Velocities are zeroed; only positions (and therefore pictures and contacts) are meaningful.
+        """
+        d = self.data
+        d.qpos[:16] = qpos_raw_from14(_check_array("qpos", qpos14, (14,)))
+        if object_poses is not None:
+            d.qpos[16:16 + self.object_dim] = _check_array("object_poses", object_poses, (self.object_dim,))
+        d.qvel[:] = 0
+        mujoco.mj_forward(self.model, d)
+
+    # -- observation / reward -----------------------------------------------------
+    def observation(self, cameras: Sequence[str] | None = None) -> dict:
+        """Observation dict: ``qpos (14,)``, ``qvel (14,)``, ``object_poses (D,)``, and
+        ``images`` {camera: (H, W, 3) uint8} for ``cameras`` (default: the task's cameras;
+        no ``images`` key when empty). The mocap variant adds ``mocap_pose (2, 7)`` and
+        ``gripper_ctrl (4,)`` (the commanded finger positions)."""
+        d = self.data
+        q, v = d.qpos[:16], d.qvel[:16]
+        obs = {
+            "qpos": qpos14_from_raw(q),
+            "qvel": np.concatenate([v[0:6], normalize_gripper_velocity(v[6:7]),
+                                    v[8:14], normalize_gripper_velocity(v[14:15])]),
+            "object_poses": self.object_poses,
+        }
+        if self.mocap:
+            obs["mocap_pose"] = np.concatenate([d.mocap_pos, d.mocap_quat], axis=1)
+            obs["gripper_ctrl"] = d.ctrl.copy()
+        cams = self.cameras if cameras is None else tuple(cameras)
+        if cams:
+            h, w = self.image_size
+            obs["images"] = {c: self.render(c, h, w) for c in cams}
+        return obs
+
+    def contacts(self) -> dict[str, bool]:
+        """The contact predicates the staged reward is built from, for the current state."""
+        g = self.data.contact.geom[: self.data.ncon]
+
+        def touch(a, b):
+            return bool(np.any((np.isin(g[:, 0], a) & np.isin(g[:, 1], b))
+                               | (np.isin(g[:, 0], b) & np.isin(g[:, 1], a))))
+
+        if self.name == "transfer_cube":
+            return {"left_finger_cube": touch(self._g_left, self._g_cube),
+                    "right_finger_cube": touch(self._g_right, self._g_cube),
+                    "cube_table": touch(self._g_cube, self._g_table)}
+        return {"left_finger_socket": touch(self._g_left, self._g_socket),
+                "right_finger_peg": touch(self._g_right, self._g_peg),
+                "peg_table": touch(self._g_peg, self._g_table),
+                "socket_table": touch(self._g_socket, self._g_table),
+                "peg_socket": touch(self._g_peg, self._g_socket),
+                "peg_pin": touch(self._g_peg, self._g_pin)}
+
+    def reward(self) -> int:
+        """Staged reward 0..4 of the current state (ACT's definition, see :data:`REWARD_LABELS`)."""
+        return staged_reward(self.name, self.contacts())
+
+    # -- rendering ----------------------------------------------------------------
+    def render(self, camera: str = "top", height: int | None = None, width: int | None = None) -> np.ndarray:
+        """Picture of the current state from ``camera``: ``(height, width, 3)`` uint8.
+
+        Defaults to the task's ``image_size``. Needs OpenGL (see :mod:`bikc_lite.sim.gl`).
+        """
+        self._check_camera(camera)
+        h, w = _check_size((height or self.image_size[0], width or self.image_size[1]))
+        r = self._renderers.get((h, w))
+        if r is None:
+            glob = self.model.vis.global_
+            glob.offwidth, glob.offheight = max(glob.offwidth, w), max(glob.offheight, h)
+            from .gl import make_renderer
+            r = self._renderers[(h, w)] = make_renderer(self.model, h, w)
+        r.update_scene(self.data, camera=camera)
+        return r.render()
+
+    def close(self) -> None:
+        """Free the OpenGL renderers (the task stays usable; renderers are recreated on demand)."""
+        for r in self._renderers.values():
+            r.close()
+        self._renderers.clear()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    def __repr__(self) -> str:
+        return f"AlohaTask({self.name!r}, mocap={self.mocap}, cameras={self.cameras}, image_size={self.image_size})"
+
+
+def staged_reward(name: str, c: dict[str, bool]) -> int:
+    """ACT's staged reward from the contact predicates ``c`` of :meth:`AlohaTask.contacts`.
+
+    Transfer: 1 right finger-cube; 2 that and cube off the table; 3 left finger-cube;
+    4 that and cube off the table. Insertion: 1 left finger-socket and right finger-peg;
+    2 that and neither object on the table; 3 peg-socket with neither on the table;
+    4 peg-pin. Later conditions override earlier ones (they are checked in order).
+    """
+    r = 0
+    if name == "transfer_cube":
+        if c["right_finger_cube"]:
+            r = 1 if c["cube_table"] else 2
+        if c["left_finger_cube"]:
+            r = 3 if c["cube_table"] else 4
+        return r
+    off_table = not c["peg_table"] and not c["socket_table"]
+    if c["left_finger_socket"] and c["right_finger_peg"]:
+        r = 2 if off_table else 1
+    if c["peg_socket"] and off_table:
+        r = 3
+    if c["peg_pin"]:
+        r = 4
+    return r
+
+
+def stage_success(name: str, max_reward: int) -> dict[str, bool]:
+    """Which sub-stages of the paper's Table 1 an episode with ``max_reward`` reached."""
+    _check_task(name)
+    return {s: int(max_reward) >= t for s, t in zip(STAGE_NAMES[name], STAGE_REWARDS[name])}
+
+
+def make_task(name: str, *, mocap: bool = False, cameras: Sequence[str] = (),
+              image_size: tuple[int, int] = (240, 320), shadows: bool = False,
+              multisample: bool = False) -> AlohaTask:
+    """Build task ``name`` ('transfer_cube' or 'insertion').
+
+    ``mocap=True`` gives the end-effector variant. ``cameras`` are rendered into every
+    observation at ``image_size`` (H, W); none by default (state only, fast).
+    ``shadows``/``multisample`` restore ACT's render quality at a large CPU cost.
+    """
+    return AlohaTask(name, mocap=mocap, cameras=cameras, image_size=image_size,
+                     shadows=shadows, multisample=multisample)
+
+
+# ----------------------------------------------------------------------------- kinematics
+@functools.lru_cache(maxsize=None)
+def ee_point_in_gripper_frame() -> np.ndarray:
+    """``(3,)`` the end-effector point in the gripper_link frame (the point the mocap weld holds).
+
+    Computed from the weld's relative pose in the mocap model: about 0.135 m ahead of
+    gripper_link along its x axis, i.e. between the fingers about 2 cm short of the tips.
+    """
+    m = _compiled("transfer_cube", True)
+    pts = []
+    for i in range(m.neq):
+        relpos, relquat = m.eq_data[i, 3:6], m.eq_data[i, 6:10]
+        rot = np.zeros(9)
+        mujoco.mju_quat2Mat(rot, relquat / np.linalg.norm(relquat))
+        pts.append(-rot.reshape(3, 3).T @ relpos)  # mocap origin seen from gripper_link
+    return np.mean(pts, axis=0)
+
+
+@functools.lru_cache(maxsize=None)
+def _fk_model(name: str):
+    m = _compiled(name, False)
+    return m, mujoco.MjData(m)
+
+
+def ee_positions(qpos: np.ndarray, task: str = "transfer_cube") -> np.ndarray:
+    """World positions of the left and right end-effector point for recorded joint positions.
+
+    qpos: ``(T, 14)`` (or ``(14,)``) with normalized grippers, as stored in episodes.
+    Returns ``(T, 2, 3)`` (or ``(2, 3)``): [left, right] xyz of the point
+    :func:`ee_point_in_gripper_frame` (between the fingers, near the tips), by forward
+    kinematics in MuJoCo (the gripper values are mapped back to finger slides).
+    """
+    q = np.asarray(qpos, dtype=np.float64)
+    single = q.ndim == 1
+    q2 = q[None] if single else q
+    if q2.ndim != 2 or q2.shape[1] != 14:
+        raise ValueError(f"qpos must have shape (T, 14) or (14,), got {q.shape}")
+    if not np.all(np.isfinite(q2)):
+        raise ValueError("qpos contains NaN or inf")
+    m, d = _fk_model(_check_task(task))
+    links = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"vx300s_{s}/gripper_link") for s in ("left", "right")]
+    off = ee_point_in_gripper_frame()
+    raw = qpos_raw_from14(q2)
+    out = np.empty((len(q2), 2, 3))
+    for t in range(len(q2)):
+        d.qpos[:16] = raw[t]
+        mujoco.mj_kinematics(m, d)
+        for k, b in enumerate(links):
+            out[t, k] = d.xpos[b] + d.xmat[b].reshape(3, 3) @ off
+    return out[0] if single else out
+
+
+# ----------------------------------------------------------------------------- validation
+def _check_array(what: str, value, shape: tuple[int, ...]) -> np.ndarray:
+    a = np.asarray(value, dtype=np.float64)
+    if a.shape != tuple(shape):
+        raise ValueError(f"{what} must have shape {tuple(shape)}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{what} contains NaN or inf: {a}")
+    return a
+
+
+def _check_size(size) -> tuple[int, int]:
+    try:
+        h, w = (int(s) for s in size)
+    except (TypeError, ValueError):
+        raise ValueError(f"image size must be (height, width) integers, got {size!r}") from None
+    if h < 8 or w < 8 or h > 4096 or w > 4096:
+        raise ValueError(f"image size must be between 8 and 4096 pixels per side, got {h}x{w}")
+    return h, w
