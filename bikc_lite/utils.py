@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import random
 import tempfile
@@ -65,3 +66,12 @@ def versions() -> dict:
         except md.PackageNotFoundError:
             out[pkg] = None
     return out
+
+
+def cosine_lr(step: int, total_steps: int, peak: float, warmup_steps: int = 0) -> float:
+    """Learning rate at ``step``: linear warm-up to ``peak``, then cosine annealing to 0."""
+    if step < warmup_steps:
+        return peak * (step + 1) / warmup_steps
+    span = max(1, total_steps - warmup_steps)
+    frac = min(1.0, (step - warmup_steps) / span)
+    return 0.5 * peak * (1.0 + math.cos(math.pi * frac))

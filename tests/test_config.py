@@ -1,0 +1,42 @@
+"""Presets, the environment switch, and documented fields."""
+
+import ast
+import dataclasses
+import inspect
+
+import pytest
+
+from bikc_lite import config
+
+
+def test_default_env_and_argument(monkeypatch):
+    monkeypatch.delenv(config.PRESET_ENV, raising=False)
+    assert config.get_preset().name == "lesson"
+    monkeypatch.setenv(config.PRESET_ENV, "smoke")
+    assert config.get_preset().name == "smoke"
+    assert config.get_preset("paper").name == "paper"  # the argument wins
+
+
+def test_unknown_preset_lists_valid(monkeypatch):
+    monkeypatch.setenv(config.PRESET_ENV, "tiny")
+    with pytest.raises(ValueError, match="smoke, lesson, paper"):
+        config.get_preset()
+
+
+def test_presets_are_ordered_by_size():
+    s, l, p = (config.get_preset(n) for n in ("smoke", "lesson", "paper"))
+    assert s.toy.ct_steps < l.toy.ct_steps < p.toy.ct_steps
+    assert s.consistency == l.consistency == p.consistency  # the algorithm does not change
+
+
+def test_every_config_field_has_a_docstring():
+    tree = ast.parse(inspect.getsource(config))
+    for node in tree.body:
+        if isinstance(node, ast.ClassDef):
+            body = node.body
+            for i, stmt in enumerate(body):
+                if isinstance(stmt, ast.AnnAssign):
+                    nxt = body[i + 1] if i + 1 < len(body) else None
+                    assert isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant), \
+                        f"{node.name}.{stmt.target.id} has no docstring"
+    assert all(dataclasses.is_dataclass(c) for c in (config.Preset, config.ToyConfig))

@@ -1,0 +1,165 @@
+"""Consistency-model pieces against closed forms and properties."""
+
+import math
+
+import pytest
+import torch
+
+from bikc_lite import consistency as cm
+from bikc_lite.config import ConsistencyConfig
+from bikc_lite.toys import ToyDenoiser
+
+
+def test_boundary_scalings_exact_at_sigma_min():
+    for dtype in (torch.float32, torch.float64):
+        s = torch.tensor([0.002], dtype=dtype)
+        c_skip, c_out, _ = cm.scalings(s, 0.5, 0.002)
+        assert c_skip.item() == 1.0 and c_out.item() == 0.0
+
+
+@pytest.mark.parametrize("sigma", [0.01, 0.5, 2.0, 80.0])
+def test_scalings_closed_form(sigma):
+    sd, smin = 0.5, 0.002
+    c_skip, c_out, c_in = cm.scalings(torch.tensor(sigma, dtype=torch.float64), sd, smin)
+    assert c_skip.item() == pytest.approx(sd**2 / ((sigma - smin) ** 2 + sd**2), rel=1e-12)
+    assert c_out.item() == pytest.approx(sd * (sigma - smin) / math.sqrt(sd**2 + sigma**2), rel=1e-12)
+    assert c_in.item() == pytest.approx(1 / math.sqrt(sigma**2 + sd**2), rel=1e-12)
+
+
+def test_denoise_is_identity_at_sigma_min_for_any_network():
+    x = torch.randn(5, 3)
+    junk = lambda x_in, noise, cond: 1e3 * torch.randn_like(x_in)  # noqa: E731
+    out = cm.denoise(junk, x, torch.full((5,), 0.002), None, ConsistencyConfig())
+    assert torch.equal(out, x)
+
+
+def test_karras_endpoints_and_formula():
+    s = cm.karras_sigmas(11, 0.002, 80.0, 7.0)
+    assert s[0].item() == pytest.approx(0.002, rel=1e-12)
+    assert s[-1].item() == pytest.approx(80.0, rel=1e-12)
+    assert torch.all(s[1:] > s[:-1])
+    i = 4  # 0-based: the formula's i = 5
+    expect = (0.002 ** (1 / 7) + i / 10 * (80 ** (1 / 7) - 0.002 ** (1 / 7))) ** 7
+    assert s[i].item() == pytest.approx(expect, rel=1e-12)
+    with pytest.raises(ValueError, match="n >= 2"):
+        cm.karras_sigmas(1)
+
+
+def test_curriculum_table():
+    # K = 1000, s0 = 10, s1 = 160: K' = floor(1000 / (log2(16) + 1)) = 200
+    assert cm.curriculum_interval(1000, 10, 160) == 200
+    table = {0: 11, 199: 11, 200: 21, 399: 21, 400: 41, 600: 81, 799: 81, 800: 161, 999: 161, 5000: 161}
+    for k, n in table.items():
+        assert cm.curriculum_n(k, 1000, 10, 160) == n, k
+    # iCT's s1 = 1280: log2(128) + 1 = 8 stages
+    assert cm.curriculum_interval(8000, 10, 1280) == 1000
+    assert cm.curriculum_n(7999, 8000, 10, 1280) == 1281
+    # a run shorter than the number of stages still terminates at s1 + 1
+    assert cm.curriculum_n(4, 3, 10, 160) == 161
+    with pytest.raises(ValueError):
+        cm.curriculum_interval(0)
+
+
+def test_pseudo_huber_limits_and_per_sample_form():
+    x = torch.zeros(2, 4, dtype=torch.float64)
+    assert torch.all(cm.pseudo_huber(x, x, 0.01) == 0)
+    c = 0.01
+    small = torch.full((1, 4), 1e-4, dtype=torch.float64)  # ||d|| = 2e-4 << c: ~ ||d||^2 / (2c)
+    assert cm.pseudo_huber(small, x[:1], c).item() == pytest.approx((4 * 1e-8) / (2 * c), rel=1e-3)
+    big = torch.full((1, 4), 10.0, dtype=torch.float64)  # ||d|| = 20 >> c: ~ ||d|| - c
+    assert cm.pseudo_huber(big, x[:1], c).item() == pytest.approx(20 - c, abs=1e-5)
+    # on the per-sample vector, not a sum over elements
+    per_elem = sum(math.sqrt(10.0**2 + c * c) - c for _ in range(4))
+    assert abs(cm.pseudo_huber(big, x[:1], c).item() - per_elem) > 1.0
+    assert cm.huber_c(16 * 14) == pytest.approx(0.00054 * math.sqrt(224))
+
+
+def test_index_probabilities():
+    s = cm.karras_sigmas(21)
+    u = cm.index_probabilities(s, ConsistencyConfig())
+    assert u.shape == (20,) and torch.allclose(u, torch.full((20,), 1 / 20, dtype=torch.float64))
+    ln = cm.index_probabilities(s, ConsistencyConfig(index_sampling="lognormal"))
+    assert ln.sum().item() == pytest.approx(1.0) and torch.all(ln >= 0)
+    # lognormal puts the most mass near exp(P_mean) ~ 0.33, not at the ends
+    mid = ((s[:-1] + s[1:]) / 2)[ln.argmax()]
+    assert 0.05 < mid.item() < 2.0
+    with pytest.raises(ValueError, match="uniform"):
+        cm.index_probabilities(s, ConsistencyConfig(index_sampling="bogus"))
+
+
+class _Tiny(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        from bikc_lite.nets import SinusoidalEmbedding
+        self.emb = SinusoidalEmbedding(16)
+        self.net = torch.nn.Sequential(torch.nn.Linear(2 + 16, 64), torch.nn.SiLU(), torch.nn.Linear(64, 2))
+
+    def forward(self, x, noise, cond=None):
+        return self.net(torch.cat([x, self.emb(noise)], dim=1))
+
+
+def _fixed_loss(net, data, cfg):
+    g = torch.Generator().manual_seed(123)
+    return cm.ct_loss(net, data, None, 0, 10, cfg, generator=g)[0].item()
+
+
+def _near_modes(net, cfg):
+    x = cm.sample_onestep(net, (400, 2), None, cfg, generator=torch.Generator().manual_seed(9))
+    d = torch.minimum((x - 0.6).norm(dim=1), (x + 0.6).norm(dim=1))
+    return (d < 0.2).float().mean().item()
+
+
+def test_ct_loss_decreases_and_one_step_samples_learn_the_modes():
+    # The CT loss cannot go to zero (the two points of a pair carry the same z but sit on
+    # different noise levels), so the check is: it decreases, and one-step samples that
+    # start far from the data end up on its two modes.
+    torch.manual_seed(0)
+    cfg = ConsistencyConfig(s0=10, s1=10)  # N(k) = 11 throughout: losses comparable
+    data = torch.cat([torch.randn(256, 2) * 0.05 + 0.6, torch.randn(256, 2) * 0.05 - 0.6])
+    net = ToyDenoiser(2, hidden=64, blocks=2, emb_dim=32)
+    before, near_before = _fixed_loss(net, data, cfg), _near_modes(net, cfg)
+    opt = torch.optim.Adam(net.parameters(), lr=2e-3)
+    g = torch.Generator().manual_seed(1)
+    for k in range(600):
+        loss, _ = cm.ct_loss(net, data[torch.randint(0, 512, (128,), generator=g)], None, k, 600, cfg, generator=g)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after, near_after = _fixed_loss(net, data, cfg), _near_modes(net, cfg)
+    assert after < 0.9 * before, (before, after)
+    assert near_before < 0.2 and near_after > 0.5, (near_before, near_after)
+
+
+def test_target_network_default_is_stopgrad_copy():
+    torch.manual_seed(0)
+    net = _Tiny()
+    copy = _Tiny()
+    copy.load_state_dict(net.state_dict())
+    x = torch.randn(32, 2) * 0.5
+    a, _ = cm.ct_loss(net, x, None, 3, 10, generator=torch.Generator().manual_seed(5))
+    b, _ = cm.ct_loss(net, x, None, 3, 10, generator=torch.Generator().manual_seed(5), target_net=copy)
+    assert a.item() == pytest.approx(b.item(), rel=1e-6)
+    a.backward()
+    assert all(p.grad is not None for p in net.parameters())
+    assert all(p.grad is None for p in copy.parameters())  # the target gets no gradient
+
+
+def test_onestep_sampling_closed_form_with_zero_network():
+    zero = lambda x_in, noise, cond: torch.zeros_like(x_in)  # noqa: E731
+    cfg = ConsistencyConfig()
+    out = cm.sample_onestep(zero, (4, 3), None, cfg, generator=torch.Generator().manual_seed(0))
+    z = torch.randn((4, 3), generator=torch.Generator().manual_seed(0))
+    c_skip = 0.25 / ((80 - 0.002) ** 2 + 0.25)
+    assert torch.allclose(out, c_skip * 80 * z, atol=1e-6)
+
+
+def test_multistep_shapes_clipping_and_validation():
+    net = _Tiny()
+    x = cm.sample_multistep(net, (7, 2), [80.0, 5.0, 0.5], clip=True, generator=torch.Generator().manual_seed(0))
+    assert x.shape == (7, 2) and x.abs().max() <= 1.0
+    _, path = cm.sample_multistep(net, (7, 2), [80.0, 0.5], return_path=True)
+    assert len(path) == 2
+    with pytest.raises(ValueError, match="descending"):
+        cm.sample_multistep(net, (7, 2), [0.5, 80.0])
+    with pytest.raises(ValueError, match="lie in"):
+        cm.sample_multistep(net, (7, 2), [100.0])
