@@ -373,20 +373,22 @@ def load_demo_episodes(paths: Sequence, obs_keys: Sequence[str] = ("qpos",), cfg
     """Read episode files into :class:`DemoEpisode` s with their merged keyposes.
 
     Keyposes come from the file (stored by ``python -m bikc_lite keyposes``) or, when
-    missing, are computed with ``cfg`` (default :meth:`KeyposeConfig.for_task`) without
-    writing anything. ``obs_keys``: 'qpos', 'qvel', 'object_poses', 'images/<camera>'.
+    missing, are computed with ``cfg`` (default :meth:`KeyposeConfig.for_task` of ``task``,
+    else of the task named by the file's attributes or folder) without writing anything. ``obs_keys``: 'qpos', 'qvel', 'object_poses', 'images/<camera>'.
     """
     from .data import read_episode
-    from .keyposes import episode_keyposes, load_keyposes
+    from .keyposes import _infer_task, episode_keyposes, load_keyposes
 
+    cams = [k.split("/", 1)[1] for k in obs_keys if k.startswith("images/")]
     out = []
     for path in paths:
-        ep = read_episode(path)
+        ep = read_episode(path, images=cams)
         stored = load_keyposes(path)
         if stored is not None:
             kp = stored["merged"]
         else:
-            kp = episode_keyposes(ep, cfg or KeyposeConfig.for_task(task)).merged
+            use = cfg or KeyposeConfig.for_task(task or _infer_task(Path(path).parent, ep))
+            kp = episode_keyposes(ep, use).merged
         obs = {}
         for key in obs_keys:
             if key == "qpos":

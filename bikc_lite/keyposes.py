@@ -92,6 +92,8 @@ class KeyposeConfig:
     """A keypose where the end-effector speed (m/s) drops from above to at/below this value."""
     stall_window: int = 1
     """Moving-average window (steps) of the end-effector speed; 1 = raw finite differences."""
+    stall_hold: int = 1
+    """The speed must stay at/below ``stall_speed`` this many steps after the drop (1 = any drop)."""
 
     proximity: bool = False
     """Use case-specific rule (3a): the distance between the two grippers drops below a threshold."""
@@ -121,8 +123,8 @@ class KeyposeConfig:
             bad = [a for a in arms if a not in ARMS]
             if bad:
                 raise ValueError(f"KeyposeConfig.{name}: unknown arm(s) {bad}; expected a subset of {ARMS}")
-        if self.smooth_window < 1 or self.stall_window < 1:
-            raise ValueError("KeyposeConfig: smooth_window and stall_window must be >= 1 steps")
+        if min(self.smooth_window, self.stall_window, self.stall_hold) < 1:
+            raise ValueError("KeyposeConfig: smooth_window, stall_window and stall_hold must be >= 1 steps")
         if self.merge_gap < 1:
             raise ValueError(f"KeyposeConfig.merge_gap must be >= 1 step, got {self.merge_gap}")
         if self.dt <= 0:
@@ -130,17 +132,36 @@ class KeyposeConfig:
 
     @classmethod
     def for_task(cls, task: str | None = None, **overrides) -> "KeyposeConfig":
-        """Per-task defaults; ``overrides`` replace single fields.
+        """Per-task defaults of this project; ``overrides`` replace single fields.
 
-        - 'transfer_cube': contact-mode changes of both grippers (FACTS.md Sec. 2).
+        - 'transfer_cube': contact-mode changes of both grippers, merge gap 50 steps.
+          On the scripted demos: start 0, right grasp ~167, hand-over (left grasp ends) ~306, end 399.
         - 'insertion': the same plus the left arm's end-effector speed drop through
-          0.05 m/s (FACTS.md Sec. 2).
-        - anything else / None: 'generic', contact-mode changes only.
+          0.07 m/s held 10 steps. On the scripted demos: start 0, grasp ~216,
+          contact (the socket arm ends its lift) ~290, end (insert) 399.
+        - anything else / None: 'generic', contact-mode changes only, merge gap 5.
+
+        :meth:`official` gives the settings FACTS.md Sec. 2 reports for the official code.
         """
         name = canonical_task(task) if task else "generic"
         base = dict(task=name, table_height=_table_height())
+        if name in ("transfer_cube", "insertion"):
+            # NOTE(bikc): merge gap 50 steps (1 s) instead of the official 5: with 5 the grippers' first opening from the start pose (~step 16) and, in Transfer, the right gripper's release onset (~273, 33 steps before the left grasp ends) stay as extra keyposes (6 instead of the paper's 4).
+            base.update(merge_gap=50)
         if name == "insertion":
-            base.update(stall=True, stall_arms=("left",))
+            # NOTE(bikc): stall threshold 0.07 m/s held 10 steps instead of the official 0.05 m/s: by forward kinematics the socket arm's slow approach (steps ~290..340) moves at 0.045..0.061 m/s, straddling 0.05, which gives late or repeated stalls.
+            base.update(stall=True, stall_arms=("left",), stall_speed=0.07, stall_hold=10)
+        base.update(overrides)
+        return cls(**base)
+
+    @classmethod
+    def official(cls, task: str | None = None, **overrides) -> "KeyposeConfig":
+        """The official code's settings as FACTS.md Sec. 2 reports them (merge gap 5;
+        insertion: left-arm stall at 0.05 m/s, no hold)."""
+        name = canonical_task(task) if task else "generic"
+        base = dict(task=name, table_height=_table_height(), merge_gap=5)
+        if name == "insertion":
+            base.update(stall=True, stall_arms=("left",), stall_speed=0.05, stall_hold=1)
         base.update(overrides)
         return cls(**base)
 
@@ -277,15 +298,27 @@ def contact_mode_keyposes(position: np.ndarray, command: np.ndarray | None = Non
     return {"open_onset": np.asarray(opens, dtype=np.int64), "close_end": np.asarray(closes, dtype=np.int64)}
 
 
-def drops_through(signal: np.ndarray, threshold: float) -> np.ndarray:
+def drops_through(signal: np.ndarray, threshold: float, hold: int = 1) -> np.ndarray:
     """Steps t >= 1 where ``signal`` ``(T,)`` crosses from above ``threshold`` to at/below it.
 
-    {t : signal_{t-1} > threshold >= signal_t}, as a sorted int array.
+    {t : signal_{t-1} > threshold >= signal_s for s = t .. min(t + hold, T) - 1}, a sorted
+    int array: with ``hold`` > 1 the signal must also stay at/below the threshold for
+    ``hold`` steps (or until the episode ends), which ignores brief dips.
     """
     s = np.asarray(signal, dtype=np.float64)
     if s.ndim != 1:
         raise ValueError(f"expected a 1-D signal (T,), got shape {s.shape}")
-    return (np.nonzero((s[:-1] > threshold) & (s[1:] <= threshold))[0] + 1).astype(np.int64)
+    if hold < 1:
+        raise ValueError(f"hold must be >= 1 step, got {hold}")
+    below = s <= threshold
+    steps = np.nonzero(~below[:-1] & below[1:])[0] + 1
+    if hold > 1:
+        # run length of consecutive 'below' steps starting at each step
+        run = np.zeros(len(s) + 1, dtype=np.int64)
+        for t in range(len(s) - 1, -1, -1):
+            run[t] = run[t + 1] + 1 if below[t] else 0
+        steps = steps[run[steps] >= np.minimum(hold, len(s) - steps)]
+    return steps.astype(np.int64)
 
 
 def _check_points(p: np.ndarray, name: str) -> np.ndarray:
@@ -310,13 +343,14 @@ def ee_speed(ee_pos: np.ndarray, dt: float = DT, window: int = 1) -> np.ndarray:
 
 
 def motion_stall_keyposes(ee_pos: np.ndarray, *, dt: float = DT, speed_threshold: float = 0.05,
-                          window: int = 1) -> np.ndarray:
+                          window: int = 1, hold: int = 1) -> np.ndarray:
     """Heuristic (2), motion stall: steps where the end-effector speed drops through a threshold.
 
-    ee_pos: ``(T, 3)`` positions (m). Returns {t : v_{t-1} > speed_threshold >= v_t} with
-    v = :func:`ee_speed` (m/s), sorted.
+    ee_pos: ``(T, 3)`` positions (m). Returns {t : v_{t-1} > speed_threshold >= v_t}, with
+    v = :func:`ee_speed` (m/s) and v staying at/below the threshold for ``hold`` steps
+    (see :func:`drops_through`), sorted.
     """
-    return drops_through(ee_speed(ee_pos, dt, window), speed_threshold)
+    return drops_through(ee_speed(ee_pos, dt, window), speed_threshold, hold)
 
 
 def proximity_keyposes(ee_left: np.ndarray, ee_right: np.ndarray, *, distance: float = 0.1) -> np.ndarray:
@@ -469,7 +503,7 @@ def find_keyposes(qpos: np.ndarray, action: np.ndarray | None = None, ee: np.nda
             ev.update(cm)
         if cfg.stall and arm in cfg.stall_arms:
             ev["stall"] = motion_stall_keyposes(ee[:, k], dt=cfg.dt, speed_threshold=cfg.stall_speed,
-                                                window=cfg.stall_window)
+                                                window=cfg.stall_window, hold=cfg.stall_hold)
         if cfg.proximity and arm in cfg.proximity_arms:
             ev["proximity"] = proximity_keyposes(ee[:, 0], ee[:, 1], distance=cfg.proximity_distance)
         if cfg.height and arm in cfg.height_arms:
@@ -493,26 +527,19 @@ def episode_keyposes(episode, cfg: KeyposeConfig | None = None, ee: np.ndarray |
 
 
 def _episode_files(folder: Path) -> list[Path]:
-    try:
-        from .data import list_episodes
-        files = [Path(p) for p in list_episodes(folder)]
-    except ImportError:
-        files = sorted(folder.glob("episode_*.hdf5"), key=_episode_number)
-    return files
-
-
-def _episode_number(p: Path) -> tuple:
-    stem = Path(p).stem
-    tail = stem.rsplit("_", 1)[-1]
-    return (int(tail), stem) if tail.isdigit() else (10**9, stem)
+    from .data import list_episodes  # FileNotFoundError naming the folder when empty or missing
+    return [Path(p) for p in list_episodes(folder)]
 
 
 def store_keyposes(path, result: KeyposeResult, cfg: KeyposeConfig) -> None:
-    """Store keyposes inside the episode file (group ``keyposes``) without touching its arrays."""
+    """Store keyposes inside the episode file (``/extra/keyposes``) without touching its arrays.
+
+    Arrays ``left``, ``right``, ``merged`` (int steps); attribute ``config`` = the
+    :class:`KeyposeConfig` that produced them.
+    """
     from .data import write_extra
-    arrays = {"left": result.left, "right": result.right, "merged": result.merged,
-              "config_json": np.frombuffer(json.dumps(cfg.to_dict()).encode(), dtype=np.uint8)}
-    write_extra(path, KEYPOSE_EXTRA, arrays)
+    arrays = {"left": result.left, "right": result.right, "merged": result.merged}
+    write_extra(path, KEYPOSE_EXTRA, arrays, attrs={"config": cfg.to_dict()})
 
 
 def load_keyposes(path) -> dict | None:
@@ -520,9 +547,11 @@ def load_keyposes(path) -> dict | None:
     from .data import read_extra
     try:
         extra = read_extra(path, KEYPOSE_EXTRA)
-    except (KeyError, FileNotFoundError):
-        return None
-    if not extra or "merged" not in extra:
+    except ValueError as exc:
+        if "no extra group" in str(exc):
+            return None
+        raise
+    if "merged" not in extra:
         return None
     return {k: np.asarray(extra[k], dtype=np.int64) for k in ("left", "right", "merged") if k in extra}
 
@@ -543,17 +572,13 @@ def keyposes_for_folder(demos: str | Path, task: str | None = None, cfg: Keypose
     from .data import read_episode
 
     folder = Path(demos)
-    if not folder.is_dir():
-        raise FileNotFoundError(f"demo folder {folder} does not exist")
     files = _episode_files(folder)
-    if not files:
-        raise FileNotFoundError(f"no episode_*.hdf5 files in {folder}")
     if task is None:
-        task = _infer_task(folder, read_episode(files[0]))
+        task = _infer_task(folder, read_episode(files[0], images=False))
     cfg = cfg or KeyposeConfig.for_task(task)
     episodes = []
     for path in files:
-        ep = read_episode(path)
+        ep = read_episode(path, images=False)
         res = episode_keyposes(ep, cfg)
         if store:
             store_keyposes(path, res, cfg)
@@ -591,6 +616,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", default=None, help="write the keyposes of every episode to this JSON file")
     parser.add_argument("--no-store", action="store_true",
                         help="do not store the keyposes inside the episode files")
+    parser.add_argument("--official", action="store_true",
+                        help="start from the official code's settings (FACTS.md Sec. 2) instead of this project's per-task defaults")
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                         help="override a KeyposeConfig field, e.g. --set merge_gap=10 --set stall=false")
     parser.add_argument("--verbose", action="store_true", help="print each episode's keyposes")
@@ -623,14 +650,11 @@ def main(args: argparse.Namespace) -> int:
     folder = Path(args.demos)
     task = canonical_task(args.task) if args.task else None
     cfg = None
-    if task is not None or args.set:
+    if task is not None or args.set or args.official:
         if task is None:
             from .data import read_episode
-            files = _episode_files(folder)
-            if not files:
-                raise FileNotFoundError(f"no episode_*.hdf5 files in {folder}")
-            task = _infer_task(folder, read_episode(files[0]))
-        cfg = KeyposeConfig.for_task(task)
+            task = _infer_task(folder, read_episode(_episode_files(folder)[0], images=False))
+        cfg = (KeyposeConfig.official if args.official else KeyposeConfig.for_task)(task)
         changes = dict(_parse_override(s, cfg) for s in args.set)
         cfg = cfg.replace(**changes) if changes else cfg
     t0 = time.perf_counter()

@@ -179,3 +179,18 @@ def test_clear_errors():
         ds.KeyposeDataset([make_episode(20, [0, 19])], obs_keys=("qpos", "images/top"))
     with pytest.raises(ValueError, match="val_fraction"):
         ds.split_episodes([1, 2], 1.0)
+
+
+def test_make_datasets_from_scripted_demos(tmp_path):
+    from bikc_lite.sim.scripted import ensure_demos
+    ensure_demos("transfer_cube", 2, 0, tmp_path / "demos", progress=False)
+    out = ds.make_datasets(tmp_path / "demos", obs_keys=("qpos", "object_poses"), val_fraction=0.5, seed=0)
+    (ktr, kva), (ttr, tva) = out["keypose"], out["traj"]
+    assert len(out["train_files"]) == 1 and len(out["val_files"]) == 1
+    assert len(ktr) == len(ttr) == 400 and len(kva) == len(tva) == 400
+    item = ttr[0]
+    assert item["action"].shape == (16, 14) and item["obs"]["object_poses"].shape == (2, 7)
+    # normalizer fitted on the training episode only: its actions span exactly [-1, 1]
+    acts = np.stack([ttr[i]["action"][0].numpy() for i in range(len(ttr))])
+    np.testing.assert_allclose(acts.min(0)[acts.max(0) - acts.min(0) > 1e-3], -1.0, atol=1e-5)
+    assert len({ktr[i]["stage"] for i in range(0, 400, 7)}) == 3  # 4 keyposes -> 3 stages

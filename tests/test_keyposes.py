@@ -233,3 +233,77 @@ def test_canonical_task_names():
     assert kp.canonical_task("sim_transfer_cube_scripted") == "transfer_cube"
     assert kp.canonical_task("sim_insertion_human") == "insertion"
     assert kp.KeyposeConfig.for_task("transfer_cube", merge_gap=9).merge_gap == 9
+
+
+@given(st.lists(st.floats(-5, 5), min_size=2, max_size=40), st.floats(-5, 5), st.integers(1, 8))
+@settings(max_examples=60, deadline=None)
+def test_drops_through_hold_brute_force(values, thr, hold):
+    s = np.asarray(values)
+    T = len(s)
+    expected = [t for t in range(1, T) if s[t - 1] > thr and all(s[u] <= thr for u in range(t, min(t + hold, T)))]
+    assert kp.drops_through(s, thr, hold).tolist() == expected
+
+
+# ---------------------------------------------------------------- files and the command line
+
+
+def _args(**kw):
+    import argparse
+    parser = argparse.ArgumentParser()
+    kp.add_arguments(parser)
+    argv = []
+    for k, v in kw.items():
+        flag = "--" + k.replace("_", "-")
+        if v is True:
+            argv.append(flag)
+        elif isinstance(v, list):
+            for x in v:
+                argv += [flag, str(x)]
+        else:
+            argv += [flag, str(v)]
+    return parser.parse_args(argv)
+
+
+def test_cli_on_act_style_files_without_extras(tmp_path, capsys):
+    import json
+
+    from bikc_lite.data import read_episode, write_episode
+    qpos, action = synthetic_transfer()
+    folder = tmp_path / "sim_transfer_cube_scripted"
+    for i in range(2):
+        write_episode(folder / f"episode_{i}.hdf5", qpos=qpos, qvel=np.zeros_like(qpos), action=action)
+    out = tmp_path / "kp.json"
+    assert kp.main(_args(demos=folder, json=out, set=["merge_gap=5"])) == 0
+    printed = capsys.readouterr().out
+    assert "count histogram (keyposes: episodes): 5: 2" in printed
+    d = json.loads(out.read_text())
+    assert d["task"] == "transfer_cube" and d["count_histogram"] == {"5": 2}
+    assert [e["file"] for e in d["episodes"]] == ["episode_0.hdf5", "episode_1.hdf5"]
+    assert set(d["episodes"][0]) >= {"file", "left", "right", "merged"}
+    stored = kp.load_keyposes(folder / "episode_0.hdf5")
+    assert stored["merged"].tolist() == d["episodes"][0]["merged"]
+    ep = read_episode(folder / "episode_0.hdf5")  # original arrays untouched
+    np.testing.assert_array_equal(ep.qpos, qpos)
+    np.testing.assert_array_equal(ep.action, action)
+    with pytest.raises(ValueError, match="unknown KeyposeConfig field"):
+        kp.main(_args(demos=folder, set=["nope=1"]))
+
+
+@pytest.mark.parametrize("task,bounds", [
+    # FACTS.md Sec. 1 waypoints: transfer right closes 130..170, left closes 260..310;
+    # insertion both close 170..220, socket arm ends its lift at 285.
+    ("transfer_cube", [(0, 0), (160, 172), (295, 312), (399, 399)]),
+    ("insertion", [(0, 0), (205, 222), (283, 300), (399, 399)]),
+])
+def test_scripted_demo_gets_the_papers_four_keyposes(tmp_path, task, bounds):
+    from bikc_lite.sim.scripted import ensure_demos
+    paths = ensure_demos(task, 1, 7, tmp_path / task, progress=False)
+    summary = kp.keyposes_for_folder(tmp_path / task, store=True)
+    assert summary["task"] == task and summary["count_histogram"] == {"4": 1}
+    merged = summary["episodes"][0]["merged"]
+    for t, (lo, hi) in zip(merged, bounds):
+        assert lo <= t <= hi, (merged, bounds)
+    assert kp.load_keyposes(paths[0])["merged"].tolist() == merged
+    # the official settings (FACTS.md Sec. 2) find more: the first gripper opening, ...
+    official = kp.keyposes_for_folder(tmp_path / task, cfg=kp.KeyposeConfig.official(task), store=False)
+    assert len(official["episodes"][0]["merged"]) > 4
