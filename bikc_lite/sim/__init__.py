@@ -16,7 +16,7 @@ configure_default_backend()  # before mujoco is imported by .tasks
 from .tasks import (  # noqa: E402
     CAMERAS, DT, EPISODE_LEN, GRIPPER_POSITION_CLOSE, GRIPPER_POSITION_OPEN, MAX_REWARD, N_SUBSTEPS,
     REWARD_LABELS, STAGE_NAMES, STAGE_REWARDS, START_ARM_POSE, TABLE_HEIGHT, TASKS, AlohaTask, Physics,
-    asset_dir, ee_point_in_gripper_frame, ee_positions, load_model, make_task, normalize_gripper_position,
+    asset_dir, ee_point_in_gripper_frame, ee_positions, load_model, make_task, normalize_gripper_position, spaces_table,
     normalize_gripper_velocity, qpos14_from_raw, qpos_raw_from14, sample_object_poses, stage_success,
     staged_reward, unnormalize_gripper_position,
 )
@@ -26,6 +26,6 @@ __all__ = [
     "N_SUBSTEPS", "REWARD_LABELS", "STAGE_NAMES", "STAGE_REWARDS", "START_ARM_POSE", "TABLE_HEIGHT", "TASKS",
     "AlohaTask", "Physics", "asset_dir", "ee_point_in_gripper_frame", "ee_positions", "load_model",
     "make_task", "normalize_gripper_position", "normalize_gripper_velocity", "qpos14_from_raw",
-    "qpos_raw_from14", "sample_object_poses", "stage_success", "staged_reward",
+    "qpos_raw_from14", "sample_object_poses", "spaces_table", "stage_success", "staged_reward",
     "unnormalize_gripper_position",
 ]

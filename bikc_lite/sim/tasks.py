@@ -534,3 +534,26 @@ def _check_size(size) -> tuple[int, int]:
     if h < 8 or w < 8 or h > 4096 or w > 4096:
         raise ValueError(f"image size must be between 8 and 4096 pixels per side, got {h}x{w}")
     return h, w
+
+
+def spaces_table(name: str = "transfer_cube") -> str:
+    """A Markdown table of the action and observation spaces of task ``name`` (for notebooks)."""
+    _check_task(name)
+    objs = "cube xyz + quat wxyz" if name == "transfer_cube" else "peg xyz + quat, socket xyz + quat"
+    dim = 7 if name == "transfer_cube" else 14
+    rows = [
+        ("action (joint space)", "(14,)", "[left 6 joint angles (rad), left gripper, right 6, right gripper]; "
+         "absolute position targets, gripper 0 = closed .. 1 = open", "policies"),
+        ("action (mocap, EE)", "(16,)", "[left xyz (m), quat wxyz, gripper, right xyz, quat, gripper]", "scripted demonstrator"),
+        ("obs `qpos`", "(14,)", "joint angles, normalized gripper positions (finger slide 0.021..0.057 m "
+         "-> about 0.065..0.974)", "both"),
+        ("obs `qvel`", "(14,)", "joint velocities (rad/s), normalized gripper velocities (1/s)", "both"),
+        ("obs `object_poses`", f"({dim},)", objs, "both (state mode)"),
+        ("obs `images[cam]`", "(H, W, 3) uint8", f"only when asked; cameras: {', '.join(CAMERAS)}", "both (image mode)"),
+        ("reward", "int 0..4", "; ".join(f"{i} {s}" for i, s in enumerate(REWARD_LABELS[name])), "both"),
+    ]
+    lines = ["| what | shape | meaning | used by |", "|---|---|---|---|"]
+    lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in rows]
+    lines.append(f"\nControl at {1 / DT:.0f} Hz ({N_SUBSTEPS} physics steps of "
+                 f"{DT / N_SUBSTEPS * 1000:.0f} ms), {EPISODE_LEN} steps per scripted episode.")
+    return "\n".join(lines)

@@ -1,0 +1,334 @@
+"""Pictures and videos for the notebooks: inline mp4, rollout grids, reward and joint plots.
+
+Videos are ``(T, H, W, 3)`` uint8 arrays. Inline display and mp4 files go through mediapy
+and ffmpeg; when no system ``ffmpeg`` exists, imageio-ffmpeg's bundled binary is used.
+Frames are padded to even sizes (H.264 with yuv420p needs them) and encoded with a
+constant-quality setting that keeps a 400-frame 240x320 rollout at a few hundred kB.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+
+DEFAULT_FPS = 50
+DEFAULT_CRF = 28
+"""H.264 constant rate factor used for inline videos and mp4 files (higher = smaller)."""
+
+
+def _ensure_ffmpeg() -> None:
+    import mediapy
+
+    if shutil.which("ffmpeg") is None:
+        try:
+            import imageio_ffmpeg
+        except ImportError as exc:
+            raise RuntimeError("no ffmpeg found: install ffmpeg or the imageio-ffmpeg package") from exc
+        mediapy.set_ffmpeg(imageio_ffmpeg.get_ffmpeg_exe())
+
+
+def _check_frames(frames) -> np.ndarray:
+    f = np.asarray(frames)
+    if f.ndim == 3 and f.shape[-1] == 3:
+        f = f[None]
+    if f.ndim != 4 or f.shape[-1] != 3 or len(f) == 0:
+        raise ValueError(f"frames must have shape (T, H, W, 3), got {f.shape}")
+    if f.dtype != np.uint8:
+        if np.issubdtype(f.dtype, np.floating) and f.size and f.min() >= 0 and f.max() <= 1:
+            f = (f * 255 + 0.5).astype(np.uint8)
+        else:
+            raise ValueError(f"frames must be uint8 (or floats in [0, 1]), got {f.dtype}")
+    return f
+
+
+def even_frames(frames) -> np.ndarray:
+    """Pad ``(T, H, W, 3)`` frames with black rows/columns to even H and W (required by H.264)."""
+    f = _check_frames(frames)
+    ph, pw = f.shape[1] % 2, f.shape[2] % 2
+    if ph or pw:
+        f = np.pad(f, ((0, 0), (0, ph), (0, pw), (0, 0)))
+    return f
+
+
+def _font(size: int):
+    from PIL import ImageFont
+
+    try:
+        return ImageFont.load_default(size=size)
+    except TypeError:  # older Pillow
+        return ImageFont.load_default()
+
+
+def label_frames(frames, text: str, *, height: int = 18) -> np.ndarray:
+    """Put a dark strip with ``text`` above every frame: ``(T, H, W, 3)`` -> ``(T, H + height, W, 3)``."""
+    from PIL import Image, ImageDraw
+
+    f = _check_frames(frames)
+    strip = Image.new("RGB", (f.shape[2], height), (30, 30, 30))
+    ImageDraw.Draw(strip).text((4, 2), str(text), fill=(240, 240, 240), font=_font(max(8, height - 6)))
+    s = np.broadcast_to(np.asarray(strip)[None], (len(f), height, f.shape[2], 3))
+    return np.concatenate([s, f], axis=1)
+
+
+def video_grid(videos: Sequence[np.ndarray] | Mapping[str, np.ndarray], labels: Sequence[str] | None = None,
+               *, ncols: int | None = None, pad: int = 4) -> np.ndarray:
+    """Tile several rollouts into one video ``(T, H', W', 3)``.
+
+    videos: a list of ``(T_i, H, W, 3)`` arrays (all the same H, W) or a {label: video}
+    dict. Shorter videos hold their last frame. Labels (dict keys or ``labels``) are
+    drawn above each tile. The result has even height and width.
+    """
+    if isinstance(videos, Mapping):
+        labels, videos = list(videos.keys()), list(videos.values())
+    vids = [_check_frames(v) for v in videos]
+    if not vids:
+        raise ValueError("video_grid needs at least one video")
+    if labels is not None:
+        if len(labels) != len(vids):
+            raise ValueError(f"got {len(labels)} labels for {len(vids)} videos")
+        vids = [label_frames(v, s) for v, s in zip(vids, labels)]
+    shapes = {v.shape[1:] for v in vids}
+    if len(shapes) != 1:
+        raise ValueError(f"all videos must have the same frame size, got {sorted(shapes)}")
+    h, w, _ = vids[0].shape[1:]
+    n = len(vids)
+    ncols = ncols or min(n, 4)
+    nrows = -(-n // ncols)
+    t_max = max(len(v) for v in vids)
+    out = np.full((t_max, nrows * h + (nrows + 1) * pad, ncols * w + (ncols + 1) * pad, 3), 255, np.uint8)
+    for k, v in enumerate(vids):
+        r, c = divmod(k, ncols)
+        y, x = pad + r * (h + pad), pad + c * (w + pad)
+        out[: len(v), y:y + h, x:x + w] = v
+        out[len(v):, y:y + h, x:x + w] = v[-1]
+    return even_frames(out)
+
+
+def video_html(frames, *, fps: float = DEFAULT_FPS, title: str | None = None, width: int | None = None,
+               crf: float = DEFAULT_CRF) -> str:
+    """HTML ``<video>`` element (base64 H.264 mp4) of ``(T, H, W, 3)`` frames."""
+    import mediapy
+
+    _ensure_ffmpeg()
+    f = even_frames(frames)
+    data = mediapy.compress_video(f, codec="h264", fps=fps, crf=crf)
+    w = width or f.shape[2]
+    return mediapy.html_from_compressed_video(data, w, int(round(f.shape[1] * w / f.shape[2])), title=title)
+
+
+def show_video(frames, *, fps: float = DEFAULT_FPS, title: str | None = None, width: int | None = None,
+               crf: float = DEFAULT_CRF):
+    """Show ``(T, H, W, 3)`` frames as an inline, looping mp4 in a notebook (returns None)."""
+    from IPython.display import HTML, display
+
+    display(HTML(video_html(frames, fps=fps, title=title, width=width, crf=crf)))
+
+
+def save_video(path, frames, *, fps: float = DEFAULT_FPS, overwrite: bool = False, crf: float = DEFAULT_CRF) -> Path:
+    """Write frames to ``path`` (``.mp4`` via ffmpeg, ``.gif`` via Pillow) atomically; return the path.
+
+    Refuses an existing file unless ``overwrite``.
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in (".mp4", ".gif"):
+        raise ValueError(f"video path must end in .mp4 or .gif, got {path.name!r}")
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
+    f = even_frames(frames)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        if suffix == ".mp4":
+            import mediapy
+
+            _ensure_ffmpeg()
+            mediapy.write_video(tmp, f, fps=fps, codec="h264", crf=crf)
+        else:
+            from PIL import Image
+
+            imgs = [Image.fromarray(x) for x in f]
+            imgs[0].save(tmp, save_all=True, append_images=imgs[1:], duration=int(round(1000 / fps)),
+                         loop=0, optimize=True)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+# ----------------------------------------------------------------------------- sim pictures
+def render_episode(task: str, qpos: np.ndarray, object_poses: np.ndarray | None = None, *,
+                   camera: str = "top", size: tuple[int, int] = (240, 320), stride: int = 1,
+                   sim=None) -> np.ndarray:
+    """Render a recorded episode by posing the simulator at each step (no physics).
+
+    qpos: ``(T, 14)``; object_poses: ``(T, D)`` or None (objects stay at their initial
+    poses). Returns ``(ceil(T / stride), H, W, 3)`` uint8 frames from ``camera``.
+    ``sim`` reuses an existing joint-space task of the same name.
+    """
+    from .sim import make_task
+
+    q = np.asarray(qpos)
+    if q.ndim != 2 or q.shape[1] != 14:
+        raise ValueError(f"qpos must have shape (T, 14), got {q.shape}")
+    if object_poses is not None and len(object_poses) != len(q):
+        raise ValueError(f"object_poses must have {len(q)} rows like qpos, got {len(object_poses)}")
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
+    own = sim is None
+    sim = sim or make_task(task)
+    try:
+        if object_poses is None:
+            sim.reset(0)
+        frames = []
+        for t in range(0, len(q), stride):
+            sim.set_kinematic_state(q[t], None if object_poses is None else object_poses[t])
+            frames.append(sim.render(camera, *size))
+        return np.stack(frames)
+    finally:
+        if own:
+            sim.close()
+
+
+def camera_views(task, cameras: Sequence[str] | None = None, *, size: tuple[int, int] = (240, 320)) -> dict:
+    """{camera: (H, W, 3)} pictures of a task's current state from several cameras."""
+    from .sim import CAMERAS
+
+    return {c: task.render(c, *size) for c in (cameras or CAMERAS)}
+
+
+def image_grid(images: Mapping[str, np.ndarray], *, ncols: int = 4, width: float = 3.2):
+    """Matplotlib figure showing {title: (H, W, 3)} images in a grid; returns the figure."""
+    import matplotlib.pyplot as plt
+
+    n = len(images)
+    if n == 0:
+        raise ValueError("image_grid needs at least one image")
+    ncols = min(ncols, n)
+    nrows = -(-n // ncols)
+    first = next(iter(images.values()))
+    aspect = first.shape[0] / first.shape[1]
+    fig, axes = plt.subplots(nrows, ncols, figsize=(width * ncols, width * aspect * nrows + 0.4 * nrows),
+                             squeeze=False)
+    for ax in axes.ravel():
+        ax.axis("off")
+    for ax, (title, img) in zip(axes.ravel(), images.items()):
+        ax.imshow(img)
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def plot_rewards(rewards: Mapping[str, np.ndarray], *, dt: float = 0.02, ax=None):
+    """Staged reward over time, one line per task: ``{task: (T,)}``; reward levels labelled.
+
+    Dashed lines mark the reward that reaches each sub-stage of the paper's Table 1.
+    """
+    import matplotlib.pyplot as plt
+
+    from .sim import REWARD_LABELS, STAGE_NAMES, STAGE_REWARDS
+
+    if ax is None:
+        _, axes = plt.subplots(1, len(rewards), figsize=(6 * len(rewards), 3), squeeze=False)
+        axes = axes.ravel()
+    else:
+        axes = [ax] * len(rewards)
+    for a, (task, r) in zip(axes, rewards.items()):
+        r = np.asarray(r)
+        if r.ndim != 1:
+            raise ValueError(f"rewards[{task!r}] must have shape (T,), got {r.shape}")
+        t = np.arange(len(r)) * dt
+        a.step(t, r, where="post", lw=2)
+        a.set_yticks(range(5))
+        a.set_yticklabels([f"{i}: {s}" for i, s in enumerate(REWARD_LABELS[task])], fontsize=7)
+        for name, thr in zip(STAGE_NAMES[task], STAGE_REWARDS[task]):
+            hit = np.flatnonzero(r >= thr)
+            if hit.size:
+                a.axvline(t[hit[0]], ls="--", lw=1, color="gray")
+                a.text(t[hit[0]] + 0.04 * t[-1] / 8, 0.1, name, rotation=90, fontsize=7, va="bottom", color="dimgray")
+        a.set_ylim(-0.3, 4.3)
+        a.set_xlabel("time (s)")
+        a.set_title(task, fontsize=10)
+    axes[0].figure.tight_layout()
+    return axes[0].figure
+
+
+JOINT_NAMES = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper")
+
+
+def gripper_events(g: np.ndarray, threshold: float = 0.5) -> list[tuple[int, str]]:
+    """Steps where a gripper command ``(T,)`` crosses ``threshold``: [(step, 'open'|'close'), ...]."""
+    g = np.asarray(g, dtype=np.float64)
+    above = g > threshold
+    ev = []
+    for t in np.flatnonzero(above[1:] != above[:-1]) + 1:
+        ev.append((int(t), "open" if above[t] else "close"))
+    return ev
+
+
+def plot_joints(qpos: np.ndarray, action: np.ndarray | None = None, *, dt: float = 0.02, title: str = ""):
+    """The 14 joint trajectories ``(T, 14)`` (and actions, dashed), left arm | right arm.
+
+    Vertical lines mark where each arm's gripper command crosses 0.5 (green: opening,
+    red: closing). Returns the figure.
+    """
+    import matplotlib.pyplot as plt
+
+    q = np.asarray(qpos)
+    if q.ndim != 2 or q.shape[1] != 14:
+        raise ValueError(f"qpos must have shape (T, 14), got {q.shape}")
+    a = None if action is None else np.asarray(action)
+    if a is not None and a.shape != q.shape:
+        raise ValueError(f"action must have the shape of qpos {q.shape}, got {a.shape}")
+    t = np.arange(len(q)) * dt
+    fig, axes = plt.subplots(7, 2, figsize=(11, 11), sharex=True)
+    for side, arm in enumerate(("left", "right")):
+        grip = (a if a is not None else q)[:, 7 * side + 6]
+        events = gripper_events(grip)
+        for j in range(7):
+            ax = axes[j, side]
+            k = 7 * side + j
+            ax.plot(t, q[:, k], lw=1.5, label="qpos")
+            if a is not None:
+                ax.plot(t, a[:, k], lw=1, ls="--", label="action")
+            for step, kind in events:
+                ax.axvline(t[step], color="tab:green" if kind == "open" else "tab:red", lw=0.8, alpha=0.7)
+            ax.set_ylabel(JOINT_NAMES[j], fontsize=8)
+            ax.tick_params(labelsize=7)
+        axes[0, side].set_title(f"{arm} arm", fontsize=10)
+        axes[-1, side].set_xlabel("time (s)")
+    axes[0, 0].legend(fontsize=7, loc="upper right")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig
+
+
+def frame_slider(frames, *, description: str = "step", width: int | None = None):
+    """An ipywidgets slider (with a play button) that scrubs through ``(T, H, W, 3)`` frames."""
+    import ipywidgets as widgets
+    from PIL import Image
+
+    f = _check_frames(frames)
+
+    def png(i):
+        buf = io.BytesIO()
+        Image.fromarray(f[i]).save(buf, format="PNG")
+        return buf.getvalue()
+
+    image = widgets.Image(value=png(0), format="png", width=width or f.shape[2])
+    slider = widgets.IntSlider(value=0, min=0, max=len(f) - 1, description=description)
+    play = widgets.Play(value=0, min=0, max=len(f) - 1, interval=40)
+    widgets.jslink((play, "value"), (slider, "value"))
+    slider.observe(lambda change: setattr(image, "value", png(change["new"])), names="value")
+    return widgets.VBox([widgets.HBox([play, slider]), image])
