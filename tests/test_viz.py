@@ -1,0 +1,102 @@
+"""Tests of the video and picture helpers."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from bikc_lite import sim, viz  # noqa: E402
+
+
+def _video(t=6, h=9, w=11, value=None, seed=0):
+    rng = np.random.default_rng(seed)
+    if value is not None:
+        return np.full((t, h, w, 3), value, np.uint8)
+    return rng.integers(0, 256, size=(t, h, w, 3), dtype=np.uint8)
+
+
+def test_even_frames_pads_only_what_is_odd():
+    f = _video(h=9, w=11)
+    e = viz.even_frames(f)
+    assert e.shape == (6, 10, 12, 3)
+    np.testing.assert_array_equal(e[:, :9, :11], f)
+    assert e[:, 9:].max() == 0 and e[:, :, 11:].max() == 0
+    assert viz.even_frames(_video(h=8, w=10)).shape == (6, 8, 10, 3)
+    with pytest.raises(ValueError, match=r"\(T, H, W, 3\)"):
+        viz.even_frames(np.zeros((4, 5)))
+
+
+def test_video_grid_layout_and_hold_last_frame():
+    a, b, c = _video(t=6, value=10), _video(t=3, value=200), _video(t=6, value=90)
+    g = viz.video_grid([a, b, c], ncols=2, pad=4)
+    # 2 rows x 2 columns of 9x11 tiles with 4-pixel gaps, then padded to even sizes
+    assert g.shape == (6, 2 * 9 + 3 * 4, 2 * 11 + 3 * 4, 3)
+    np.testing.assert_array_equal(g[:, 4:13, 4:15], a)
+    assert (g[:, 4:13, 19:30] == 200).all()  # b holds its last frame after it ends
+    np.testing.assert_array_equal(g[:, 17:26, 4:15], c)
+    labelled = viz.video_grid({"one": a, "two": c}, pad=0)
+    assert labelled.shape[1:] == (28, 22, 3)  # 18-pixel label strip + 9 rows = 27, padded to even
+    with pytest.raises(ValueError, match="same frame size"):
+        viz.video_grid([a, _video(h=5)])
+
+
+def test_save_video_mp4_and_gif_read_back(tmp_path):
+    import imageio.v3 as iio
+    import imageio_ffmpeg
+
+    frames = np.zeros((10, 24, 32, 3), np.uint8)
+    frames[:, :, :16, 0] = np.linspace(0, 250, 10, dtype=np.uint8)[:, None, None]
+    mp4 = viz.save_video(tmp_path / "a.mp4", frames, fps=10)
+    reader = imageio_ffmpeg.read_frames(str(mp4))
+    w, h = next(reader)["size"]
+    back = np.stack([np.frombuffer(b, np.uint8).reshape(h, w, 3) for b in reader])
+    assert back.shape == (10, 24, 32, 3)
+    assert abs(float(back[-1, :, :16, 0].mean()) - 250) < 12  # lossy but close
+    gif = viz.save_video(tmp_path / "a.gif", frames[:, :23], fps=10)
+    g = iio.imread(gif, index=None)
+    assert g.shape[0] == 10 and g.shape[1:3] == (24, 32)
+    with pytest.raises(FileExistsError):
+        viz.save_video(mp4, frames)
+    with pytest.raises(ValueError, match=r"\.mp4 or \.gif"):
+        viz.save_video(tmp_path / "a.avi", frames)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.gif", "a.mp4"]
+
+
+def test_video_html_embeds_mp4():
+    html = viz.video_html(_video(t=4, h=16, w=16))
+    assert "<video" in html and "data:video/mp4;base64," in html
+
+
+def test_gripper_events_closed_form():
+    g = np.array([0, 0.2, 0.6, 1, 1, 0.4, 0.1, 0.7])
+    assert viz.gripper_events(g) == [(2, "open"), (5, "close"), (7, "open")]
+    assert viz.gripper_events(np.ones(5)) == []
+
+
+def test_render_episode_matches_live_render():
+    task = sim.make_task("transfer_cube")
+    obs = task.reset(1)
+    live = task.render("top", 32, 48)
+    frames = viz.render_episode("transfer_cube", obs["qpos"][None].repeat(3, 0),
+                                obs["object_poses"][None].repeat(3, 0), size=(32, 48), stride=2)
+    assert frames.shape == (2, 32, 48, 3)
+    assert np.abs(frames[0].astype(int) - live.astype(int)).mean() < 1.0
+
+
+def test_plots_and_slider_build():
+    import matplotlib.pyplot as plt
+
+    q = np.random.default_rng(0).normal(size=(50, 14))
+    fig = viz.plot_joints(q, q + 0.1, title="t")
+    assert len(fig.axes) == 14
+    fig2 = viz.plot_rewards({"transfer_cube": np.r_[np.zeros(10), np.ones(10), 4 * np.ones(5)]})
+    assert fig2.axes[0].get_title() == "transfer_cube"
+    fig3 = viz.image_grid({"a": _video(t=1)[0], "b": _video(t=1)[0]}, ncols=2)
+    plt.close("all")
+    assert fig3 is not None
+    w = viz.frame_slider(_video(t=5))
+    assert w.children[0].children[1].max == 4
