@@ -280,3 +280,28 @@ def test_bad_inputs_raise_clear_errors():
         sim.ee_positions(np.zeros((3, 13)))
     with pytest.raises(ValueError, match="image size"):
         task.render("top", 2, 2)
+
+
+def test_headless_default_backend_is_egl():
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY", "PYOPENGL_PLATFORM")}
+    out = subprocess.run([sys.executable, "-c", "import os, bikc_lite.sim; print(os.environ.get('MUJOCO_GL'))"],
+                         env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "egl"
+
+
+def test_rendering_failure_says_what_to_install(monkeypatch):
+    from bikc_lite.sim.gl import RenderingUnavailable
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("cannot initialize EGL display")
+
+    monkeypatch.setattr(mujoco, "Renderer", broken)
+    task = sim.make_task("transfer_cube")
+    task.reset(0)
+    with pytest.raises(RenderingUnavailable, match="libegl1") as info:
+        task.render("top", 16, 16)
+    assert "MUJOCO_GL=" in str(info.value) and "cannot initialize EGL display" in str(info.value)
