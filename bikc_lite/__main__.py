@@ -17,6 +17,7 @@ COMMANDS = {
     "toy": ("bikc_lite.toys", "train consistency (CT) and DDPM models on a 2-D toy and compare samplers"),
     "demos": ("bikc_lite.sim.scripted", "record scripted ALOHA demonstrations as HDF5 episodes"),
     "keyposes": ("bikc_lite.keyposes", "find per-arm and merged bimanual keyposes in demo episodes"),
+    "train": ("bikc_lite.train", "train BiKC (keypose predictor + trajectory generator), CP or DP"),
     "notebooks": ("bikc_lite.run_notebooks", "execute every notebook in order (the main job)"),
 }
 

@@ -115,6 +115,82 @@ class DemoConfig:
 
 
 @dataclass(frozen=True)
+class PolicyConfig:
+    """Sizes of the policies: trajectory generator, keypose predictor, encoders (paper Sec. 4.3, Appendix B)."""
+
+    horizon: int = 16
+    """H, actions per generated chunk (sub-trajectory horizon)."""
+    obs_horizon: int = 2
+    """H_o, observation steps the generator sees."""
+    action_horizon: int = 8
+    """H_a, actions of each chunk executed before the next inference."""
+    down_dims: tuple[int, ...] = (256, 512, 1024)
+    """Channels of the 1-D UNet's levels (paper: 256-512-1024)."""
+    noise_emb_dim: int = 128
+    """Size of the noise-level (diffusion-step) embedding."""
+    keypose_hidden: int = 512
+    """Hidden width of the target-keypose MLP (official code: 14 -> 512 -> 128)."""
+    keypose_emb_dim: int = 128
+    """Size of the target-keypose embedding fed to FiLM."""
+    kernel_size: int = 5
+    """Temporal convolution kernel of the UNet."""
+    n_groups: int = 8
+    """GroupNorm groups in the UNet and the ResNet."""
+    state_feat_dim: int = 64
+    """Per-step feature size of the state encoder."""
+    image_feat_dim: int = 64
+    """Per-step image feature size (after global pooling and a linear layer)."""
+    resnet_widths: tuple[int, ...] = (64, 128, 256, 512)
+    """Stage widths of the ResNet18-style image trunk (ResNet18: 64-128-256-512)."""
+    camera: str = "top"
+    """Camera of image observations."""
+    image_size: tuple[int, int] = (240, 320)
+    """(height, width) images are resized to before the encoder (paper DownRes 240x320)."""
+    predictor_dim: int = 256
+    """d_model of the keypose predictor's transformer decoder."""
+    predictor_heads: int = 4
+    """Attention heads of the keypose predictor."""
+    predictor_layers: int = 4
+    """Decoder layers of the keypose predictor."""
+    predictor_ffn: int = 1024
+    """Feed-forward width of the keypose predictor."""
+    predictor_dropout: float = 0.1
+    """Dropout of the keypose predictor."""
+    state_tokens: int = 4
+    """Memory tokens made from a state observation (the image mode uses feature-map cells)."""
+    ddim_steps: int = 10
+    """DDIM steps of the DP baseline at inference (paper: 10 in simulation)."""
+    keypose_threshold: float = 0.3
+    """epsilon: switch to the next target when ||q - target||_2 (raw joints) < this (official: 0.25..0.35)."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimization settings of ``python -m bikc_lite train`` (paper Sec. 4.3, Appendix B)."""
+
+    batch_size: int = 64
+    """Batch size of both models (paper: 64)."""
+    lr: float = 1e-4
+    """Peak AdamW learning rate (paper: 1e-4, cosine to 0)."""
+    weight_decay: float = 1e-6
+    """AdamW weight decay (paper: 1e-6)."""
+    warmup_steps: int = 500
+    """Linear warm-up steps before the cosine decay."""
+    generator_steps: int = 156250
+    """Training steps of the trajectory generator (paper: 500 epochs of 50 x 400 windows at batch 64)."""
+    predictor_steps: int = 156250
+    """Training steps of BiKC's keypose predictor (the same 500 epochs)."""
+    val_fraction: float = 0.1
+    """Fraction of episodes held out for the validation loss (split by episode)."""
+    val_every: int = 1000
+    """Steps between validation losses."""
+    val_batches: int = 8
+    """Validation batches per evaluation (fixed windows)."""
+    checkpoint_every: int = 5000
+    """Steps between resumable checkpoints."""
+
+
+@dataclass(frozen=True)
 class Preset:
     """All settings of one preset."""
 
@@ -128,6 +204,10 @@ class Preset:
     """2-D toy experiment sizes."""
     demos: DemoConfig = field(default_factory=DemoConfig)
     """Scripted-demonstration settings."""
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    """Policy network sizes."""
+    train: TrainConfig = field(default_factory=TrainConfig)
+    """Policy training settings."""
 
     def replace(self, **changes) -> "Preset":
         """Return a copy with top-level fields replaced (sub-configs are frozen dataclasses)."""
@@ -145,11 +225,27 @@ def _smoke() -> Preset:
                       ct_steps=60, ddpm_steps=60, batch_size=128, warmup_steps=10,
                       swd_projections=32, timing_repeats=3),
         demos=DemoConfig(episodes=2, image_size=(120, 160), video_size=(120, 160)),
+        policy=PolicyConfig(down_dims=(16, 32, 64), noise_emb_dim=16, keypose_hidden=32, keypose_emb_dim=16,
+                            state_feat_dim=16, image_feat_dim=16, resnet_widths=(8, 16, 16, 32),
+                            image_size=(48, 64), predictor_dim=32, predictor_heads=2, predictor_layers=1,
+                            predictor_ffn=64, predictor_dropout=0.0, state_tokens=2),
+        train=TrainConfig(batch_size=16, lr=1e-3, warmup_steps=5, generator_steps=20, predictor_steps=20,
+                          val_every=10, val_batches=1, checkpoint_every=10),
     )
 
 
 def _lesson() -> Preset:
-    return Preset(name="lesson")
+    # NOTE(bikc): lesson-sized policies (UNet 32-64-128, a 2-layer d=128 predictor, a few thousand
+    # steps at lr 1e-3) so that training fits minutes on a 2-core CPU; the paper trains 500 epochs.
+    return Preset(
+        name="lesson",
+        policy=PolicyConfig(down_dims=(32, 64, 128), noise_emb_dim=64, keypose_hidden=128, keypose_emb_dim=64,
+                            state_feat_dim=64, image_feat_dim=64, resnet_widths=(16, 32, 64, 128),
+                            image_size=(96, 128), predictor_dim=128, predictor_heads=4, predictor_layers=2,
+                            predictor_ffn=256, predictor_dropout=0.0, state_tokens=4),
+        train=TrainConfig(batch_size=64, lr=1e-3, warmup_steps=200, generator_steps=4000, predictor_steps=2000,
+                          val_every=500, val_batches=4, checkpoint_every=1000),
+    )
 
 
 def _paper() -> Preset:
@@ -183,3 +279,19 @@ def preset_name(preset: str | None = None) -> str:
 def get_preset(preset: str | None = None) -> Preset:
     """Return the :class:`Preset` named by the argument or ``$BIKC_LITE_PRESET`` (default 'lesson')."""
     return PRESETS[preset_name(preset)]()
+
+
+def preset_from_dict(d: dict) -> Preset:
+    """Rebuild a :class:`Preset` from :meth:`Preset.to_dict` output (e.g. read from a checkpoint).
+
+    Lists become tuples again; unknown fields raise a TypeError naming them.
+    """
+    subs = {f.name: f.type for f in dataclasses.fields(Preset) if f.name != "name"}
+    classes = {"consistency": ConsistencyConfig, "diffusion": DiffusionConfig, "toy": ToyConfig,
+               "demos": DemoConfig, "policy": PolicyConfig, "train": TrainConfig}
+    kwargs = {}
+    for key in subs:
+        if key in d:
+            vals = {k: tuple(v) if isinstance(v, list) else v for k, v in d[key].items()}
+            kwargs[key] = classes[key](**vals)
+    return Preset(name=d["name"], **kwargs)

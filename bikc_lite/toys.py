@@ -135,11 +135,12 @@ METHODS = ("ct", "ddpm")
 
 
 def train_toy(method: str, data: torch.Tensor, preset: Preset | None = None, *, seed: int = 0,
-              steps: int | None = None, progress: bool = True) -> TrainResult:
+              steps: int | None = None, progress: bool = True, device=None) -> TrainResult:
     """Train a fresh :class:`ToyDenoiser` on ``data`` ``(n, 2)`` with 'ct' or 'ddpm'.
 
     AdamW, batch ``toy.batch_size``, cosine learning rate with warm-up. For CT the
-    curriculum's K is the actual number of steps of this run.
+    curriculum's K is the actual number of steps of this run. ``device``: default CUDA
+    when available, else CPU; the returned network is moved back to the CPU.
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
@@ -148,7 +149,8 @@ def train_toy(method: str, data: torch.Tensor, preset: Preset | None = None, *, 
     steps = steps if steps is not None else (tcfg.ct_steps if method == "ct" else tcfg.ddpm_steps)
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed + 1)
-    net = make_denoiser(tcfg)
+    device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    net = make_denoiser(tcfg).to(device)
     opt = torch.optim.AdamW(net.parameters(), lr=tcfg.lr, weight_decay=0.0)
     ddpm = DDPM(preset.diffusion)
     result = TrainResult(net, method)
@@ -158,7 +160,7 @@ def train_toy(method: str, data: torch.Tensor, preset: Preset | None = None, *, 
         for group in opt.param_groups:
             group["lr"] = cosine_lr(k, steps, tcfg.lr, tcfg.warmup_steps)
         idx = torch.randint(0, data.shape[0], (tcfg.batch_size,), generator=gen)
-        x = data[idx]
+        x = data[idx].to(device)
         if method == "ct":
             loss, info = cm.ct_loss(net, x, None, k, steps, preset.consistency, generator=gen)
             result.n_points.append(info.n_points)
@@ -171,7 +173,7 @@ def train_toy(method: str, data: torch.Tensor, preset: Preset | None = None, *, 
         if progress and k % 50 == 0:
             bar.set_postfix(loss=f"{result.losses[-1]:.4f}", **({"N": result.n_points[-1]} if method == "ct" else {}))
     result.seconds = time.perf_counter() - t0
-    net.eval()
+    net.cpu().eval()
     return result
 
 
@@ -380,3 +382,41 @@ def format_report(report: dict) -> str:
         lines.append(f"CT-1 / DDPM-100: SWD ratio {s['ct_1']['swd'] / s['ddpm_100']['swd']:.2f}, "
                      f"speed-up {s['ddpm_100']['ms_per_batch'] / s['ct_1']['ms_per_batch']:.0f}x")
     return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------- the PF-ODE in 1-D
+
+def mixture_posterior_mean(x: np.ndarray, sigma: float, means, std: float, weights=None) -> np.ndarray:
+    """E[x_0 | x_sigma = x] for 1-D data ~ sum_i w_i N(m_i, std^2), closed form; shape of ``x``.
+
+    The ideal denoiser D(x, sigma); the probability-flow ODE is dx/dsigma = (x - D(x, sigma)) / sigma.
+    """
+    m = np.asarray(means, dtype=np.float64)[None, :]
+    w = np.full(m.shape[1], 1.0 / m.shape[1]) if weights is None else np.asarray(weights, dtype=np.float64)
+    var = std**2 + sigma**2
+    xx = np.asarray(x, dtype=np.float64)[..., None]
+    logp = np.log(w)[None, :] - 0.5 * (xx - m) ** 2 / var
+    post = np.exp(logp - logp.max(axis=-1, keepdims=True))
+    post /= post.sum(axis=-1, keepdims=True)
+    comp_mean = m + std**2 / var * (xx - m)
+    return (post * comp_mean).sum(axis=-1)
+
+
+def pf_ode_paths_1d(x_start: np.ndarray, means, std: float, *, sigma_max: float = 80.0,
+                    sigma_min: float = 0.002, steps: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    """Solve the PF-ODE from sigma_max down to sigma_min with Heun steps on a Karras grid.
+
+    Returns (sigmas ``(steps,)`` descending, paths ``(steps, n)``) for starting points
+    ``x_start`` ``(n,)`` drawn at sigma_max. Every point of one path maps to the same
+    endpoint: that map is the consistency function f(x, sigma).
+    """
+    sig = cm.karras_sigmas(steps, sigma_min, sigma_max).numpy()[::-1].copy()
+    x = np.asarray(x_start, dtype=np.float64).copy()
+    out = [x.copy()]
+    for s, s_next in zip(sig[:-1], sig[1:]):
+        d = (x - mixture_posterior_mean(x, s, means, std)) / s
+        x_e = x + (s_next - s) * d
+        d2 = (x_e - mixture_posterior_mean(x_e, s_next, means, std)) / s_next
+        x = x + (s_next - s) * 0.5 * (d + d2)
+        out.append(x.copy())
+    return sig, np.stack(out)

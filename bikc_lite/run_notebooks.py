@@ -1,0 +1,152 @@
+"""Execute every notebook in order: ``python -m bikc_lite notebooks [--preset P]``.
+
+The main job of the project. Each notebook under ``notebooks/`` runs top to bottom in
+a fresh kernel with ``BIKC_LITE_PRESET`` set, from the ``notebooks/`` folder (as
+Jupyter would run it); the executed copy (and an HTML page) is written under
+``data/build/notebooks/<preset>/``; the source notebooks are never modified. A failing
+cell stops the run with a message naming the notebook, the cell and the error.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from .config import PRESET_ENV, preset_name
+from .utils import atomic_path, write_json
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def data_root() -> Path:
+    """Where generated artifacts go: ``$BIKC_LITE_DATA``, else ``<repo>/data`` in a checkout, else ``./data``."""
+    env = os.environ.get("BIKC_LITE_DATA")
+    if env:
+        return Path(env)
+    return REPO / "data" if (REPO / "pyproject.toml").is_file() else Path.cwd() / "data"
+
+
+def notebook_paths(folder: Path | None = None) -> list[Path]:
+    """The lesson notebooks in order (``NN_name.ipynb``)."""
+    folder = folder or REPO / "notebooks"
+    paths = sorted(p for p in folder.glob("[0-9][0-9]_*.ipynb"))
+    if not paths:
+        raise FileNotFoundError(f"no notebooks named NN_*.ipynb in {folder}")
+    return paths
+
+
+class NotebookFailed(RuntimeError):
+    """A cell raised: carries the notebook, the cell index and the error text."""
+
+
+@dataclass
+class NotebookRun:
+    """Timing and output location of one executed notebook."""
+
+    path: Path
+    seconds: float
+    executed: Path | None
+
+
+def execute_notebook(path: Path, preset: str, *, out_dir: Path | None = None,
+                     timeout: int = 1800, html: bool = True):
+    """Run ``path`` in a fresh kernel with ``$BIKC_LITE_PRESET=preset``; return the executed notebook.
+
+    Raises :class:`NotebookFailed` naming the cell that failed. With ``out_dir``, the
+    executed copy (and HTML) are written there atomically.
+    """
+    import nbformat
+    from nbclient import NotebookClient
+    from nbclient.exceptions import CellExecutionError, CellTimeoutError
+
+    nb = nbformat.read(path, as_version=4)
+    old = {k: os.environ.get(k) for k in (PRESET_ENV, "MUJOCO_GL", "PYDEVD_DISABLE_FILE_VALIDATION")}
+    os.environ[PRESET_ENV] = preset
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ["PYDEVD_DISABLE_FILE_VALIDATION"] = "1"
+    client = NotebookClient(nb, timeout=timeout, kernel_name="python3",
+                            resources={"metadata": {"path": str(path.parent)}})
+    try:
+        client.execute()
+    except (CellExecutionError, CellTimeoutError) as exc:
+        idx, src = _failed_cell(nb)
+        first = src.strip().splitlines()[0] if src.strip() else "(empty)"
+        raise NotebookFailed(f"{path.name}: cell {idx} failed (first line: {first!r})\n{_short(str(exc))}") from None
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        with atomic_path(out_dir / path.name) as tmp:
+            nbformat.write(nb, tmp)
+        if html:
+            from nbconvert import HTMLExporter
+
+            body, _ = HTMLExporter().from_notebook_node(nb)
+            with atomic_path(out_dir / (path.stem + ".html")) as tmp:
+                tmp.write_text(body)
+    return nb
+
+
+def _failed_cell(nb) -> tuple[int, str]:
+    """Index (0-based, code and markdown cells counted) and source of the cell with an error output."""
+    for i, cell in enumerate(nb.cells):
+        for out in cell.get("outputs", []):
+            if out.get("output_type") == "error":
+                return i, cell.source
+    return -1, ""
+
+
+def _short(text: str, limit: int = 3000) -> str:
+    return text if len(text) <= limit else text[:limit] + "\n..."
+
+
+def run_all(preset: str, *, only: list[str] | None = None, out_dir: Path | None = None,
+            html: bool = True, timeout: int = 1800) -> list[NotebookRun]:
+    """Execute the notebooks in order (those whose name starts with an entry of ``only``)."""
+    paths = notebook_paths()
+    if only:
+        chosen = [p for p in paths if any(p.name.startswith(o) for o in only)]
+        if not chosen:
+            raise ValueError(f"--only {only} matches no notebook; have: {', '.join(p.name for p in paths)}")
+        paths = chosen
+    out_dir = out_dir or data_root() / "build" / "notebooks" / preset
+    runs = []
+    total0 = time.perf_counter()
+    for i, path in enumerate(paths, 1):
+        print(f"[{i}/{len(paths)}] {path.name} ({preset}) ...", flush=True)
+        t0 = time.perf_counter()
+        execute_notebook(path, preset, out_dir=out_dir, html=html, timeout=timeout)
+        dt = time.perf_counter() - t0
+        runs.append(NotebookRun(path, dt, out_dir / path.name))
+        print(f"[{i}/{len(paths)}] {path.name} done in {dt:.1f} s", flush=True)
+    total = time.perf_counter() - total0
+    write_json(out_dir / "times.json", {"preset": preset, "total_seconds": round(total, 1),
+                                        "notebooks": {r.path.name: round(r.seconds, 1) for r in runs}})
+    print(f"all {len(runs)} notebooks ran in {total / 60:.1f} min; executed copies in {out_dir}")
+    return runs
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--preset", default=None, help="smoke | lesson | paper (default: $BIKC_LITE_PRESET or lesson)")
+    p.add_argument("--only", nargs="*", default=None, help="run only notebooks whose names start with these, e.g. 01 02")
+    p.add_argument("--out", default=None, help="folder for executed copies (default data/build/notebooks/<preset>)")
+    p.add_argument("--no-html", action="store_true", help="skip the HTML export")
+    p.add_argument("--timeout", type=int, default=1800, help="seconds allowed per cell")
+
+
+def main(args) -> int:
+    preset = preset_name(args.preset)
+    try:
+        run_all(preset, only=args.only, out_dir=Path(args.out) if args.out else None,
+                html=not args.no_html, timeout=args.timeout)
+    except NotebookFailed as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    return 0

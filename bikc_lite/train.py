@@ -1,0 +1,265 @@
+"""Training BiKC, CP and DP: ``python -m bikc_lite train --task T --policy bikc|cp|dp ...``.
+
+Both BiKC models are trained separately (paper Sec. 4.3): the keypose predictor on
+T_keypose with MSE (eq. keypose_loss) and the trajectory generator on T_traj with the
+consistency-training loss (eq. traj_loss); CP is the generator without the keypose
+input, DP the same network as a DDPM. AdamW, batch 64, cosine learning rate with warm-up,
+a validation loss on held-out episodes, resumable checkpoints, CPU or CUDA.
+
+The checkpoint folder holds ``policy.pt`` + ``policy.json`` (see :mod:`bikc_lite.policies`),
+``train.json`` (losses, offline errors, wall time) and, while training, ``resume_<part>.pt``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from .config import Preset, get_preset, preset_name
+from .policies import OBS_MODES, POLICY_KINDS, Policy, build_policy, check_choice, obs_keys_for
+from .utils import atomic_path, cosine_lr, seed_everything, versions, write_json
+
+
+def _to(batch, device):
+    if isinstance(batch, dict):
+        return {k: _to(v, device) for k, v in batch.items()}
+    return batch.to(device) if isinstance(batch, torch.Tensor) else batch
+
+
+def _forever(loader):
+    while True:
+        yield from loader
+
+
+def _fixed_batches(dataset, n_batches: int, batch_size: int, seed: int):
+    """A fixed list of validation batches (the same windows at every evaluation)."""
+    if dataset is None or len(dataset) == 0:
+        return []
+    g = np.random.default_rng(seed)
+    idx = g.choice(len(dataset), size=min(len(dataset), n_batches * batch_size), replace=False)
+    from torch.utils.data import default_collate
+
+    return [default_collate([dataset[int(i)] for i in idx[j:j + batch_size]])
+            for j in range(0, len(idx), batch_size)]
+
+
+def fit(model: torch.nn.Module, loss_fn, train_set, val_batches, *, steps: int, preset: Preset,
+        device: str, seed: int, name: str, out: Path | None = None, progress: bool = True) -> dict:
+    """Train ``model`` for ``steps`` steps of ``loss_fn(model, batch, step, steps)``.
+
+    Returns {"losses": per-step list (every step), "val": [(step, loss)], "seconds",
+    "steps_per_second"}. With ``out``, a resumable checkpoint ``resume_<name>.pt`` is
+    written every ``train.checkpoint_every`` steps and picked up when it exists.
+    """
+    tc = preset.train
+    g = torch.Generator().manual_seed(seed)
+    loader = DataLoader(train_set, batch_size=tc.batch_size, shuffle=True, drop_last=len(train_set) > tc.batch_size,
+                        generator=g, num_workers=0)
+    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    start, losses, val = 0, [], []
+    resume = out / f"resume_{name}.pt" if out is not None else None
+    if resume is not None and resume.is_file():
+        state = torch.load(resume, map_location=device, weights_only=False)
+        if state.get("steps") == steps:
+            model.load_state_dict(state["model"])
+            opt.load_state_dict(state["opt"])
+            start, losses, val = state["step"], state["losses"], state["val"]
+            torch.set_rng_state(state["rng"])
+            print(f"resuming {name} from step {start} ({resume})")
+    model.to(device).train()
+    it = _forever(loader)
+    bar = _bar(range(start, steps), f"train {name}", progress)
+    t0 = time.perf_counter()
+    for step in bar:
+        for grp in opt.param_groups:
+            grp["lr"] = cosine_lr(step, steps, tc.lr, min(tc.warmup_steps, max(1, steps // 10)))
+        batch = _to(next(it), device)
+        loss = loss_fn(model, batch, step, steps)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+        done = step + 1
+        if val_batches and (done % tc.val_every == 0 or done == steps):
+            val.append((done, evaluate_loss(model, loss_fn, val_batches, device, done, steps)))
+        if progress and step % 20 == 0:
+            rate = (step - start + 1) / max(1e-9, time.perf_counter() - t0)
+            bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}", **({"val": f"{val[-1][1]:.4f}"} if val else {}),
+                            it_s=f"{rate:.1f}")
+        if resume is not None and done % tc.checkpoint_every == 0 and done < steps:
+            with atomic_path(resume) as tmp:
+                torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": done, "steps": steps,
+                            "losses": losses, "val": val, "rng": torch.get_rng_state()}, tmp)
+    seconds = time.perf_counter() - t0
+    model.eval()
+    if resume is not None and resume.is_file():
+        resume.unlink()
+    ran = steps - start
+    return {"losses": losses, "val": val, "seconds": seconds,
+            "steps_per_second": ran / seconds if seconds > 0 else float("nan")}
+
+
+@torch.no_grad()
+def evaluate_loss(model, loss_fn, batches, device, step, steps) -> float:
+    was = model.training
+    model.eval()
+    torch_state = torch.get_rng_state()
+    torch.manual_seed(12345)  # the same noise at every evaluation
+    vals = [loss_fn(model, _to(b, device), step, steps).item() for b in batches]
+    torch.set_rng_state(torch_state)
+    model.train(was)
+    return float(np.mean(vals))
+
+
+def _bar(it, desc, enabled):
+    if not enabled:
+        class _Q:
+            def __init__(self, it):
+                self.it = it
+
+            def __iter__(self):
+                return iter(self.it)
+
+            def set_postfix(self, **_):
+                pass
+        return _Q(it)
+    from tqdm.auto import tqdm
+
+    return tqdm(it, desc=desc, mininterval=1.0)
+
+
+# --------------------------------------------------------------------------- offline metrics
+
+@torch.no_grad()
+def offline_action_error(policy: Policy, batches) -> dict:
+    """Error of one sampled chunk per held-out window: normalized MSE and mean |error| in raw units.
+
+    BiKC gets the true target keypose (the predictor is checked separately).
+    """
+    if not batches:
+        return {}
+    norm = policy.normalizer
+    mse, mae, first = [], [], []
+    g = torch.Generator().manual_seed(0)
+    for b in batches:
+        b = _to(b, policy.device)
+        pred = policy.generator.sample(b["obs"], b.get("target_keypose"), generator=g)
+        mse.append(((pred - b["action"]) ** 2).mean().item())
+        raw_p = norm.unnormalize("action", pred.cpu().double().numpy())
+        raw_t = norm.unnormalize("action", b["action"].cpu().double().numpy())
+        mae.append(np.abs(raw_p - raw_t).mean())
+        first.append(np.abs(raw_p[:, :8] - raw_t[:, :8]).mean())
+    return {"action_mse_normalized": float(np.mean(mse)), "action_mae_raw": float(np.mean(mae)),
+            "executed_action_mae_raw": float(np.mean(first))}
+
+
+@torch.no_grad()
+def offline_keypose_error(policy: Policy, batches) -> dict:
+    """Predicted-vs-true next keypose on held-out steps: normalized MSE overall, L2 (raw) per stage."""
+    if not batches or policy.predictor is None:
+        return {}
+    norm = policy.normalizer
+    per_stage: dict[int, list[float]] = {}
+    mse = []
+    for b in batches:
+        b = _to(b, policy.device)
+        pred = policy.predictor(b["obs"], b["last_keypose"])
+        mse.append(((pred - b["target_keypose"]) ** 2).mean().item())
+        err = np.linalg.norm(norm.unnormalize("qpos", pred.cpu().double().numpy())
+                             - norm.unnormalize("qpos", b["target_keypose"].cpu().double().numpy()), axis=1)
+        for s, e in zip(b["stage"].tolist(), err):
+            per_stage.setdefault(int(s), []).append(float(e))
+    return {"keypose_mse_normalized": float(np.mean(mse)),
+            "keypose_l2_raw_per_stage": {str(k): float(np.mean(v)) for k, v in sorted(per_stage.items())}}
+
+
+# --------------------------------------------------------------------------- the whole job
+
+def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = None, obs: str = "state",
+                 seed: int = 0, steps: int | None = None, predictor_steps: int | None = None,
+                 progress: bool = True, device: str | None = None, overwrite: bool = False) -> tuple[Policy, dict]:
+    """Train a policy on the episodes in ``demos`` and save it to ``out``; return (policy, report)."""
+    from .datasets import make_datasets
+    from .policies import default_device
+
+    preset = preset or get_preset()
+    check_choice("policy", kind, POLICY_KINDS)
+    check_choice("observation mode", obs, OBS_MODES)
+    out = Path(out)
+    if (out / "policy.pt").exists() and not overwrite:
+        raise FileExistsError(f"{out} already holds a trained policy; pass --overwrite or another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    device = device or default_device()
+    seed_everything(seed)
+    pc, tc = preset.policy, preset.train
+    data = make_datasets(demos, obs_keys_for(obs, pc.camera), tc.val_fraction, seed, pc.obs_horizon, pc.horizon,
+                         task=task)
+    policy = build_policy(kind, task, obs, data["normalizer"], preset, device, seed)
+    t_all = time.perf_counter()
+    report = {"task": task, "policy": kind, "obs": obs, "preset": preset.name, "seed": seed, "device": device,
+              "demos": str(demos), "train_episodes": len(data["train_files"]), "val_episodes": len(data["val_files"]),
+              "versions": versions()}
+    traj_tr, traj_va = data["traj"]
+    traj_val = _fixed_batches(traj_va, tc.val_batches, tc.batch_size, seed)
+    if kind == "bikc":
+        kp_tr, kp_va = data["keypose"]
+        kp_val = _fixed_batches(kp_va, tc.val_batches, tc.batch_size, seed)
+        psteps = predictor_steps or tc.predictor_steps
+        r = fit(policy.predictor, lambda m, b, s, n: m.loss(b), kp_tr, kp_val, steps=psteps, preset=preset,
+                device=device, seed=seed, name="predictor", out=out, progress=progress)
+        report["predictor"] = _summary(r)
+        report["offline"] = offline_keypose_error(policy, kp_val)
+    gsteps = steps or tc.generator_steps
+    r = fit(policy.generator, lambda m, b, s, n: m.loss(b, s, n)[0], traj_tr, traj_val, steps=gsteps,
+            preset=preset, device=device, seed=seed, name="generator", out=out, progress=progress)
+    report["generator"] = _summary(r)
+    report.setdefault("offline", {}).update(offline_action_error(policy, traj_val))
+    report["wall_seconds"] = round(time.perf_counter() - t_all, 1)
+    policy.train_info = {k: v for k, v in report.items() if k not in ("versions",)}
+    policy.save(out)
+    write_json(out / "train.json", report)
+    return policy, report
+
+
+def _summary(r: dict) -> dict:
+    losses = r["losses"]
+    tail = losses[-max(1, min(100, len(losses) // 10)):]
+    return {"steps": len(losses), "final_loss": float(np.mean(tail)), "val": r["val"],
+            "final_val_loss": r["val"][-1][1] if r["val"] else None, "seconds": round(r["seconds"], 1),
+            "steps_per_second": round(r["steps_per_second"], 2),
+            "loss_curve": [float(np.mean(losses[i:i + 50])) for i in range(0, len(losses), 50)]}
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--task", required=True, help="transfer_cube | insertion")
+    p.add_argument("--policy", required=True, help="bikc | cp | dp")
+    p.add_argument("--demos", required=True, help="folder of episode_<i>.hdf5 files")
+    p.add_argument("--out", required=True, help="checkpoint folder to write")
+    p.add_argument("--preset", default=None, help="smoke | lesson | paper (default: $BIKC_LITE_PRESET or lesson)")
+    p.add_argument("--obs", default="state", help="state | image")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=None, help="generator steps (default: the preset's)")
+    p.add_argument("--predictor-steps", type=int, default=None, help="BiKC predictor steps (default: the preset's)")
+    p.add_argument("--overwrite", action="store_true", help="replace a policy already in --out")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def main(args) -> int:
+    preset = get_preset(preset_name(args.preset))
+    check_choice("task", args.task, ("transfer_cube", "insertion"))
+    if not Path(args.demos).is_dir():
+        raise FileNotFoundError(f"--demos {args.demos} is not a folder of episodes")
+    policy, rep = train_policy(args.task, args.policy, args.demos, args.out, preset=preset, obs=args.obs,
+                               seed=args.seed, steps=args.steps, predictor_steps=args.predictor_steps,
+                               progress=not args.no_progress, overwrite=args.overwrite)
+    parts = [f"{k} loss {rep[k]['final_loss']:.4f} (val {rep[k]['final_val_loss']})"
+             for k in ("predictor", "generator") if k in rep]
+    print(f"trained {args.policy} on {args.task} in {rep['wall_seconds'] / 60:.1f} min: " + "; ".join(parts))
+    print(f"offline: {rep['offline']}")
+    print(f"checkpoint: {Path(args.out).resolve()} (train.json beside it)")
+    return 0
