@@ -151,6 +151,7 @@ def write_episode(path, *, qpos, qvel, action, images: Mapping[str, np.ndarray] 
             obs.create_dataset("qvel", data=qvel)
             f.create_dataset("action", data=action)
             if imgs:
+                # NOTE(bikc): images are gzip-compressed (ACT stores them raw): ~2-3 MB instead of 92 MB per 400-step 240x320 episode; h5py reads both.
                 g = obs.create_group("images")
                 for cam, frames in imgs.items():
                     g.create_dataset(cam, data=frames, chunks=(1, *frames.shape[1:]),

@@ -215,6 +215,7 @@ class Demonstrator:
     def record(self, seed: int) -> DemoEpisode:
         """Make one demonstration with ``seed`` (steps 1-4 of the module doc)."""
         first, sched, ee_qpos, ee_ctrl, ee_rewards = self.ee_rollout(seed)
+        # NOTE(bikc): ACT replays all 401 EE states as actions and keeps 400; here exactly the 400 stored actions are replayed and scored.
         actions = ee_actions_to_joint(ee_qpos, ee_ctrl)[: self.joint.episode_len]
         return self.replay(seed, actions, first["object_poses"], ee_rewards, sched)
 

@@ -57,8 +57,7 @@ STAGE_NAMES = {
     "insertion": ("To grasp", "To contact", "To insert"),
 }
 """Sub-stage names of the paper's Table 1."""
-# NOTE(bikc): the paper (Table 1) names three sub-stages "defined as in ACT" but gives no
-# NOTE(bikc): reward mapping; here a stage counts as reached when max reward >= STAGE_REWARDS[i].
+# NOTE(bikc): the paper (Table 1) gives no reward mapping for its 3 sub-stages; here a stage is reached when max reward >= STAGE_REWARDS[i].
 STAGE_REWARDS = {"transfer_cube": (1, 2, 4), "insertion": (2, 3, 4)}
 """Minimum staged reward that marks each sub-stage of :data:`STAGE_NAMES` as reached."""
 REWARD_LABELS = {
@@ -140,12 +139,10 @@ def asset_dir() -> Path:
 @functools.lru_cache(maxsize=None)
 def _compiled(name: str, mocap: bool) -> mujoco.MjModel:
     model = mujoco.MjModel.from_xml_path(str(asset_dir() / _XML[(name, mocap)]))
-    # NOTE(bikc): MuJoCo >= 3.8 enables multi-CCD by default; ACT's assets were tuned without
-    # NOTE(bikc): it (joint-space insertion replay fails ~half the time with it), so it is disabled.
+    # NOTE(bikc): multi-CCD (on by default from MuJoCo 3.8) is disabled: with it, ACT's joint-space insertion replay fails about half the time.
     model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_MULTICCD)
     if mocap:
-        # NOTE(bikc): MuJoCo >= 3.0 weakened the weld's rotational part (mujoco#1483); with the
-        # NOTE(bikc): stock torquescale 1 ACT's scripted EE rollouts fail, so it is raised to 5.
+        # NOTE(bikc): weld torquescale 1 -> 5 on the mocap model: MuJoCo >= 3.0 weakened the weld's rotation (mujoco#1483) and ACT's EE rollouts fail.
         model.eq_data[:, 10] = WELD_TORQUESCALE
     return model
 
@@ -165,8 +162,7 @@ def sample_object_poses(name: str, seed: int) -> np.ndarray:
     Returns ``(7,)`` (cube xyz + quat wxyz) for transfer_cube and ``(14,)`` (peg, then
     socket) for insertion. Orientation is always the identity.
     """
-    # NOTE(bikc): drawn with np.random.RandomState(seed).uniform in the same order as
-    # NOTE(bikc): gym-aloha/LeRobot, so a seed gives the same object poses as their envs.
+    # NOTE(bikc): seeded reset (ACT draws from the global RNG): RandomState(seed).uniform in gym-aloha's order, so seeds match LeRobot's envs.
     _check_task(name)
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
@@ -217,8 +213,7 @@ class AlohaTask:
         self.cameras = tuple(self._check_camera(c) for c in cameras)
         self.image_size = _check_size(image_size)
         if not shadows:
-            # NOTE(bikc): ACT renders with 4096 shadow maps and 4x MSAA; off by default here
-            # NOTE(bikc): (about 8x faster on CPU, ~2/255 mean pixel change); switchable.
+            # NOTE(bikc): shadows and 4x MSAA off by default (ACT has both): ~8x faster CPU rendering, ~2/255 mean pixel change; switchable.
             self.model.vis.quality.shadowsize = 0
         if not multisample:
             self.model.vis.quality.offsamples = 0
