@@ -440,3 +440,38 @@ def make_datasets(demos: str | Path, obs_keys: Sequence[str] = ("qpos",), val_fr
 __all__ = ["DemoEpisode", "KeyposeDataset", "TrajectoryDataset", "Normalizer", "split_episodes",
            "stage_table", "trajectory_indices", "check_keyposes", "fit_normalizer", "load_demo_episodes",
            "make_datasets", "NORMALIZED_KEYS", "QPOS_DIM"]
+
+
+def plot_traj_window(episode: DemoEpisode, t: int, obs_horizon: int = 2, horizon: int = 16,
+                     joints: Sequence[int] = (1, 2, 13), span: int = 60):
+    """Picture of the T_traj sample at step ``t``: the recorded actions around it, the stage
+    boundaries, the observed history, the H actions of the window with the padded ones
+    marked, and the target keypose. Returns the matplotlib figure."""
+    import matplotlib.pyplot as plt
+
+    idx = trajectory_indices(episode.keyposes, episode.length, obs_horizon, horizon)
+    st = stage_table(episode.keyposes, episode.length)
+    lo, hi = max(0, t - span // 3), min(episode.length, t + horizon + span // 2)
+    fig, axes = plt.subplots(len(joints), 1, figsize=(10, 1.9 * len(joints) + 0.5), sharex=True)
+    axes = np.atleast_1d(axes)
+    steps = np.arange(lo, hi)
+    win = t + np.arange(horizon)
+    for ax, j in zip(axes, joints):
+        ax.plot(steps, episode.action[lo:hi, j], color="0.6", lw=1, label="recorded actions a_t")
+        ax.plot(idx["obs"][t], episode.qpos[idx["obs"][t], j], "o", color="tab:blue", label=f"observed q (H_o={obs_horizon})")
+        a = episode.action[idx["action"][t], j]
+        pad = idx["is_pad"][t]
+        ax.plot(win[~pad], a[~pad], "s", color="tab:green", ms=4, label="window actions")
+        if pad.any():
+            ax.plot(win[pad], a[pad], "x", color="tab:red", ms=6, label="padded with a_{t_{j+1}-1}")
+            ax.axvspan(win[pad][0] - 0.5, win[-1] + 0.5, color="tab:red", alpha=0.08)
+        tgt = int(idx["target"][t])
+        ax.plot([tgt], [episode.qpos[tgt, j]], "*", color="tab:purple", ms=14, label="target keypose k_{j+1}")
+        for k in episode.keyposes:
+            if lo <= k < hi:
+                ax.axvline(k, color="tab:purple", lw=0.8, ls="--")
+        ax.set_ylabel(f"dim {j}")
+    axes[0].legend(fontsize=7, ncol=3, loc="upper center", bbox_to_anchor=(0.5, 1.55))
+    axes[-1].set_xlabel(f"step (window at t={t}, stage {int(st['stage'][t])} ends at {int(st['end'][t])})")
+    fig.tight_layout()
+    return fig

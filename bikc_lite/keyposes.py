@@ -678,3 +678,65 @@ def main(args: argparse.Namespace) -> int:
         write_json(args.json, {k: summary[k] for k in ("task", "config", "episodes", "count_histogram")})
         print(f"wrote {args.json}")
     return 0
+
+
+# --------------------------------------------------------------------------- pictures
+
+
+_ARM_COLORS = {"left": "tab:green", "right": "tab:orange"}  # the paper's Fig. 5 colours
+_EVENT_MARKERS = {"open_onset": "^", "close_end": "v", "stall": "s", "proximity": "D", "height": "P"}
+
+
+def plot_keyposes(qpos: np.ndarray, action: np.ndarray, result: KeyposeResult, ee: np.ndarray | None = None,
+                  cfg: KeyposeConfig | None = None, title: str = ""):
+    """Gripper, joint and end-effector-speed curves of one episode with its keyposes.
+
+    Top: both grippers' position (solid) and command (dotted) with each arm's events
+    (marker per heuristic). Middle: the 12 arm joints with the merged keyposes as
+    vertical lines. Bottom (when ``ee`` ``(T, 2, 3)`` is given): end-effector speeds and the
+    stall threshold. Returns the matplotlib figure.
+    """
+    import matplotlib.pyplot as plt
+
+    cfg = cfg or KeyposeConfig()
+    qpos, action = check_joint_arrays(qpos, action)
+    T = len(qpos)
+    rows = 3 if ee is not None else 2
+    fig, axes = plt.subplots(rows, 1, figsize=(11, 2.4 * rows + 0.6), sharex=True)
+    t = np.arange(T)
+    ax = axes[0]
+    for arm in ARMS:
+        g, c = GRIPPER_INDEX[arm], _ARM_COLORS[arm]
+        ax.plot(t, qpos[:, g], color=c, lw=1.6, label=f"{arm} gripper position")
+        ax.plot(t, action[:, g], color=c, lw=1.0, ls=":", label=f"{arm} gripper command")
+        for name, steps in result.events.get(arm, {}).items():
+            steps = np.asarray(steps, dtype=int)
+            if steps.size:
+                ax.scatter(steps, qpos[steps, g], marker=_EVENT_MARKERS.get(name, "o"), s=60, color=c,
+                           edgecolor="k", zorder=5, label=f"{arm}: {name}")
+    ax.set_ylabel("gripper (0 closed, 1 open)")
+    ax.legend(fontsize=7, ncol=4, loc="upper center", bbox_to_anchor=(0.5, 1.42))
+    ax = axes[1]
+    for arm, cols in (("left", range(0, 6)), ("right", range(7, 13))):
+        for j in cols:
+            ax.plot(t, qpos[:, j], color=_ARM_COLORS[arm], lw=0.8, alpha=0.8)
+    ax.set_ylabel("arm joints (rad)")
+    if ee is not None:
+        ax = axes[2]
+        for k, arm in enumerate(ARMS):
+            ax.plot(t, ee_speed(ee[:, k], cfg.dt, cfg.stall_window), color=_ARM_COLORS[arm], lw=1.2,
+                    label=f"{arm} end-effector speed")
+        ax.axhline(cfg.stall_speed, color="k", ls="--", lw=0.8, label=f"stall threshold {cfg.stall_speed:g} m/s")
+        ax.set_ylim(0, max(0.3, 4 * cfg.stall_speed))  # the start-up transient would squash the rest
+        ax.set_ylabel("speed (m/s)")
+        ax.legend(fontsize=7, loc="upper right")
+    for ax in axes:
+        for j, s in enumerate(result.merged):
+            ax.axvline(s, color="tab:purple", lw=1.0, alpha=0.7)
+    for j, s in enumerate(result.merged):
+        axes[1].text(s, axes[1].get_ylim()[1], f" k{j}", color="tab:purple", va="top", fontsize=8)
+    axes[-1].set_xlabel("step t")
+    if title:
+        fig.suptitle(title, y=1.0)
+    fig.tight_layout()
+    return fig

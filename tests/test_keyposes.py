@@ -307,3 +307,31 @@ def test_scripted_demo_gets_the_papers_four_keyposes(tmp_path, task, bounds):
     # the official settings (FACTS.md Sec. 2) find more: the first gripper opening, ...
     official = kp.keyposes_for_folder(tmp_path / task, cfg=kp.KeyposeConfig.official(task), store=False)
     assert len(official["episodes"][0]["merged"]) > 4
+
+
+def test_notebook_checkers_pass_fail_and_fall_back(capsys):
+    from bikc_lite import checks
+
+    def unsolved(*a, **k):
+        raise NotImplementedError
+
+    def plain_union(left, right, min_gap, length):  # forgets the gap rule
+        return sorted(set(left) | set(right) | {0, length - 1})
+
+    assert checks.check_merge_keyposes(kp.merge_keyposes, strict=False).check.status == "pass"
+    assert checks.check_merge_keyposes(plain_union, strict=False).check.status == "fail"
+    fallback = checks.check_merge_keyposes(unsolved, strict=False)
+    assert fallback.check.status == "unsolved" and fallback([0, 2], [], 5, 10).tolist() == [0, 9]
+
+    def stall_brute(ee_pos, dt=0.02, speed_threshold=0.05):
+        v = [np.linalg.norm(ee_pos[t + 1] - ee_pos[t]) / dt for t in range(len(ee_pos) - 1)]
+        v.append(v[-1])
+        return [t for t in range(1, len(v)) if v[t - 1] > speed_threshold >= v[t]]
+
+    def stall_wrong(ee_pos, dt=0.02, speed_threshold=0.05):  # rises instead of drops
+        v = np.append(np.linalg.norm(np.diff(ee_pos, axis=0), axis=1) / dt, 0)
+        return np.nonzero((v[:-1] <= speed_threshold) & (v[1:] > speed_threshold))[0] + 1
+
+    assert checks.check_motion_stall(stall_brute, strict=False).check.status == "pass"
+    assert checks.check_motion_stall(stall_wrong, strict=False).check.status == "fail"
+    capsys.readouterr()
