@@ -6,3 +6,7 @@ sim -> demos on disk -> keyposes -> datasets -> trained policies -> evaluation.
 """
 
 __version__ = "0.1.0"
+
+from .gl import configure_default_backend as _configure_gl
+
+_configure_gl()  # MUJOCO_GL=egl on headless Linux, before anything imports mujoco

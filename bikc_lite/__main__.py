@@ -18,6 +18,7 @@ COMMANDS = {
     "demos": ("bikc_lite.sim.scripted", "record scripted ALOHA demonstrations as HDF5 episodes"),
     "keyposes": ("bikc_lite.keyposes", "find per-arm and merged bimanual keyposes in demo episodes"),
     "train": ("bikc_lite.train", "train BiKC (keypose predictor + trajectory generator), CP or DP"),
+    "eval": ("bikc_lite.evaluate", "closed-loop evaluation of a trained policy in simulation"),
     "notebooks": ("bikc_lite.run_notebooks", "execute every notebook in order (the main job)"),
 }
 

@@ -118,7 +118,8 @@ class ConditionalUnet1D(nn.Module):
                 ConditionalResidualBlock1D(2 * a, b, cdim, kernel, n_groups),
                 ConditionalResidualBlock1D(b, b, cdim, kernel, n_groups),
                 nn.ConvTranspose1d(b, b, 4, stride=2, padding=1)]))
-        self.final = nn.Sequential(Conv1dBlock(down_dims[0], down_dims[0], kernel, n_groups),
+        # NOTE(bikc): DP's UNet leaves its full-resolution skip unused; here the final block sees it (narrow UNets need it).
+        self.final = nn.Sequential(Conv1dBlock(2 * down_dims[0], down_dims[0], kernel, n_groups),
                                    nn.Conv1d(down_dims[0], action_dim, 1))
 
     def forward(self, x: torch.Tensor, noise: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
@@ -140,7 +141,7 @@ class ConditionalUnet1D(nn.Module):
         for res1, res2, up in self.up:
             h = torch.cat([h, skips.pop()], dim=1)
             h = up(res2(res1(h, c), c))
-        return self.final(h).transpose(1, 2)
+        return self.final(torch.cat([h, skips.pop()], dim=1)).transpose(1, 2)
 
 
 # --------------------------------------------------------------------------- observation encoders

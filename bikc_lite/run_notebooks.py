@@ -16,17 +16,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .config import PRESET_ENV, preset_name
-from .utils import atomic_path, write_json
+from .utils import atomic_path, data_root, write_json
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def data_root() -> Path:
-    """Where generated artifacts go: ``$BIKC_LITE_DATA``, else ``<repo>/data`` in a checkout, else ``./data``."""
-    env = os.environ.get("BIKC_LITE_DATA")
-    if env:
-        return Path(env)
-    return REPO / "data" if (REPO / "pyproject.toml").is_file() else Path.cwd() / "data"
 
 
 def notebook_paths(folder: Path | None = None) -> list[Path]:

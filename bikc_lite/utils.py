@@ -45,6 +45,15 @@ def write_json(path: str | os.PathLike, obj, *, overwrite: bool = True) -> Path:
     return Path(path)
 
 
+def data_root() -> Path:
+    """Where generated artifacts go: ``$BIKC_LITE_DATA``, else ``<repo>/data`` in a source checkout, else ``./data``."""
+    env = os.environ.get("BIKC_LITE_DATA")
+    if env:
+        return Path(env)
+    repo = Path(__file__).resolve().parents[1]
+    return repo / "data" if (repo / "pyproject.toml").is_file() else Path.cwd() / "data"
+
+
 def seed_everything(seed: int) -> None:
     """Seed Python, NumPy and torch (CPU and CUDA) from one integer."""
     import numpy as np

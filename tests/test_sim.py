@@ -294,7 +294,7 @@ def test_headless_default_backend_is_egl():
 
 
 def test_rendering_failure_says_what_to_install(monkeypatch):
-    from bikc_lite.sim.gl import RenderingUnavailable
+    from bikc_lite.gl import RenderingUnavailable
 
     def broken(*args, **kwargs):
         raise RuntimeError("cannot initialize EGL display")

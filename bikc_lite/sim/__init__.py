@@ -5,11 +5,11 @@
   kinematics of the end effectors.
 - :mod:`bikc_lite.sim.scripted`: the waypoint demonstrators, episode recording, the
   ``demos`` command line and :func:`~bikc_lite.sim.scripted.ensure_demos`.
-- :mod:`bikc_lite.sim.gl`: headless OpenGL backend selection (``MUJOCO_GL=egl`` by default
+- :mod:`bikc_lite.gl`: headless OpenGL backend selection (``MUJOCO_GL=egl`` by default
   on headless Linux) and the error raised when rendering is impossible.
 """
 
-from .gl import configure_default_backend
+from ..gl import configure_default_backend
 
 configure_default_backend()  # before mujoco is imported by .tasks
 

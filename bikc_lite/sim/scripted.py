@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import re
 import time
 from dataclasses import dataclass, field
@@ -32,6 +31,7 @@ from typing import Sequence
 import numpy as np
 
 from . import tasks as T
+from ..utils import data_root
 
 MEET_TRANSFER = np.array([0.0, 0.5, 0.25])
 """Hand-over point of Transfer Cube (world xyz, m)."""
@@ -269,15 +269,6 @@ def record_episode(task: str, seed: int, *, camera: str | None = None,
 
 
 # ----------------------------------------------------------------------------- folders
-def data_root() -> Path:
-    """Where generated artifacts go: ``$BIKC_LITE_DATA``, else ``<repo>/data`` for a source checkout, else ``./data``."""
-    env = os.environ.get("BIKC_LITE_DATA")
-    if env:
-        return Path(env)
-    repo = Path(__file__).resolve().parents[2]
-    return repo / "data" if (repo / "pyproject.toml").is_file() else Path.cwd() / "data"
-
-
 def default_demo_dir(task: str, camera: str | None = None, image_size: tuple[int, int] | None = None) -> Path:
     """``data/demos/<task>`` for state-only demos, ``data/demos/<task>_<camera>_<H>x<W>`` with images."""
     T._check_task(task)

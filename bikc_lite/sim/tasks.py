@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
-from .gl import configure_default_backend
+from ..gl import configure_default_backend
 
 configure_default_backend()
 
@@ -386,7 +386,7 @@ class AlohaTask:
     def render(self, camera: str = "top", height: int | None = None, width: int | None = None) -> np.ndarray:
         """Picture of the current state from ``camera``: ``(height, width, 3)`` uint8.
 
-        Defaults to the task's ``image_size``. Needs OpenGL (see :mod:`bikc_lite.sim.gl`).
+        Defaults to the task's ``image_size``. Needs OpenGL (see :mod:`bikc_lite.gl`).
         """
         self._check_camera(camera)
         h, w = _check_size((height or self.image_size[0], width or self.image_size[1]))
@@ -394,7 +394,7 @@ class AlohaTask:
         if r is None:
             glob = self.model.vis.global_
             glob.offwidth, glob.offheight = max(glob.offwidth, w), max(glob.offheight, h)
-            from .gl import make_renderer
+            from ..gl import make_renderer
             r = self._renderers[(h, w)] = make_renderer(self.model, h, w)
         r.update_scene(self.data, camera=camera)
         return r.render()

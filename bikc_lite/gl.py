@@ -4,7 +4,7 @@ MuJoCo's Python bindings choose their OpenGL backend from ``$MUJOCO_GL`` once, w
 ``mujoco`` is first imported. On a headless Linux machine (no ``$DISPLAY``) the default,
 GLFW, cannot open a window, so :func:`configure_default_backend` sets ``MUJOCO_GL=egl``
 when the variable is unset. It must run before the first ``import mujoco`` anywhere in
-the process; :mod:`bikc_lite.sim` calls it on import.
+the process; :mod:`bikc_lite` calls it on import (before anything imports mujoco).
 """
 
 from __future__ import annotations

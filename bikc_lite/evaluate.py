@@ -1,0 +1,242 @@
+"""Closed-loop evaluation in simulation (paper Sec. 5): ``python -m bikc_lite eval ...``.
+
+N rollouts on seeds S, S+1, ... (never the demonstration seeds), 400 steps for Transfer
+and 500 for Insertion by default. Per episode: the maximum staged reward, which sub-stages
+it reached (a stage is reached when max reward >= its level in
+:data:`bikc_lite.sim.STAGE_REWARDS`), the inference latency of every chunk (predictor
+calls included) and the wall duration. Per-stage success as the paper reports it —
+successes of a stage over successes of the stage before, so the overall rate is their
+product — and cumulatively (fraction of all episodes reaching the stage).
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from .utils import versions, write_json
+
+EVAL_STEPS = {"transfer_cube": 400, "insertion": 500}
+"""Rollout length per task (ACT / the official BiKC evaluation)."""
+DEFAULT_EVAL_SEED = 1000
+"""First evaluation seed by default (LeRobot's convention: seeds 1000 + i), far from demo seeds 0..49."""
+
+
+def stage_rates(max_rewards: Sequence[int], stage_rewards: Sequence[int],
+                stage_names: Sequence[str]) -> tuple[dict, dict, float]:
+    """(conditional per-stage rates, cumulative rates, overall success) from per-episode max rewards.
+
+    Stage i is reached when max reward >= stage_rewards[i]. Conditional rate of stage i =
+    #reached(i) / #reached(i-1) (stage 0: over all episodes); it is None when no episode
+    reached stage i-1 (zero attempts). Cumulative rate = #reached(i) / #episodes. Overall
+    = cumulative rate of the last stage = product of the conditional rates.
+    """
+    n = len(max_rewards)
+    if n == 0:
+        raise ValueError("stage_rates: no episodes")
+    r = np.asarray(max_rewards)
+    reached = [int((r >= lvl).sum()) for lvl in stage_rewards]
+    cond, cum = {}, {}
+    prev = n
+    for name, k in zip(stage_names, reached):
+        cond[name] = (k / prev) if prev > 0 else None
+        cum[name] = k / n
+        prev = k
+    return cond, cum, reached[-1] / n
+
+
+@dataclass
+class Rollout:
+    """One closed-loop episode."""
+
+    seed: int
+    rewards: list[int]
+    """Staged reward per step."""
+    latencies_ms: list[float]
+    """Wall time of every chunk inference (predictor calls included)."""
+    duration_s: float
+    """Wall time of the whole episode (inference + physics + rendering)."""
+    qpos: np.ndarray
+    """(T, 14) joint positions observed at each step."""
+    targets: list = field(default_factory=list)
+    """BiKC's keypose events: (step, target (14,), deviation)."""
+    frames: list = field(default_factory=list)
+    """Video frames (H, W, 3) when recorded."""
+
+    @property
+    def max_reward(self) -> int:
+        return int(max(self.rewards)) if self.rewards else 0
+
+
+def rollout(policy, task, seed: int, steps: int, *, record: bool = False, camera: str = "top",
+            size: tuple[int, int] = (240, 320), ghost=None) -> Rollout:
+    """Run ``policy`` (``reset()``, ``select_action(obs)``) in ``task`` from ``reset(seed)``.
+
+    With ``record``, frames from ``camera`` are kept; with a ``ghost`` task (a second
+    instance of the same task), BiKC's current target keypose is drawn over each frame as
+    a translucent ghost of the arms.
+    """
+    from .viz import label_frames
+
+    obs = task.reset(seed)
+    policy.reset(seed)
+    rewards, qpos, frames = [], [], []
+    t0 = time.perf_counter()
+    needs_images = getattr(policy, "obs_mode", "state") == "image"
+    for step in range(steps):
+        qpos.append(np.asarray(obs["qpos"]).copy())
+        action = policy.select_action(obs)
+        obs, reward = task.step(action, images=needs_images)
+        rewards.append(int(reward))
+        if record:
+            frame = task.render(camera, *size)
+            target = getattr(policy, "target_keypose", None)
+            if ghost is not None and target is not None:
+                ghost.set_kinematic_state(target, task.object_poses)
+                g = ghost.render(camera, *size)
+                frame = (0.65 * frame + 0.35 * g).astype(np.uint8)
+            frames.append(frame)
+    duration = time.perf_counter() - t0
+    events = [(e.step, e.target, e.deviation) for e in getattr(policy, "keypose_events", [])]
+    if frames:
+        best = max(rewards)
+        mark = "SUCCESS" if best >= task.stage_rewards[-1] else "fail"
+        frames = list(label_frames(np.stack(frames), f"seed {seed}: {mark} (max reward {best})"
+                                   + ("  ghost = target keypose" if ghost is not None else "")))
+    return Rollout(seed, rewards, list(getattr(policy, "latencies_ms", [])), duration, np.asarray(qpos),
+                   events, frames)
+
+
+def evaluate_policy(policy, task_name: str, episodes: int, seed: int = DEFAULT_EVAL_SEED, *,
+                    steps: int | None = None, videos: int = 0, video_camera: str = "top",
+                    video_size: tuple[int, int] = (240, 320), progress: bool = True,
+                    on_rollout: Callable[[Rollout], None] | None = None) -> tuple[dict, list[Rollout]]:
+    """Evaluate ``policy`` on ``episodes`` seeds from ``seed``; return (report, rollouts).
+
+    The report has the ``eval --json`` schema minus the checkpoint/policy fields the
+    command adds. The first chunk inference of the first episode is excluded from the
+    latency statistics (warm-up).
+    """
+    from .sim import make_task, STAGE_NAMES, STAGE_REWARDS
+
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    steps = steps or EVAL_STEPS[task_name]
+    obs_mode = getattr(policy, "obs_mode", "state")
+    cams, size = (), (240, 320)
+    if obs_mode == "image":
+        cams, size = (policy.preset.policy.camera,), tuple(policy.preset.policy.image_size)
+    task = make_task(task_name, cameras=cams, image_size=size)
+    ghost = make_task(task_name) if videos and getattr(policy, "kind", "") == "bikc" else None
+    rollouts: list[Rollout] = []
+    bar = _bar(range(episodes), progress)
+    for i in bar:
+        r = rollout(policy, task, seed + i, steps, record=i < videos, camera=video_camera, size=video_size,
+                    ghost=ghost)
+        rollouts.append(r)
+        if on_rollout:
+            on_rollout(r)
+        ok = sum(x.max_reward >= STAGE_REWARDS[task_name][-1] for x in rollouts)
+        if progress:
+            bar.set_postfix(success=f"{ok}/{len(rollouts)}")
+    max_rewards = [r.max_reward for r in rollouts]
+    cond, cum, overall = stage_rates(max_rewards, STAGE_REWARDS[task_name], STAGE_NAMES[task_name])
+    lat = [ms for r in rollouts for ms in r.latencies_ms][1:]
+    report = {
+        "task": task_name, "episodes": episodes, "seed": seed, "steps": steps, "obs": obs_mode,
+        "stage_names": list(STAGE_NAMES[task_name]),
+        "stage_rewards": list(STAGE_REWARDS[task_name]),
+        "stage_success": cond, "stage_success_cumulative": cum, "overall_success": overall,
+        "max_reward_per_episode": max_rewards,
+        "latency_ms": _stats(lat),
+        "chunks_per_episode": float(np.mean([len(r.latencies_ms) for r in rollouts])),
+        "duration_s": {"mean": float(np.mean([r.duration_s for r in rollouts]))},
+        "mujoco_version": versions()["mujoco"], "torch_version": versions()["torch"],
+        "device": getattr(policy, "device", "cpu"),
+    }
+    return report, rollouts
+
+
+def _stats(x: list[float]) -> dict:
+    if not x:
+        return {"mean": None, "p50": None, "p95": None}
+    return {"mean": float(np.mean(x)), "p50": float(statistics.median(x)), "p95": float(np.percentile(x, 95))}
+
+
+def _bar(it, enabled):
+    if not enabled:
+        class _Q:
+            def __init__(self, it):
+                self.it = it
+
+            def __iter__(self):
+                return iter(self.it)
+
+            def set_postfix(self, **_):
+                pass
+        return _Q(it)
+    from tqdm.auto import tqdm
+
+    return tqdm(it, desc="rollouts", mininterval=0.5)
+
+
+def demo_seeds_of(checkpoint_meta: dict) -> set[int]:
+    """Seeds of the demonstrations a checkpoint was trained on (from the demos' summary.json)."""
+    demos = (checkpoint_meta.get("train") or {}).get("demos")
+    if not demos:
+        return set()
+    summary = Path(demos) / "summary.json"
+    if not summary.is_file():
+        return set()
+    s = json.loads(summary.read_text())
+    return set(range(int(s["seed"]), int(s["seed"]) + int(s["episodes"])))
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--task", required=True, help="transfer_cube | insertion")
+    p.add_argument("--checkpoint", required=True, help="folder written by `train`")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=DEFAULT_EVAL_SEED, help="first evaluation seed (default 1000)")
+    p.add_argument("--steps", type=int, default=None, help="steps per rollout (default 400 transfer, 500 insertion)")
+    p.add_argument("--json", required=True, help="where to write the results")
+    p.add_argument("--videos", type=int, default=0, help="record the first K rollouts")
+    p.add_argument("--video-dir", default=None, help="folder for the videos (default: beside --json)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def main(args) -> int:
+    from .policies import load_policy
+    from .viz import save_video
+
+    out = Path(args.json)
+    if out.exists() and not args.overwrite:
+        raise FileExistsError(f"{out} exists; pass --overwrite to replace it")
+    policy = load_policy(args.checkpoint, task=args.task)
+    meta = json.loads((Path(args.checkpoint) / "policy.json").read_text())
+    clash = demo_seeds_of(meta) & set(range(args.seed, args.seed + args.episodes))
+    if clash:
+        raise ValueError(f"evaluation seeds {min(clash)}..{max(clash)} were demonstration seeds of this checkpoint; "
+                         f"choose --seed outside them (e.g. {DEFAULT_EVAL_SEED})")
+    report, rollouts = evaluate_policy(policy, args.task, args.episodes, args.seed, steps=args.steps,
+                                       videos=args.videos, progress=not args.no_progress)
+    report = {"task": report.pop("task"), "policy": policy.kind, "checkpoint": str(Path(args.checkpoint).resolve()),
+              **report}
+    if args.videos:
+        vdir = Path(args.video_dir) if args.video_dir else out.parent / (out.stem + "_videos")
+        report["videos"] = [str(save_video(vdir / f"rollout_seed{r.seed}.mp4", r.frames, fps=50))
+                            for r in rollouts if r.frames]
+    write_json(out, report)
+    names = report["stage_names"]
+    print(f"{policy.kind} on {args.task}: " + ", ".join(
+        f"{n} {100 * report['stage_success'][n]:.0f}%" if report["stage_success"][n] is not None else f"{n} -"
+        for n in names) + f"; overall {100 * report['overall_success']:.0f}% of {args.episodes}")
+    print(f"latency per chunk: mean {report['latency_ms']['mean']:.2f} ms, p95 {report['latency_ms']['p95']:.2f} ms; "
+          f"wrote {out}")
+    return 0

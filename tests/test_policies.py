@@ -1,0 +1,216 @@
+"""Policy networks, the policy interface and checkpoints."""
+
+import numpy as np
+import pytest
+import torch
+
+from bikc_lite.config import get_preset
+from bikc_lite.datasets import Normalizer
+from bikc_lite.nets import ConditionalUnet1D, FiLM, sine_position_2d
+from bikc_lite.policies import (KeyposePredictor, TrajectoryGenerator, build_policy, load_policy,
+                                obs_keys_for, state_dim_for)
+
+P = get_preset("smoke")
+H, HO = P.policy.horizon, P.policy.obs_horizon
+
+
+def _obs(task, mode, b, history=True, size=(48, 64)):
+    lead = (b, HO) if history else (b,)
+    o = {"qpos": torch.randn(*lead, 14)}
+    if mode == "state":
+        o["object_poses"] = torch.randn(*lead, state_dim_for(task) - 14)
+    else:
+        o["images/top"] = torch.rand(*lead, 3, *size)
+    return o
+
+
+def _normalizer(task):
+    d = state_dim_for(task) - 14
+    return Normalizer({"qpos": {"min": -np.ones(14), "max": np.ones(14)},
+                       "action": {"min": -np.ones(14), "max": np.ones(14)},
+                       "object_poses": {"min": -np.ones(d), "max": np.ones(d)}})
+
+
+@pytest.mark.parametrize("mode", ["state", "image"])
+@pytest.mark.parametrize("kind", ["bikc", "cp", "dp"])
+def test_generator_shapes_and_range(kind, mode):
+    g = TrajectoryGenerator(kind, "insertion", mode, P)
+    b = {"obs": _obs("insertion", mode, 3, size=(60, 80)), "action": torch.rand(3, H, 14) * 2 - 1,
+         "target_keypose": torch.randn(3, 14)}
+    loss, _ = g.loss(b, 0, 10)
+    assert loss.dim() == 0 and torch.isfinite(loss)
+    x = g.sample(b["obs"], b["target_keypose"])
+    assert x.shape == (3, H, 14) and x.abs().max() <= 1.0
+
+
+@pytest.mark.parametrize("mode", ["state", "image"])
+def test_predictor_shapes_and_attention(mode):
+    p = KeyposePredictor("transfer_cube", mode, P)
+    out, w = p(_obs("transfer_cube", mode, 4, history=False), torch.randn(4, 14), return_attention=True)
+    assert out.shape == (4, 14)
+    assert w.shape[:2] == (4, P.policy.predictor_layers)
+    assert torch.allclose(w.sum(-1), torch.ones_like(w.sum(-1)), atol=1e-5)  # a distribution over memory
+
+
+def test_film_is_scale_and_bias():
+    f = FiLM(3, 2)
+    with torch.no_grad():
+        f.proj[1].weight.zero_()
+        f.proj[1].bias.copy_(torch.tensor([2.0, 3.0, 0.5, -1.0]))  # scales (2, 3), biases (0.5, -1)
+    x = torch.randn(5, 2, 7)
+    y = f(x, torch.randn(5, 3))
+    assert torch.allclose(y[:, 0], 2 * x[:, 0] + 0.5) and torch.allclose(y[:, 1], 3 * x[:, 1] - 1)
+
+
+def test_unet_rejects_bad_horizon():
+    u = ConditionalUnet1D(14, 4, (8, 16, 32))
+    with pytest.raises(ValueError, match="divisible"):
+        u(torch.randn(2, 10, 14), torch.zeros(2), torch.zeros(2, 4))
+
+
+def test_sine_position_2d_distinguishes_cells():
+    e = sine_position_2d(3, 4, 16)
+    assert e.shape == (12, 16)
+    assert torch.cdist(e, e).add(torch.eye(12) * 10).min() > 1e-3  # all positions differ
+
+
+def test_keypose_input_changes_the_generator_output():
+    torch.manual_seed(0)
+    g = TrajectoryGenerator("bikc", "transfer_cube", "state", P).eval()
+    obs = _obs("transfer_cube", "state", 1)
+    a = g.sample(obs, torch.zeros(1, 14), generator=torch.Generator().manual_seed(1))
+    b = g.sample(obs, torch.ones(1, 14), generator=torch.Generator().manual_seed(1))
+    c = g.sample(obs, torch.zeros(1, 14), generator=torch.Generator().manual_seed(1))
+    assert torch.equal(a, c) and (a - b).abs().max() > 1e-4
+    cp = TrajectoryGenerator("cp", "transfer_cube", "state", P)
+    assert not hasattr(cp, "keypose_mlp")  # CP has no keypose input at all
+
+
+@pytest.mark.parametrize("kind,steps", [("bikc", None), ("cp", None), ("dp", None), ("dp", 4)])
+def test_network_calls_per_chunk(kind, steps):
+    g = TrajectoryGenerator(kind, "transfer_cube", "state", P).eval()
+    g.calls = 0
+    g.sample(_obs("transfer_cube", "state", 1), torch.zeros(1, 14), steps=steps)
+    expected = 1 if kind != "dp" else (steps or P.policy.ddim_steps)
+    assert g.calls == expected
+
+
+def _overfit(model, loss_fn, steps=150, lr=3e-3):
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    first = None
+    for i in range(steps):
+        loss = loss_fn(model, i, steps)
+        first = first if first is not None else loss.item()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return first, loss.item()
+
+
+def test_predictor_overfits_a_tiny_batch():
+    torch.manual_seed(0)
+    p = KeyposePredictor("transfer_cube", "state", P)
+    b = {"obs": _obs("transfer_cube", "state", 8, history=False), "last_keypose": torch.randn(8, 14),
+         "target_keypose": torch.rand(8, 14) * 2 - 1}
+    first, last = _overfit(p, lambda m, i, n: m.loss(b), 200)
+    assert last < 0.05 * first
+
+
+def _tiny_traj_batch():
+    obs = _obs("transfer_cube", "state", 2)
+    target = torch.stack([torch.full((H, 14), 0.5), torch.full((H, 14), -0.5)])
+    rep = lambda v: v.repeat(16, *([1] * (v.dim() - 1)))  # noqa: E731  (average over noise draws)
+    return obs, target, {"obs": {k: rep(v) for k, v in obs.items()}, "action": rep(target)}
+
+
+def test_ct_generator_learns_a_tiny_batch():
+    # One-step samples of a CT generator trained on 2 fixed chunks land near their chunk.
+    torch.manual_seed(0)
+    g = TrajectoryGenerator("cp", "transfer_cube", "state", P)
+    obs, target, b = _tiny_traj_batch()
+    before = (g.eval().sample(obs) - target).abs().mean().item()
+    _overfit(g.train(), lambda m, i, n: m.loss(b, i, n)[0], 300, lr=3e-3)
+    after = (g.eval().sample(obs) - target).abs().mean().item()
+    assert after < 0.2 < before, (before, after)
+
+
+def test_dp_generator_overfits_a_tiny_batch():
+    # The epsilon-prediction loss on a fixed set of chunks falls far below its start (~1).
+    torch.manual_seed(0)
+    g = TrajectoryGenerator("dp", "transfer_cube", "state", P)
+    _, _, b = _tiny_traj_batch()
+    first, _ = _overfit(g, lambda m, i, n: m.loss(b, i, n)[0], 300, lr=1e-2)
+    torch.manual_seed(1)
+    after = np.mean([g.loss(b, 0, 1)[0].item() for _ in range(5)])
+    assert after < 0.2 * first, (first, after)
+
+
+def test_save_load_round_trip_and_mismatch_errors(tmp_path):
+    pol = build_policy("bikc", "transfer_cube", "state", _normalizer("transfer_cube"), P, "cpu")
+    pol.save(tmp_path / "ck")
+    again = load_policy(tmp_path / "ck")
+    obs = {"qpos": np.zeros(14), "object_poses": np.zeros(7)}
+    pol.reset(3)
+    again.reset(3)
+    assert np.array_equal(pol.predict_action_chunk(obs), again.predict_action_chunk(obs))
+    assert np.array_equal(pol.target_keypose, again.target_keypose)
+    with pytest.raises(ValueError, match="task 'transfer_cube'.*'insertion'"):
+        load_policy(tmp_path / "ck", task="insertion")
+    with pytest.raises(ValueError, match="obs 'state'.*'image'"):
+        load_policy(tmp_path / "ck", obs="image")
+    import json
+    meta = json.loads((tmp_path / "ck" / "policy.json").read_text())
+    meta["format"] = 99
+    (tmp_path / "ck" / "policy.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="format 99"):
+        load_policy(tmp_path / "ck")
+    with pytest.raises(FileNotFoundError, match="not a policy checkpoint"):
+        load_policy(tmp_path)
+
+
+class _ScriptedPredictor(torch.nn.Module):
+    """Returns the next of a fixed list of (normalized) keyposes each call."""
+
+    def __init__(self, targets):
+        super().__init__()
+        self.targets, self.calls = targets, 0
+
+    def forward(self, obs, last):
+        t = self.targets[min(self.calls, len(self.targets) - 1)]
+        self.calls += 1
+        return torch.as_tensor(t, dtype=torch.float32).unsqueeze(0)
+
+
+def test_online_keypose_update_rule():
+    pol = build_policy("bikc", "transfer_cube", "state", _normalizer("transfer_cube"), P, "cpu")
+    targets = [np.full(14, 0.5), np.full(14, -0.5), np.zeros(14)]
+    pol.predictor = _ScriptedPredictor(targets)
+    pol.reset()
+    eps = P.policy.keypose_threshold
+    far = {"qpos": np.zeros(14), "object_poses": np.zeros(7)}
+    pol.predict_action_chunk(far)  # reset: last = q, first target predicted
+    assert np.allclose(pol.last_keypose, 0) and np.allclose(pol.target_keypose, 0.5)
+    pol.predict_action_chunk(far)  # ||q - target|| = 0.5 sqrt(14) > eps: keep the target
+    assert pol.predictor.calls == 1
+    near = {"qpos": np.full(14, 0.5) + eps / 20, "object_poses": np.zeros(7)}  # deviation eps*sqrt(14)/20 < eps
+    pol.predict_action_chunk(near)
+    assert pol.predictor.calls == 2 and np.allclose(pol.last_keypose, 0.5) and np.allclose(pol.target_keypose, -0.5)
+    assert [round(e.deviation, 6) for e in pol.keypose_events][1] == pytest.approx(eps * np.sqrt(14) / 20, rel=1e-5)
+
+
+def test_select_action_executes_action_horizon_per_chunk():
+    pol = build_policy("cp", "transfer_cube", "state", _normalizer("transfer_cube"), P, "cpu")
+    pol.reset()
+    obs = {"qpos": np.zeros(14), "object_poses": np.zeros(7)}
+    for _ in range(3 * P.policy.action_horizon):
+        assert pol.select_action(obs).shape == (14,)
+    assert len(pol.latencies_ms) == 3
+
+
+def test_obs_keys_and_bad_names():
+    assert obs_keys_for("state") == ("qpos", "object_poses")
+    assert obs_keys_for("image", "angle") == ("qpos", "images/angle")
+    with pytest.raises(ValueError, match="state, image"):
+        obs_keys_for("depth")
+    with pytest.raises(ValueError, match="bikc, cp, dp"):
+        build_policy("act", "transfer_cube", "state", _normalizer("transfer_cube"), P)
