@@ -8,3 +8,6 @@ from .core import CheckFailed, CheckResult, compare, run_check  # noqa: F401
 from .nb01 import *  # noqa: F401,F403
 from .nb02 import *  # noqa: F401,F403
 from .nb03 import *  # noqa: F401,F403
+from .nb04 import *  # noqa: F401,F403
+from .nb05 import *  # noqa: F401,F403
+from .nb06 import *  # noqa: F401,F403

@@ -1,0 +1,7 @@
+"""Checkers for notebook 05."""
+
+from __future__ import annotations
+
+from .core import run_check  # noqa: F401
+
+__all__: list[str] = []
