@@ -1,7 +1,125 @@
-"""Checkers for notebook 04."""
+"""Checkers for notebook 04 (the keypose predictor g_w(o, k_j) -> k_{j+1}, paper Sec. 4.1).
+
+The exercises take a :class:`~bikc_lite.policies.KeyposePredictor` as their first argument.
+The checkers build small seeded predictors of their own (smoke sizes, state observations),
+so they do not depend on the notebook's model, and hand back the learner's function (on a
+pass) or the reference (otherwise) with the exercise's own signature.
+"""
 
 from __future__ import annotations
 
-from .core import run_check  # noqa: F401
+import dataclasses
+import functools
+from typing import Callable
 
-__all__: list[str] = []
+import torch
+import torch.nn.functional as F
+
+from .core import run_check
+
+__all__ = ["check_memory_tokens", "check_predictor_forward", "check_keypose_loss",
+           "reference_memory_tokens", "reference_predictor_forward", "reference_keypose_loss"]
+
+
+def adapted_check(name: str, fn: Callable, reference: Callable, inputs: dict, *, atol: float = 1e-6,
+                  rtol: float = 1e-5, output=None, **kw) -> Callable:
+    """Run :func:`~bikc_lite.checks.core.run_check` on named cases, keep the exercise's signature.
+
+    ``inputs``: {case label: (args, kwargs)} passed to ``fn`` and ``reference``; the label
+    is what a failure message shows (not the model's long repr). ``output`` maps a result
+    to what is compared (default: as is). The cases run under ``torch.no_grad()``; the
+    function handed back is the one given, untouched.
+    """
+    conv = output or (lambda r: r)
+
+    def adapt(f):
+        def run(label):
+            with torch.no_grad():
+                return conv(f(*inputs[label][0], **inputs[label][1]))
+        return run
+
+    res = run_check(name, adapt(fn), adapt(reference), [((label,), {}) for label in inputs],
+                    atol=atol, rtol=rtol, **kw)
+    chosen = fn if res.check.passed else reference
+
+    @functools.wraps(chosen)
+    def wrapper(*a, **k):
+        return chosen(*a, **k)
+
+    wrapper.check = res.check
+    return wrapper
+
+
+# --------------------------------------------------------------------------- references
+
+def reference_memory_tokens(model, obs: dict, last_keypose: torch.Tensor) -> torch.Tensor:
+    """Memory ``(B, n + 2, d)`` of a state-observation predictor: [obs tokens, joints, last keypose].
+
+    obs: ``qpos (B, 14)``, ``object_poses (B, D_obj)``; state = [qpos, object_poses] ->
+    Linear(D, n*d) -> n tokens of size d; each token type adds its type embedding (0, 1, 2).
+    """
+    return model.memory(obs, last_keypose)
+
+
+def reference_predictor_forward(model, obs: dict, last_keypose: torch.Tensor):
+    """``(k_hat (B, 14), attention (B, layers, M))``: one learned query through the decoder layers."""
+    return model(obs, last_keypose, return_attention=True)
+
+
+def reference_keypose_loss(model, batch: dict) -> torch.Tensor:
+    """Eq. keypose_loss on normalized keyposes, averaged over the batch and the 14 dimensions."""
+    return F.mse_loss(model(batch["obs"], batch["last_keypose"]), batch["target_keypose"])
+
+
+# --------------------------------------------------------------------------- cases
+
+def _predictors():
+    """Two small seeded state predictors (Transfer: 1 layer, 2 obs tokens; Insertion: 2 layers, 3 tokens)."""
+    from ..config import get_preset
+    from ..policies import KeyposePredictor
+
+    smoke = get_preset("smoke")
+    two = smoke.replace(policy=dataclasses.replace(smoke.policy, predictor_layers=2, state_tokens=3))
+    out = {}
+    with torch.random.fork_rng():
+        for seed, (task, preset) in enumerate((("transfer_cube", smoke), ("insertion", two))):
+            torch.manual_seed(100 + seed)
+            m = KeyposePredictor(task, "state", preset).eval()
+            with torch.no_grad():  # visible type embeddings, so forgetting one shows
+                m.type_emb.weight.mul_(10)
+            out[task] = m
+    return out
+
+
+def _inputs(models, batch_sizes=(3, 1)):
+    from ..policies import state_dim_for
+
+    g = torch.Generator().manual_seed(5)
+    cases = {}
+    for task, m in models.items():
+        for b in batch_sizes:
+            obs = {"qpos": torch.randn(b, 14, generator=g),
+                   "object_poses": torch.randn(b, state_dim_for(task) - 14, generator=g)}
+            cases[f"{task} predictor ({len(m.layers)} layer(s)), batch {b}"] = (
+                (m, obs, torch.randn(b, 14, generator=g)), {})
+    return cases
+
+
+def check_memory_tokens(fn: Callable, **kw) -> Callable:
+    """Exercise: ``memory_tokens(model, obs, last_keypose) -> (B, n + 2, d)`` (state observations)."""
+    return adapted_check("memory_tokens", fn, reference_memory_tokens, _inputs(_predictors()), **kw)
+
+
+def check_predictor_forward(fn: Callable, **kw) -> Callable:
+    """Exercise: ``predictor_forward(model, obs, last_keypose) -> (k_hat (B, 14), attention (B, L, M))``."""
+    return adapted_check("predictor_forward", fn, reference_predictor_forward, _inputs(_predictors()), **kw)
+
+
+def check_keypose_loss(fn: Callable, **kw) -> Callable:
+    """Exercise: ``keypose_loss(model, batch) -> scalar`` (MSE on normalized keyposes)."""
+    g = torch.Generator().manual_seed(9)
+    cases = {}
+    for label, ((m, obs, last), _) in _inputs(_predictors(), batch_sizes=(4,)).items():
+        batch = {"obs": obs, "last_keypose": last, "target_keypose": torch.rand(4, 14, generator=g) * 2 - 1}
+        cases[label] = ((m, batch), {})
+    return adapted_check("keypose_loss", fn, reference_keypose_loss, cases, **kw)

@@ -1,7 +1,100 @@
-"""Checkers for notebook 05."""
+"""Checkers for notebook 05 (the keypose-conditioned trajectory generator, paper Sec. 4.2-4.3).
+
+Exercises: FiLM (a feature-wise scale and bias from the condition vector) and the
+keypose-conditioned consistency-training loss of a T_traj batch. The checkers build small
+seeded modules of their own (smoke sizes) and hand back the learner's function on a pass,
+the reference otherwise, with the exercise's signature.
+"""
 
 from __future__ import annotations
 
-from .core import run_check  # noqa: F401
+from typing import Callable
 
-__all__: list[str] = []
+import torch
+
+from .nb04 import adapted_check
+
+__all__ = ["check_film", "check_keypose_ct_loss", "reference_film", "reference_keypose_ct_loss"]
+
+
+def reference_film(x: torch.Tensor, cond: torch.Tensor, proj) -> torch.Tensor:
+    """FiLM: ``proj(cond) (B, 2C)`` splits into scale and bias ``(B, C)``; y = scale * x + bias over ``(B, C, H)``."""
+    scale, bias = proj(cond).unsqueeze(-1).chunk(2, dim=1)
+    return scale * x + bias
+
+
+def reference_keypose_ct_loss(generator, batch: dict, step: int, total_steps: int, rng: torch.Generator):
+    """Eq. traj_loss for one T_traj batch: ``(loss, CTLossInfo)`` from :func:`bikc_lite.consistency.ct_loss`.
+
+    The condition is [observation features, keypose embedding] ``(B, C)``; the UNet adds
+    the noise-level embedding itself. The data are the normalized action chunks ``(B, H, 14)``.
+    """
+    from ..consistency import ct_loss
+
+    cond = torch.cat([generator.encoder(batch["obs"]), generator.keypose_mlp(batch["target_keypose"])], dim=1)
+    return ct_loss(generator.unet, batch["action"], cond, step, total_steps, generator.preset.consistency,
+                   generator=rng)
+
+
+def check_film(fn: Callable, **kw) -> Callable:
+    """Exercise: ``film(x (B, C, H), cond (B, D), proj) -> (B, C, H)``."""
+    from ..nets import FiLM
+
+    g = torch.Generator().manual_seed(3)
+    cases = {}
+    with torch.random.fork_rng():
+        torch.manual_seed(30)
+        for b, c, h, d in ((2, 4, 8, 6), (1, 16, 16, 10), (3, 3, 5, 2)):
+            f = FiLM(d, c)
+            with torch.no_grad():  # a bias far from zero, so scale and bias cannot be confused
+                f.proj[1].bias[c:].add_(1.5)
+            cases[f"x {(b, c, h)}, cond {(b, d)}"] = (
+                (torch.randn(b, c, h, generator=g), torch.randn(b, d, generator=g), f.proj), {})
+    return adapted_check("film", fn, reference_film, cases, **kw)
+
+
+def check_keypose_ct_loss(fn: Callable, **kw) -> Callable:
+    """Exercise: ``keypose_ct_loss(generator, batch, step, total_steps, rng) -> (loss, info)``.
+
+    Each case calls the function with a fresh ``torch.Generator`` seeded the same for the
+    learner and the reference; the loss and ``info.n_points`` (N(k)) are compared.
+    """
+    from ..config import get_preset
+    from ..policies import TrajectoryGenerator, state_dim_for
+
+    preset = get_preset("smoke")
+    pc = preset.policy
+    with torch.random.fork_rng():
+        torch.manual_seed(50)
+        gen = TrajectoryGenerator("bikc", "transfer_cube", "state", preset)
+    g = torch.Generator().manual_seed(4)
+    inputs = {}
+    for b, step, total in ((4, 0, 50), (2, 25, 50), (3, 49, 50), (4, 7, 8)):
+        batch = {"obs": {"qpos": torch.randn(b, pc.obs_horizon, 14, generator=g),
+                         "object_poses": torch.randn(b, pc.obs_horizon, state_dim_for("transfer_cube") - 14,
+                                                     generator=g)},
+                 "target_keypose": torch.rand(b, 14, generator=g) * 2 - 1,
+                 "action": torch.rand(b, pc.horizon, 14, generator=g) * 2 - 1}
+        inputs[f"batch {b}, step {step} of {total}"] = (gen, batch, step, total)
+
+    def call(f):
+        def run(label):
+            gen_, batch, step, total = inputs[label]
+            out = f(gen_, batch, step, total, torch.Generator().manual_seed(1000 + step))
+            if isinstance(out, tuple) and len(out) == 2:
+                return out[0], getattr(out[1], "n_points", out[1])
+            return out
+        return run
+
+    cases = {label: ((label,), {}) for label in inputs}
+    res = adapted_check("keypose_ct_loss", call(fn), call(reference_keypose_ct_loss), cases,
+                        atol=1e-6, rtol=1e-4, **kw)
+    chosen = fn if res.check.passed else reference_keypose_ct_loss
+
+    def wrapper(*a, **k):
+        return chosen(*a, **k)
+
+    wrapper.__name__ = getattr(chosen, "__name__", "keypose_ct_loss")
+    wrapper.__doc__ = chosen.__doc__
+    wrapper.check = res.check
+    return wrapper

@@ -1,0 +1,127 @@
+"""Checkers of notebooks 04 and 05: each accepts the reference, rejects a broken version, falls back."""
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from bikc_lite import checks
+from bikc_lite import consistency as cm
+from bikc_lite.config import get_preset
+from bikc_lite.nets import FiLM
+from bikc_lite.policies import KeyposePredictor, TrajectoryGenerator
+
+
+def memory_without_type_embeddings(model, obs, last):
+    d = model.cfg.predictor_dim
+    state = torch.cat([obs["qpos"], obs["object_poses"]], dim=-1)
+    tok = model.obs_tokens(state).view(state.shape[0], -1, d)
+    return torch.cat([tok, model.qpos_token(obs["qpos"]).unsqueeze(1),
+                      model.keypose_token(last).unsqueeze(1)], dim=1)
+
+
+def forward_without_carrying_the_query(model, obs, last):
+    mem = model.memory(obs, last)
+    q0 = model.query.expand(mem.shape[0], -1, -1)
+    weights, q = [], q0
+    for layer in model.layers:
+        q, w = layer(q0, mem)  # every layer restarts from the raw query
+        weights.append(w[:, 0])
+    return model.head(q[:, 0]), torch.stack(weights, dim=1)
+
+
+def loss_summed_over_dimensions(model, batch):
+    return ((model(batch["obs"], batch["last_keypose"]) - batch["target_keypose"]) ** 2).sum(1).mean()
+
+
+def film_one_plus_scale(x, cond, proj):
+    scale, bias = proj(cond).unsqueeze(-1).chunk(2, dim=1)
+    return (1 + scale) * x + bias
+
+
+def ct_loss_with_steps_reversed(gen, batch, step, total, rng):
+    cond = gen.condition(batch["obs"], batch["target_keypose"])
+    return cm.ct_loss(gen.unet, batch["action"], cond, total - 1 - step, total, gen.preset.consistency, generator=rng)
+
+
+def ct_loss_without_keypose(gen, batch, step, total, rng):
+    return cm.ct_loss(gen.unet, batch["action"], gen.encoder(batch["obs"]), step, total,
+                      gen.preset.consistency, generator=rng)
+
+
+CASES = [
+    (checks.check_memory_tokens, checks.reference_memory_tokens, memory_without_type_embeddings),
+    (checks.check_predictor_forward, checks.reference_predictor_forward, forward_without_carrying_the_query),
+    (checks.check_keypose_loss, checks.reference_keypose_loss, loss_summed_over_dimensions),
+    (checks.check_film, checks.reference_film, film_one_plus_scale),
+    (checks.check_keypose_ct_loss, checks.reference_keypose_ct_loss, ct_loss_with_steps_reversed),
+    (checks.check_keypose_ct_loss, checks.reference_keypose_ct_loss, ct_loss_without_keypose),  # crashes
+]
+
+
+@pytest.mark.parametrize("checker,reference,broken", CASES, ids=lambda f: getattr(f, "__name__", "?"))
+def test_checker_pass_fail_unsolved(checker, reference, broken, capsys):
+    ok = checker(reference)
+    assert ok.check.status == "pass" and "PASS" in capsys.readouterr().out
+    bad = checker(broken)
+    assert bad.check.status == "fail" and "FAILED" in capsys.readouterr().out
+
+    def stub(*args, **kwargs):
+        raise NotImplementedError
+
+    fallback = checker(stub)
+    assert fallback.check.status == "unsolved" and "REFERENCE" in capsys.readouterr().out
+    with pytest.raises(checks.CheckFailed):
+        checker(stub, strict=True)
+
+
+def _stub(*a, **k):
+    raise NotImplementedError
+
+
+P = get_preset("smoke")
+
+
+def _predictor_inputs(b=3):
+    torch.manual_seed(0)
+    m = KeyposePredictor("transfer_cube", "state", P)
+    return m, {"qpos": torch.randn(b, 14), "object_poses": torch.randn(b, 7)}, torch.randn(b, 14)
+
+
+def test_fallbacks_keep_the_exercise_signature_and_return_reference_values():
+    m, obs, last = _predictor_inputs()
+    assert torch.equal(checks.check_memory_tokens(_stub)(m, obs, last), m.memory(obs, last))
+    out, att = checks.check_predictor_forward(_stub)(m, obs, last)
+    ref_out, ref_att = m(obs, last, return_attention=True)
+    assert torch.equal(out, ref_out) and torch.equal(att, ref_att)
+    f = FiLM(5, 3)
+    x, c = torch.randn(2, 3, 4), torch.randn(2, 5)
+    assert torch.allclose(checks.check_film(_stub)(x, c, f.proj), f(x, c))
+    gen = TrajectoryGenerator("bikc", "transfer_cube", "state", P)
+    batch = {"obs": {"qpos": torch.randn(2, 2, 14), "object_poses": torch.randn(2, 2, 7)},
+             "target_keypose": torch.randn(2, 14), "action": torch.rand(2, 16, 14) * 2 - 1}
+    loss, info = checks.check_keypose_ct_loss(_stub)(gen, batch, 3, 10, torch.Generator().manual_seed(1))
+    ref, ref_info = gen.loss(batch, 3, 10, generator=torch.Generator().manual_seed(1))
+    assert torch.allclose(loss, ref) and info.n_points == ref_info["n_points"]
+
+
+def test_the_loss_handed_back_keeps_gradients():
+    m, obs, last = _predictor_inputs(4)
+    batch = {"obs": obs, "last_keypose": last, "target_keypose": torch.zeros(4, 14)}
+    for fn in (checks.check_keypose_loss(checks.reference_keypose_loss), checks.check_keypose_loss(_stub)):
+        loss = fn(m, batch)
+        assert loss.requires_grad
+        assert torch.allclose(loss, F.mse_loss(m(obs, last), batch["target_keypose"]))
+
+
+def test_reference_film_is_the_module():
+    f = FiLM(4, 6)
+    x, c = torch.randn(3, 6, 8), torch.randn(3, 4)
+    assert torch.allclose(checks.reference_film(x, c, f.proj), f(x, c))
+
+
+def test_a_passing_solution_is_the_one_handed_back(capsys):
+    def mine(x, cond, proj):
+        s, b = proj(cond)[:, :, None].chunk(2, dim=1)
+        return x * s + b
+
+    assert checks.check_film(mine).__wrapped__ is mine
