@@ -103,6 +103,8 @@ def load_or_train(task: str, kind: str, demos, preset: Preset | None = None, *, 
             return policy, report, f"loaded {kind} ({preset.name} preset) from {folder}"
     # never write into a folder that holds anything (another preset's policy, or a run in progress)
     out = main if not main.exists() or not any(main.iterdir()) else alt
+    print(f"no {preset.name} checkpoint of {kind} for {task} in {main}: training one "
+          f"({preset.train.generator_steps} generator steps) ...", flush=True)
     t0 = time.perf_counter()
     policy, report = train_policy(task, kind, demos, out, preset=preset, obs=obs, seed=seed,
                                   progress=progress, overwrite=out == alt, device="cpu")
