@@ -188,6 +188,10 @@ class TrainConfig:
     """Validation batches per evaluation (fixed windows)."""
     checkpoint_every: int = 5000
     """Steps between resumable checkpoints."""
+    ema_power: float = 0.75
+    """Weights used for inference are an EMA with decay 1 - (1 + step)^-ema_power (Diffusion Policy's EMAModel; 0 = no EMA)."""
+    ema_max_decay: float = 0.9999
+    """Upper bound of the EMA decay."""
 
 
 @dataclass(frozen=True)
@@ -235,15 +239,14 @@ def _smoke() -> Preset:
 
 
 def _lesson() -> Preset:
-    # NOTE(bikc): lesson-sized policies (UNet 32-64-128, a 2-layer d=128 predictor, a few thousand
-    # steps at lr 1e-3) so that training fits minutes on a 2-core CPU; the paper trains 500 epochs.
+    # NOTE(bikc): lesson policies are CPU-sized (UNet 32-64-128, 2-layer d=128 predictor, 5000 steps at lr 1e-3); the paper trains 500 epochs at lr 1e-4.
     return Preset(
         name="lesson",
         policy=PolicyConfig(down_dims=(32, 64, 128), noise_emb_dim=64, keypose_hidden=128, keypose_emb_dim=64,
                             state_feat_dim=64, image_feat_dim=64, resnet_widths=(16, 32, 64, 128),
                             image_size=(96, 128), predictor_dim=128, predictor_heads=4, predictor_layers=2,
                             predictor_ffn=256, predictor_dropout=0.0, state_tokens=4),
-        train=TrainConfig(batch_size=64, lr=1e-3, warmup_steps=200, generator_steps=4000, predictor_steps=2000,
+        train=TrainConfig(batch_size=64, lr=1e-3, warmup_steps=200, generator_steps=5000, predictor_steps=3000,
                           val_every=500, val_batches=4, checkpoint_every=1000),
     )
 

@@ -95,11 +95,11 @@ def pseudo_huber(x: torch.Tensor, y: torch.Tensor, c: float) -> torch.Tensor:
     """Pseudo-Huber distance per sample: sqrt(||x - y||_2^2 + c^2) - c, shape ``(B,)``.
 
     ``x`` and ``y`` are ``(B, ...)``; the norm runs over all non-batch elements.
-    NOTE(bikc): applied to the per-sample vector as the paper's formula and iCT state, not
-    per element as much public code does; the two differ (per element it is a sum of
-    scalar Huber terms). c = 0.00054*sqrt(dim) (iCT) rather than the paper's fixed 0.0064,
-    so that c scales with the sample size (224 action elements give 0.0081, as the
-    official code computes).
+    NOTE(bikc): c = 0.00054*sqrt(dim) (iCT; 0.0081 for 16x14 chunks, as the official code) instead of the paper's 0.0064.
+
+    The distance is applied to the per-sample vector, as the paper's formula and iCT state,
+    not per element as much public code does; the two differ (per element it is a sum of
+    scalar Huber terms).
     """
     diff = (x - y).flatten(1)
     return torch.sqrt(diff.pow(2).sum(dim=1) + c * c) - c
@@ -119,6 +119,7 @@ def denoise(net: Network, x: torch.Tensor, sigma: torch.Tensor, cond=None,
     if sigma.dim() == 0:
         sigma = sigma.expand(x.shape[0])
     c_skip, c_out, c_in = scalings(sigma, cfg.sigma_data, cfg.sigma_min)
+    # NOTE(bikc): the paper does not say how sigma enters the network; 250 ln(sigma) as in iCT and the official code.
     noise = cfg.noise_input_scale * torch.log(sigma)
     out = net(_bcast(c_in, x) * x, noise, cond)
     return _bcast(c_skip, x) * x + _bcast(c_out, x) * out

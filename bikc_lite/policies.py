@@ -85,10 +85,10 @@ class ObservationEncoder(nn.Module):
         self.obs_mode, self.cfg, self.history = obs_mode, cfg, history
         self.image_key = f"images/{cfg.camera}"
         if obs_mode == "state":
-            # NOTE(bikc): the paper observes a top-camera image plus joints; the lesson default is the
-            # simulator state (joints + object poses), which trains in minutes on a CPU.
+            # NOTE(bikc): the paper observes a top-camera image plus joints; the lesson default is the simulator state (joints + object poses).
             self.net = StateEncoder(state_dim_for(task), history, cfg.state_feat_dim)
         else:
+            # NOTE(bikc): images are resized to policy.image_size with no random crop (the paper crops 240x320 to 220x300).
             self.net = ImageEncoder(history, cfg.image_feat_dim, QPOS_DIM, cfg.resnet_widths)
         self.out_dim = self.net.out_dim
 
@@ -296,6 +296,7 @@ class Policy:
     def reset(self, seed: int | None = None) -> None:
         """Forget the observation history, the queued actions and the keypose targets."""
         self._history: list[dict] = []
+        self._last_obs: dict | None = None
         self._queue: list[np.ndarray] = []
         self._step = 0
         self.last_keypose: np.ndarray | None = None
@@ -323,9 +324,15 @@ class Policy:
         return {k: torch.stack([it[k] for it in items]).unsqueeze(0).to(self.device) for k in items[0]}
 
     # -- acting -----------------------------------------------------------------------
+    def observe(self, obs: dict) -> None:
+        """Push one raw observation into the H_o-step history (called at every control step)."""
+        self._history.append(self._tensor_obs(obs))
+        self._history = self._history[-self.preset.policy.obs_horizon:]
+        self._last_obs = obs
+
     @torch.no_grad()
-    def predict_action_chunk(self, obs: dict) -> np.ndarray:
-        """Push ``obs`` into the history and return a new raw action chunk ``(H, 14)``.
+    def predict_action_chunk(self, obs: dict | None = None) -> np.ndarray:
+        """A new raw action chunk ``(H, 14)`` from the history (``obs``, if given, is pushed first).
 
         BiKC first updates its target keypose: at the first call the last keypose is the
         current joint state and the predictor gives the first target; later, when
@@ -333,10 +340,12 @@ class Policy:
         last keypose and the predictor gives the next one.
         """
         t0 = time.perf_counter()
-        cur = self._tensor_obs(obs)
-        self._history.append(cur)
+        if obs is not None:
+            self.observe(obs)
+        if not self._history:
+            raise ValueError("predict_action_chunk needs an observation first")
+        obs, cur = self._last_obs, self._history[-1]
         h = self.preset.policy.obs_horizon
-        self._history = self._history[-h:]
         hist = [self._history[0]] * (h - len(self._history)) + self._history
         target = None
         if self.kind == "bikc":
@@ -365,9 +374,13 @@ class Policy:
         self.keypose_events.append(KeyposeEvent(self._step, self.target_keypose.copy(), deviation))
 
     def select_action(self, obs: dict) -> np.ndarray:
-        """The next raw action ``(14,)``; generates a new chunk every ``action_horizon`` steps."""
+        """The next raw action ``(14,)``; generates a new chunk every ``action_horizon`` steps.
+
+        Every observation enters the history, so the generator sees o_{t-1}, o_t as in training.
+        """
+        self.observe(obs)
         if not self._queue:
-            chunk = self.predict_action_chunk(obs)
+            chunk = self.predict_action_chunk()
             self._queue = list(chunk[: self.preset.policy.action_horizon])
         self._step += 1
         return self._queue.pop(0)

@@ -225,6 +225,7 @@ def ct_sigmas(k: int, cfg: ConsistencyConfig = ConsistencyConfig()) -> list[floa
     if k == 1:
         return [cfg.sigma_max]
     if k == 2:
+        # NOTE(bikc): the paper samples in one step only; two-step sampling re-noises to 0.821 (iCT's choice).
         return [cfg.sigma_max, cfg.two_step_sigma]
     grid = cm.karras_sigmas(k + 1, cfg.sigma_min, cfg.sigma_max, cfg.rho).tolist()[::-1]
     return grid[:k]

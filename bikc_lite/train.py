@@ -49,29 +49,37 @@ def _fixed_batches(dataset, n_batches: int, batch_size: int, seed: int):
 
 
 def fit(model: torch.nn.Module, loss_fn, train_set, val_batches, *, steps: int, preset: Preset,
-        device: str, seed: int, name: str, out: Path | None = None, progress: bool = True) -> dict:
+        device: str, seed: int, name: str, out: Path | None = None, progress: bool = True,
+        val_metric=None) -> dict:
     """Train ``model`` for ``steps`` steps of ``loss_fn(model, batch, step, steps)``.
 
-    Returns {"losses": per-step list (every step), "val": [(step, loss)], "seconds",
-    "steps_per_second"}. With ``out``, a resumable checkpoint ``resume_<name>.pt`` is
-    written every ``train.checkpoint_every`` steps and picked up when it exists.
+    Returns {"losses": per-step list (every step), "val": [(step, loss)], "val_metric":
+    [(step, value)], "seconds", "steps_per_second"}. ``val_metric(model, batches)`` is an
+    extra held-out measure (e.g. the action error of sampled chunks, which unlike the CT
+    loss is comparable across curriculum stages). With ``out``, a resumable checkpoint
+    ``resume_<name>.pt`` is written every ``train.checkpoint_every`` steps and picked up
+    when it exists.
     """
     tc = preset.train
     g = torch.Generator().manual_seed(seed)
     loader = DataLoader(train_set, batch_size=tc.batch_size, shuffle=True, drop_last=len(train_set) > tc.batch_size,
                         generator=g, num_workers=0)
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
-    start, losses, val = 0, [], []
+    start, losses, val, metric = 0, [], [], []
     resume = out / f"resume_{name}.pt" if out is not None else None
     if resume is not None and resume.is_file():
         state = torch.load(resume, map_location=device, weights_only=False)
         if state.get("steps") == steps:
             model.load_state_dict(state["model"])
             opt.load_state_dict(state["opt"])
-            start, losses, val = state["step"], state["losses"], state["val"]
+            start, losses, val, metric = state["step"], state["losses"], state["val"], state.get("metric", [])
             torch.set_rng_state(state["rng"])
             print(f"resuming {name} from step {start} ({resume})")
     model.to(device).train()
+    # NOTE(bikc): inference uses an EMA of the weights for every model (DP's EMAModel, power 0.75); CT's target stays theta- = theta (mu = 0).
+    ema = EMA(model, tc.ema_power, tc.ema_max_decay) if tc.ema_power > 0 else None
+    if ema is not None and start > 0 and "ema" in state:
+        ema.shadow.load_state_dict(state["ema"])
     it = _forever(loader)
     bar = _bar(range(start, steps), f"train {name}", progress)
     t0 = time.perf_counter()
@@ -83,10 +91,15 @@ def fit(model: torch.nn.Module, loss_fn, train_set, val_batches, *, steps: int, 
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        if ema is not None:
+            ema.update(model, step)
         losses.append(loss.item())
         done = step + 1
         if val_batches and (done % tc.val_every == 0 or done == steps):
-            val.append((done, evaluate_loss(model, loss_fn, val_batches, device, done, steps)))
+            scored = ema.shadow if ema is not None else model
+            val.append((done, evaluate_loss(scored, loss_fn, val_batches, device, done, steps)))
+            if val_metric is not None:
+                metric.append((done, float(val_metric(scored, val_batches))))
         if progress and step % 20 == 0:
             rate = (step - start + 1) / max(1e-9, time.perf_counter() - t0)
             bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}", **({"val": f"{val[-1][1]:.4f}"} if val else {}),
@@ -94,14 +107,44 @@ def fit(model: torch.nn.Module, loss_fn, train_set, val_batches, *, steps: int, 
         if resume is not None and done % tc.checkpoint_every == 0 and done < steps:
             with atomic_path(resume) as tmp:
                 torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": done, "steps": steps,
-                            "losses": losses, "val": val, "rng": torch.get_rng_state()}, tmp)
+                            **({"ema": ema.shadow.state_dict()} if ema is not None else {}),
+                            "losses": losses, "val": val, "metric": metric, "rng": torch.get_rng_state()}, tmp)
     seconds = time.perf_counter() - t0
+    if ema is not None:  # inference uses the averaged weights
+        model.load_state_dict(ema.shadow.state_dict())
     model.eval()
     if resume is not None and resume.is_file():
         resume.unlink()
     ran = steps - start
-    return {"losses": losses, "val": val, "seconds": seconds,
+    return {"losses": losses, "val": val, "val_metric": metric, "seconds": seconds,
             "steps_per_second": ran / seconds if seconds > 0 else float("nan")}
+
+
+class EMA:
+    """Exponential moving average of a model's weights, Diffusion Policy's schedule.
+
+    decay_k = min(max_decay, 1 - (1 + k)^-power): 0 at the first step, then rising
+    (power 0.75: 0.99 by about step 460, 0.999 by about step 10^4). Buffers are copied.
+    """
+
+    def __init__(self, model: torch.nn.Module, power: float = 0.75, max_decay: float = 0.9999):
+        import copy
+
+        self.power, self.max_decay = power, max_decay
+        self.shadow = copy.deepcopy(model).eval()
+        for p in self.shadow.parameters():
+            p.requires_grad_(False)
+
+    def decay(self, step: int) -> float:
+        return min(self.max_decay, 1.0 - (1.0 + step) ** -self.power)
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module, step: int) -> None:
+        d = self.decay(step)
+        for s, p in zip(self.shadow.parameters(), model.parameters()):
+            s.mul_(d).add_(p.detach(), alpha=1.0 - d)
+        for s, b in zip(self.shadow.buffers(), model.buffers()):
+            s.copy_(b)
 
 
 @torch.no_grad()
@@ -136,19 +179,21 @@ def _bar(it, desc, enabled):
 # --------------------------------------------------------------------------- offline metrics
 
 @torch.no_grad()
-def offline_action_error(policy: Policy, batches) -> dict:
+def offline_action_error(policy: Policy, batches, generator=None) -> dict:
     """Error of one sampled chunk per held-out window: normalized MSE and mean |error| in raw units.
 
-    BiKC gets the true target keypose (the predictor is checked separately).
+    BiKC gets the true target keypose (the predictor is checked separately). ``generator``
+    overrides ``policy.generator`` (e.g. its EMA copy during training).
     """
     if not batches:
         return {}
+    gen_model = generator if generator is not None else policy.generator
     norm = policy.normalizer
     mse, mae, first = [], [], []
     g = torch.Generator().manual_seed(0)
     for b in batches:
         b = _to(b, policy.device)
-        pred = policy.generator.sample(b["obs"], b.get("target_keypose"), generator=g)
+        pred = gen_model.sample(b["obs"], b.get("target_keypose"), generator=g)
         mse.append(((pred - b["action"]) ** 2).mean().item())
         raw_p = norm.unnormalize("action", pred.cpu().double().numpy())
         raw_t = norm.unnormalize("action", b["action"].cpu().double().numpy())
@@ -216,7 +261,8 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
         report["offline"] = offline_keypose_error(policy, kp_val)
     gsteps = steps or tc.generator_steps
     r = fit(policy.generator, lambda m, b, s, n: m.loss(b, s, n)[0], traj_tr, traj_val, steps=gsteps,
-            preset=preset, device=device, seed=seed, name="generator", out=out, progress=progress)
+            preset=preset, device=device, seed=seed, name="generator", out=out, progress=progress,
+            val_metric=lambda m, batches: offline_action_error(policy, batches, m)["action_mse_normalized"])
     report["generator"] = _summary(r)
     report.setdefault("offline", {}).update(offline_action_error(policy, traj_val))
     report["wall_seconds"] = round(time.perf_counter() - t_all, 1)
@@ -230,7 +276,8 @@ def _summary(r: dict) -> dict:
     losses = r["losses"]
     tail = losses[-max(1, min(100, len(losses) // 10)):]
     return {"steps": len(losses), "final_loss": float(np.mean(tail)), "val": r["val"],
-            "final_val_loss": r["val"][-1][1] if r["val"] else None, "seconds": round(r["seconds"], 1),
+            "final_val_loss": r["val"][-1][1] if r["val"] else None,
+            "val_action_mse": r.get("val_metric", []), "seconds": round(r["seconds"], 1),
             "steps_per_second": round(r["steps_per_second"], 2),
             "loss_curve": [float(np.mean(losses[i:i + 50])) for i in range(0, len(losses), 50)]}
 
