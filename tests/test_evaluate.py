@@ -1,0 +1,108 @@
+"""Closed-loop evaluation: the stage arithmetic, an oracle replay, the command's schema and refusals."""
+
+import json
+
+import numpy as np
+import pytest
+
+from bikc_lite.__main__ import main as cli
+from bikc_lite.config import get_preset
+from bikc_lite.data import read_episode
+from bikc_lite.evaluate import evaluate_policy, stage_rates
+from bikc_lite.sim import STAGE_NAMES, STAGE_REWARDS
+from bikc_lite.sim.scripted import ensure_demos
+
+NAMES = ("a", "b", "c")
+
+
+def test_stage_rates_hand_computed():
+    # levels 1, 2, 4; episodes' max rewards: 0, 1, 2, 2, 4 -> reached a: 4, b: 3, c: 1 of 5
+    cond, cum, overall = stage_rates([0, 1, 2, 2, 4], (1, 2, 4), NAMES)
+    assert cond == pytest.approx({"a": 4 / 5, "b": 3 / 4, "c": 1 / 3})
+    assert cum == pytest.approx({"a": 4 / 5, "b": 3 / 5, "c": 1 / 5})
+    assert overall == pytest.approx(1 / 5) == pytest.approx(np.prod(list(cond.values())))
+
+
+def test_stage_rates_zero_attempts():
+    cond, cum, overall = stage_rates([0, 0, 1], (1, 2, 4), NAMES)
+    assert cond == {"a": pytest.approx(1 / 3), "b": 0.0, "c": None}  # nobody attempted stage c
+    assert cum == {"a": pytest.approx(1 / 3), "b": 0.0, "c": 0.0} and overall == 0.0
+    with pytest.raises(ValueError, match="no episodes"):
+        stage_rates([], (1, 2, 4), NAMES)
+
+
+class ReplayPolicy:
+    """The 'oracle': replays a recorded demo's actions open loop."""
+
+    obs_mode, kind, device = "state", "replay", "cpu"
+
+    def __init__(self, actions):
+        self.actions = actions
+
+    def reset(self, seed=None):
+        self.t = 0
+        self.latencies_ms = []
+
+    def select_action(self, obs):
+        self.t += 1
+        return self.actions[min(self.t - 1, len(self.actions) - 1)]
+
+
+@pytest.fixture(scope="module")
+def transfer_demo(tmp_path_factory):
+    return ensure_demos("transfer_cube", 1, 7, tmp_path_factory.mktemp("demos") / "transfer_cube", progress=False)
+
+
+def test_oracle_replay_reaches_success(transfer_demo):
+    ep = read_episode(transfer_demo[0], images=False)
+    report, rollouts = evaluate_policy(ReplayPolicy(ep.action), "transfer_cube", 1, seed=ep.seed,
+                                       steps=len(ep.action), progress=False)
+    assert report["overall_success"] == 1.0 and report["max_reward_per_episode"] == [4]
+    assert report["stage_names"] == list(STAGE_NAMES["transfer_cube"])
+    assert rollouts[0].rewards == ep.rewards.tolist()  # the same physics as the recording
+    # on a seed whose cube lies 8+ cm away the blind replay must not succeed
+    from bikc_lite.sim import sample_object_poses
+
+    here = sample_object_poses("transfer_cube", ep.seed)[:2]
+    far = next(s for s in range(100, 10_000)
+               if np.linalg.norm(sample_object_poses("transfer_cube", s)[:2] - here) > 0.08)
+    other, _ = evaluate_policy(ReplayPolicy(ep.action), "transfer_cube", 1, seed=far,
+                               steps=len(ep.action), progress=False)
+    assert other["overall_success"] == 0.0
+
+
+@pytest.fixture(scope="module")
+def smoke_checkpoint(transfer_demo, tmp_path_factory):
+    from bikc_lite.train import train_policy
+
+    out = tmp_path_factory.mktemp("ck") / "bikc"
+    more = ensure_demos("transfer_cube", 2, 7, transfer_demo[0].parent, progress=False)
+    train_policy("transfer_cube", "bikc", more[0].parent, out, preset=get_preset("smoke"), progress=False)
+    return out
+
+
+def test_eval_command_schema(smoke_checkpoint, tmp_path):
+    out = tmp_path / "ev.json"
+    rc = cli(["eval", "--task", "transfer_cube", "--checkpoint", str(smoke_checkpoint), "--episodes", "2",
+              "--steps", "24", "--json", str(out), "--no-progress"])
+    assert rc == 0
+    r = json.loads(out.read_text())
+    for key in ("task", "policy", "checkpoint", "episodes", "seed", "obs", "stage_names", "stage_success",
+                "stage_success_cumulative", "overall_success", "max_reward_per_episode", "latency_ms",
+                "duration_s", "mujoco_version", "torch_version", "device"):
+        assert key in r, key
+    assert r["policy"] == "bikc" and r["episodes"] == 2 and len(r["max_reward_per_episode"]) == 2
+    assert set(r["latency_ms"]) == {"mean", "p50", "p95"} and r["latency_ms"]["mean"] > 0
+    assert set(r["stage_success"]) == set(STAGE_NAMES["transfer_cube"])
+    assert r["chunks_per_episode"] == 24 / get_preset("smoke").policy.action_horizon
+
+
+def test_eval_refuses_wrong_task_and_demo_seeds(smoke_checkpoint, tmp_path, capsys):
+    out = tmp_path / "x.json"
+    assert cli(["eval", "--task", "insertion", "--checkpoint", str(smoke_checkpoint), "--episodes", "1",
+                "--json", str(out)]) == 2
+    assert "checkpoint is for task 'transfer_cube'" in capsys.readouterr().err
+    assert cli(["eval", "--task", "transfer_cube", "--checkpoint", str(smoke_checkpoint), "--episodes", "3",
+                "--seed", "6", "--json", str(out)]) == 2
+    assert "demonstration seeds" in capsys.readouterr().err
+    assert not out.exists()
