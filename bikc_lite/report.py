@@ -1,0 +1,345 @@
+"""The paper's Table 1 beside our own evaluation (notebook 06): tables, intervals, sentences, plots.
+
+- :data:`PAPER_TABLE1`: the paper's simulated per-sub-stage success rates (%), copied from
+  its Table 1, with ACT's column (which the paper copies from the ACT paper).
+- :func:`wilson_interval`: the 95% Wilson score interval of a success rate.
+- :func:`reached_counts`, :func:`overall_with_interval`, :func:`paper_overall`.
+- :func:`table1_rows` / :func:`table1_markdown`: per sub-stage success (conditional, as the
+  paper computes it, and cumulative), overall success with its interval and latency per
+  chunk, our numbers next to the paper's.
+- :func:`latency_ratio` and :func:`comparison_sentences`: sentences generated from the
+  measured numbers (nothing about our results is written in advance).
+- :func:`targets_over_time`, :func:`deviation_over_time`, :func:`plot_rollout_keyposes`:
+  BiKC's predicted target keyposes during a closed-loop rollout against the actual joints.
+
+``reports`` arguments are ``{task: {kind: report}}`` where each report is what
+:func:`bikc_lite.evaluate.evaluate_policy` returns (the ``eval --json`` schema): it needs
+``stage_names``, ``stage_rewards``, ``stage_success``, ``stage_success_cumulative``,
+``overall_success``, ``max_reward_per_episode``, ``episodes`` and ``latency_ms``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Mapping, Sequence
+
+import numpy as np
+
+PAPER_TABLE1 = {
+    "transfer_cube": {"ACT": (97, 90, 86), "DP": (96, 96, 96), "CP": (96, 93, 93), "BiKC": (96, 95, 95)},
+    "insertion": {"ACT": (93, 90, 32), "DP": (83, 47, 37), "CP": (83, 53, 38), "BiKC": (98, 96, 43)},
+}
+"""Paper Table 1, success (%) of each sub-stage (Transfer: To grasp, Lifting, Transferring;
+Insertion: To grasp, To contact, To insert), averaged over 3 training seeds x 50 rollouts."""
+
+PAPER_NAMES = {"bikc": "BiKC", "cp": "CP", "dp": "DP"}
+"""Our policy kinds -> the column names of the paper's Table 1."""
+
+TASK_TITLES = {"transfer_cube": "Transfer", "insertion": "Insertion"}
+"""Row titles of Table 1."""
+
+Z95 = 1.959963984540054
+"""Standard normal quantile of 0.975 (two-sided 95%)."""
+
+
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval ``(low, high)`` of a binomial rate ``successes / n`` (fractions in [0, 1]).
+
+    centre = (p + z^2 / 2n) / (1 + z^2 / n), half-width = z sqrt(p(1-p)/n + z^2/4n^2) / (1 + z^2/n).
+    Unlike the normal approximation it stays inside [0, 1] and is not empty at 0 or n
+    successes. ``n == 0`` gives ``(0.0, 1.0)`` (no information).
+    """
+    if n < 0 or successes < 0 or successes > n:
+        raise ValueError(f"wilson_interval: need 0 <= successes <= n, got {successes} of {n}")
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    d = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / d
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def reached_counts(max_rewards: Sequence[int], stage_rewards: Sequence[int]) -> list[int]:
+    """Episodes that reached each stage (max reward >= its level): one count per stage."""
+    r = np.asarray(max_rewards)
+    return [int((r >= lvl).sum()) for lvl in stage_rewards]
+
+
+def overall_with_interval(report: Mapping) -> tuple[float, float, float]:
+    """``(overall success, Wilson low, Wilson high)`` of one evaluation report (fractions)."""
+    n = len(report["max_reward_per_episode"])
+    k = reached_counts(report["max_reward_per_episode"], report["stage_rewards"])[-1]
+    lo, hi = wilson_interval(k, n)
+    return k / n, lo, hi
+
+
+def paper_overall(task: str, method: str, paper: Mapping = PAPER_TABLE1) -> float:
+    """The paper's overall success (fraction) = product of its per-stage rates, read as conditional."""
+    # NOTE(bikc): Table 1 does not say whether its rates are conditional; here they are read as conditional (issue 6), so the paper's overall is their product.
+    return float(np.prod([v / 100 for v in paper[task][method]]))
+
+
+def latency_ratio(task_reports: Mapping[str, Mapping], slow: str = "dp", fast: str = "bikc") -> float | None:
+    """Mean latency per chunk of ``slow`` over that of ``fast`` (same run); None when one is missing."""
+    try:
+        a, b = task_reports[slow]["latency_ms"]["mean"], task_reports[fast]["latency_ms"]["mean"]
+    except KeyError:
+        return None
+    if a is None or b is None or b <= 0:
+        return None
+    return float(a) / float(b)
+
+
+def _pct(x: float | None, digits: int = 0) -> str:
+    return "–" if x is None else f"{100 * x:.{digits}f}"
+
+
+def table1_rows(reports: Mapping[str, Mapping[str, Mapping]], kinds: Sequence[str] = ("dp", "cp", "bikc"),
+                paper: Mapping = PAPER_TABLE1) -> list[dict]:
+    """Numeric rows of the comparison, one per (task, sub-stage), then 'overall' and 'latency' per task.
+
+    Each row: ``{"task", "row", "ours": {kind: value}, "paper": {method: value}}`` where for a
+    sub-stage ``value`` is ``(conditional, cumulative)`` fractions (conditional None when no
+    episode attempted the stage) and the paper's is its percentage / 100; for 'overall'
+    ours is ``(rate, low, high)`` (Wilson 95%) and the paper's the product of its stage
+    rates; for 'latency' ours is the mean ms per chunk and the paper's None (not measured
+    in simulation).
+    """
+    rows = []
+    for task, by_kind in reports.items():
+        names = next(iter(by_kind.values()))["stage_names"]
+        methods = ["ACT"] + [PAPER_NAMES.get(k, k) for k in kinds]
+        for i, name in enumerate(names):
+            rows.append({"task": task, "row": name,
+                         "ours": {k: (by_kind[k]["stage_success"][name], by_kind[k]["stage_success_cumulative"][name])
+                                  for k in kinds if k in by_kind},
+                         "paper": {m: paper[task][m][i] / 100 for m in methods if m in paper.get(task, {})}})
+        rows.append({"task": task, "row": "overall",
+                     "ours": {k: overall_with_interval(by_kind[k]) for k in kinds if k in by_kind},
+                     "paper": {m: paper_overall(task, m, paper) for m in methods if m in paper.get(task, {})}})
+        rows.append({"task": task, "row": "latency",
+                     "ours": {k: by_kind[k]["latency_ms"]["mean"] for k in kinds if k in by_kind},
+                     "paper": {m: None for m in methods}})
+    return rows
+
+
+def table1_markdown(reports: Mapping[str, Mapping[str, Mapping]], kinds: Sequence[str] = ("dp", "cp", "bikc"),
+                    paper: Mapping = PAPER_TABLE1) -> str:
+    """Table 1's layout as a Markdown table: per task and sub-stage, the paper's % and ours.
+
+    Our sub-stage cells read ``conditional (cumulative)``; the overall row gives the rate and
+    its 95% Wilson interval; the last row the mean latency per chunk in ms.
+    """
+    rows = table1_rows(reports, kinds, paper)
+    cols = ["ACT"] + [PAPER_NAMES.get(k, k) for k in kinds]
+    head = ["Task", "Sub-stage", "ACT (paper)"]
+    for k in kinds:
+        head += [f"{PAPER_NAMES.get(k, k)} (paper)", f"{PAPER_NAMES.get(k, k)} (ours)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    last_task = None
+    for r in rows:
+        title = TASK_TITLES.get(r["task"], r["task"]) if r["task"] != last_task else ""
+        last_task = r["task"]
+        if r["row"] == "latency":
+            label = "latency / chunk (ms)"
+            cells = ["–"] + sum([["–", "–" if r["ours"].get(k) is None else f"{r['ours'][k]:.2f}"] for k in kinds], [])
+        elif r["row"] == "overall":
+            label = "**overall** (product)"
+            cells = [_pct(r["paper"].get("ACT"))]
+            for k, m in zip(kinds, cols[1:]):
+                o = r["ours"].get(k)
+                ours = "–" if o is None else f"**{_pct(o[0])}** [{_pct(o[1])}, {_pct(o[2])}]"
+                cells += [_pct(r["paper"].get(m)), ours]
+        else:
+            label = r["row"]
+            cells = [_pct(r["paper"].get("ACT"))]
+            for k, m in zip(kinds, cols[1:]):
+                o = r["ours"].get(k)
+                cells += [_pct(r["paper"].get(m)), "–" if o is None else f"{_pct(o[0])} ({_pct(o[1])})"]
+        lines.append("| " + " | ".join([title, label] + cells) + " |")
+    return "\n".join(lines)
+
+
+def _join(items: Sequence[str]) -> str:
+    items = list(items)
+    if not items:
+        return "none"
+    return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
+
+
+def comparison_sentences(reports: Mapping[str, Mapping[str, Mapping]], kinds: Sequence[str] = ("dp", "cp", "bikc"),
+                         paper: Mapping = PAPER_TABLE1, latency_target: float = 5.0,
+                         dp_label: str = "DP") -> list[str]:
+    """Sentences on what matches the paper and what does not, generated from the measured numbers.
+
+    Per task: which methods' overall success is consistent with the paper's (the paper's
+    value inside our 95% Wilson interval) and which is above or below; the best method here
+    and in the paper, and whether the intervals separate them; BiKC's weakest sub-stage here
+    and in the paper; BiKC minus CP (the keypose's contribution) here and in the paper; and
+    the latency ratio DP / BiKC against ``latency_target`` (DP named ``dp_label``, e.g. 'DP-10').
+    """
+    out = []
+    for task, by_kind in reports.items():
+        title = TASK_TITLES.get(task, task)
+        present = [k for k in kinds if k in by_kind]
+        ours = {k: overall_with_interval(by_kind[k]) for k in present}
+        theirs = {k: paper_overall(task, PAPER_NAMES[k], paper) for k in present}
+        n = len(by_kind[present[0]]["max_reward_per_episode"])
+        inside = [PAPER_NAMES[k] for k in present if ours[k][1] <= theirs[k] <= ours[k][2]]
+        below = [f"{PAPER_NAMES[k]} ({_pct(ours[k][0])}% vs {_pct(theirs[k])}%)" for k in present
+                 if ours[k][2] < theirs[k]]
+        above = [f"{PAPER_NAMES[k]} ({_pct(ours[k][0])}% vs {_pct(theirs[k])}%)" for k in present
+                 if ours[k][1] > theirs[k]]
+        s = f"{title}, overall success over {n} episodes: the paper's value lies " + (
+            f"inside our 95% interval for {_join(inside)}" if inside else "outside our 95% interval for every method")
+        if below:
+            s += f"; we are below it for {_join(below)}"
+        if above:
+            s += f"; we are above it for {_join(above)}"
+        out.append(s + ".")
+        top = max(ours[k][0] for k in present)
+        best = [k for k in present if ours[k][0] == top]
+        best_paper = max(present, key=lambda k: theirs[k])
+        s = (f"{title}: the best overall here is {_join([PAPER_NAMES[k] for k in best])} ({_pct(top)}%"
+             + (", a tie" if len(best) > 1 else "") + f"), in the paper {PAPER_NAMES[best_paper]} "
+             f"({_pct(theirs[best_paper])}%)")
+        lo_best = min(ours[k][1] for k in best)
+        close = [k for k in present if k not in best and ours[k][2] >= lo_best]
+        if close:
+            s += (f"; {_join([PAPER_NAMES[k] for k in close])} overlap{'s' if len(close) == 1 else ''} its 95% "
+                  f"interval, so {n} episodes do not separate them")
+        out.append(s + ".")
+        if "bikc" in by_kind:
+            cond = by_kind["bikc"]["stage_success"]
+            known = {nm: v for nm, v in cond.items() if v is not None}
+            names = by_kind["bikc"]["stage_names"]
+            pp = dict(zip(names, paper[task]["BiKC"]))
+            low = min(pp.values())
+            weakest_p = [nm for nm in names if pp[nm] == low]
+            at_p = f"{_join([repr(nm) for nm in weakest_p])} ({low}%)"
+            if known and min(known.values()) >= 1.0:
+                s = f"{title}: BiKC completes every stage it attempts here; in the paper it loses most at {at_p}."
+            elif known:
+                weakest = min(known, key=known.get)
+                s = (f"{title}: BiKC loses the largest share of its attempts at '{weakest}' here "
+                     f"(conditional {_pct(known[weakest])}%), in the paper at {at_p}")
+                s += " — the same stage." if weakest in weakest_p else " — a different stage."
+            else:
+                s = f"{title}: no BiKC episode attempted any stage."
+            out.append(s)
+        if "bikc" in by_kind and "cp" in by_kind:
+            d_ours = 100 * (ours["bikc"][0] - ours["cp"][0])
+            d_paper = 100 * (theirs["bikc"] - theirs["cp"])
+            if round(d_ours) == 0:
+                tail = " — no difference here"
+            elif (d_ours > 0) == (d_paper > 0):
+                tail = " — the paper's sign"
+            else:
+                tail = " — the opposite sign to the paper's"
+            overlap = ours["bikc"][1] <= ours["cp"][2] and ours["cp"][1] <= ours["bikc"][2]
+            out.append(f"{title}: the keypose's contribution (BiKC minus CP, the same generator without keyposes) "
+                       f"is {d_ours:+.0f} points overall here and {d_paper:+.0f} in the paper{tail}"
+                       + ("; our two 95% intervals overlap." if overlap else "; our two 95% intervals do not overlap."))
+        ratio = latency_ratio(by_kind)
+        if ratio is not None:
+            met = "meets" if ratio >= latency_target else "misses"
+            out.append(f"{title}: {dp_label}'s mean latency per chunk is {ratio:.1f}x BiKC's in the same run "
+                       f"({by_kind['dp']['latency_ms']['mean']:.2f} vs {by_kind['bikc']['latency_ms']['mean']:.2f} ms), "
+                       f"which {met} the target of {latency_target:g}x; the paper does not measure latency in simulation.")
+    return out
+
+
+# --------------------------------------------------------------------------- keyposes in closed loop
+
+def targets_over_time(events: Sequence, steps: int, dim: int = 14) -> np.ndarray:
+    """The target keypose in force at each step, ``(steps, dim)``; NaN before the first event.
+
+    events: ``Rollout.targets``, ``[(step, target (dim,), deviation), ...]`` in step order;
+    the target of an event holds from its step until the next event's.
+    """
+    out = np.full((steps, dim), np.nan)
+    evs = sorted(events, key=lambda e: e[0])
+    for i, (s, target, _) in enumerate(evs):
+        end = evs[i + 1][0] if i + 1 < len(evs) else steps
+        out[int(s):int(end)] = np.asarray(target, dtype=np.float64)
+    return out
+
+
+def deviation_over_time(qpos: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """``||q_t - target_t||_2`` per step, ``(T,)``, from ``qpos (T, 14)`` and :func:`targets_over_time`."""
+    return np.linalg.norm(np.asarray(qpos, dtype=np.float64) - targets, axis=1)
+
+
+def plot_rollout_keyposes(rollout, joints: Sequence[int] = (0, 6, 7, 13), *, epsilon: float | None = None,
+                          action_horizon: int | None = None, joint_names: Sequence[str] | None = None,
+                          title: str = ""):
+    """BiKC's target keyposes against the actual joints over one rollout; returns the figure.
+
+    One panel per joint of ``joints`` (the observed ``rollout.qpos[:, j]`` and the target in
+    force, a step function) and a last panel with ``||q_t - target_t||`` and the threshold
+    ``epsilon``; dashed lines mark the keypose switches (the events after the first), dots
+    the deviation at each new chunk (every ``action_horizon`` steps), where the rule is checked.
+    """
+    import matplotlib.pyplot as plt
+
+    qpos = np.asarray(rollout.qpos)
+    T = len(qpos)
+    tg = targets_over_time(rollout.targets, T, qpos.shape[1])
+    dev = deviation_over_time(qpos, tg)
+    switches = [int(e[0]) for e in rollout.targets[1:]]
+    fig, axes = plt.subplots(len(joints) + 1, 1, figsize=(10, 1.6 * (len(joints) + 1) + 0.6), sharex=True)
+    for ax, j in zip(axes[:-1], joints):
+        ax.plot(qpos[:, j], color="0.45", lw=1.3, label="actual joint q_t")
+        ax.step(np.arange(T), tg[:, j], where="post", color="tab:orange", lw=1.6, label="target keypose in force")
+        ax.set_ylabel(joint_names[j] if joint_names else f"joint {j}")
+    axes[-1].plot(dev, color="tab:blue", lw=1.2, label="||q_t - target||")
+    if action_horizon:
+        ks = np.arange(0, T, action_horizon)
+        axes[-1].plot(ks, dev[ks], ".", color="tab:blue", ms=4, label="checked at a new chunk")
+    if epsilon is not None:
+        axes[-1].axhline(epsilon, color="tab:red", ls=":", label=f"epsilon = {epsilon:g}")
+    axes[-1].set_ylabel("deviation")
+    for ax in axes:
+        for s in switches:
+            ax.axvline(s, color="tab:purple", ls="--", lw=0.8)
+    axes[0].legend(fontsize=8, ncol=2, loc="upper center", bbox_to_anchor=(0.5, 1.55))
+    axes[-1].legend(fontsize=8, ncol=3, loc="upper right")
+    axes[-1].set_xlabel("step t (dashed: keypose switches)")
+    if title:
+        fig.suptitle(title, y=1.0)
+    fig.tight_layout()
+    return fig
+
+
+def plot_table1(reports: Mapping[str, Mapping[str, Mapping]], kinds: Sequence[str] = ("dp", "cp", "bikc"),
+                paper: Mapping = PAPER_TABLE1):
+    """Bars of our conditional per-stage success and overall success (with the 95% Wilson
+    interval) per task and policy, the paper's values as black diamonds; returns the figure."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(reports), figsize=(6.2 * len(reports), 3.4), squeeze=False)
+    width = 0.8 / len(kinds)
+    for ax, (task, by_kind) in zip(axes[0], reports.items()):
+        names = list(next(iter(by_kind.values()))["stage_names"])
+        x = np.arange(len(names) + 1)
+        for i, k in enumerate(kinds):
+            if k not in by_kind:
+                continue
+            r = by_kind[k]
+            cond = [np.nan if r["stage_success"][n] is None else 100 * r["stage_success"][n] for n in names]
+            rate, lo, hi = overall_with_interval(r)
+            xs = x + (i - (len(kinds) - 1) / 2) * width
+            ax.bar(xs, cond + [100 * rate], width, label=f"{PAPER_NAMES.get(k, k)} (ours)", alpha=0.85)
+            ax.errorbar(xs[-1], 100 * rate, yerr=[[100 * (rate - lo)], [100 * (hi - rate)]], color="k", capsize=3,
+                        lw=1)
+            m = PAPER_NAMES.get(k, k)
+            if m in paper.get(task, {}):
+                ax.plot(xs, list(paper[task][m]) + [100 * paper_overall(task, m, paper)], "D", color="k", ms=4,
+                        label="paper" if i == 0 else None)
+        ax.set_xticks(x, names + ["overall"])
+        ax.set(ylim=(0, 105), ylabel="success (%)",
+               title=f"{TASK_TITLES.get(task, task)}: conditional per stage, overall with 95% interval")
+        ax.legend(fontsize=7, loc="lower left")
+    fig.tight_layout()
+    return fig

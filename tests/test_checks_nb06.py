@@ -1,0 +1,106 @@
+"""Notebook 06's checkers accept the reference, reject a broken version, and fall back."""
+
+import numpy as np
+import pytest
+import torch
+
+from bikc_lite import checks
+from bikc_lite.evaluate import stage_rates
+
+
+def _zero_not_none(max_rewards, stage_rewards, stage_names):
+    cond, cum, overall = stage_rates(max_rewards, stage_rewards, stage_names)
+    return {k: 0.0 if v is None else v for k, v in cond.items()}, cum, overall
+
+
+def _cumulative_as_conditional(max_rewards, stage_rewards, stage_names):
+    _, cum, overall = stage_rates(max_rewards, stage_rewards, stage_names)
+    return dict(cum), cum, overall
+
+
+def _every_step(qpos, targets, epsilon, action_horizon):
+    return checks.reference_switch_steps(qpos, targets, epsilon, 1)   # checks at every step, not every chunk
+
+
+def _less_or_equal(qpos, targets, epsilon, action_horizon):
+    steps, j = [0], 0
+    for s in range(action_horizon, len(qpos), action_horizon):
+        if j + 1 >= len(targets):
+            break
+        if np.linalg.norm(qpos[s] - targets[j]) <= epsilon:
+            j += 1
+            steps.append(s)
+    return steps
+
+
+CASES = [
+    (checks.check_stage_rates, stage_rates, _zero_not_none),
+    (checks.check_stage_rates, stage_rates, _cumulative_as_conditional),
+    (checks.check_switch_steps, checks.reference_switch_steps, _every_step),
+    (checks.check_switch_steps, checks.reference_switch_steps, _less_or_equal),
+]
+
+
+@pytest.mark.parametrize("checker,reference,broken", CASES)
+def test_checker_pass_fail_unsolved(checker, reference, broken, capsys):
+    ok = checker(reference)
+    assert ok.check.status == "pass" and "PASS" in capsys.readouterr().out
+    bad = checker(broken)
+    assert bad.check.status == "fail" and "FAILED" in capsys.readouterr().out
+
+    def stub(*args, **kwargs):
+        raise NotImplementedError
+
+    fallback = checker(stub)
+    assert fallback.check.status == "unsolved" and "REFERENCE" in capsys.readouterr().out
+    with pytest.raises(checks.CheckFailed):
+        checker(stub, strict=True)
+
+
+def test_fallback_is_the_reference():
+    def stub(*a, **k):
+        raise NotImplementedError
+
+    f = checks.check_switch_steps(stub)
+    q = np.zeros((17, 14))
+    assert f(q, np.zeros((3, 14)), 0.1, 8) == [0, 8, 16]
+    g = checks.check_stage_rates(stub)
+    assert g([0, 0, 1], (1, 2, 4), ("a", "b", "c"))[0]["c"] is None
+
+
+class _ScriptedPredictor(torch.nn.Module):
+    """Returns the next of a fixed list of normalized keyposes at each call."""
+
+    def __init__(self, targets):
+        super().__init__()
+        self.targets, self.calls = targets, 0
+
+    def forward(self, obs, last):
+        t = self.targets[min(self.calls, len(self.targets) - 1)]
+        self.calls += 1
+        return torch.as_tensor(t, dtype=torch.float32).unsqueeze(0)
+
+
+def test_reference_rule_reproduces_the_policy():
+    """Replaying a real BiKC Policy's recorded joints gives exactly the steps it switched at."""
+    from bikc_lite.config import get_preset
+    from bikc_lite.datasets import Normalizer
+    from bikc_lite.policies import build_policy
+
+    p = get_preset("smoke")
+    unit = {"min": -np.ones(14), "max": np.ones(14)}   # identity normalization of joints and actions
+    norm = Normalizer({"qpos": unit, "action": unit, "object_poses": {"min": -np.ones(7), "max": np.ones(7)}})
+    pol = build_policy("bikc", "transfer_cube", "state", norm, p, "cpu")
+    targets = np.stack([np.full(14, 0.2), np.full(14, -0.1), np.full(14, 0.3), np.zeros(14)])
+    pol.predictor = _ScriptedPredictor(targets)
+    pol.reset(0)
+    q, qs = np.zeros(14), []
+    for t in range(100):   # a fake arm that moves 15% of the way to the policy's current target each step
+        qs.append(q.copy())
+        pol.select_action({"qpos": q.copy(), "object_poses": np.zeros(7)})
+        q = q + 0.15 * (pol.target_keypose - q)
+    events = [e.step for e in pol.keypose_events]
+    taken = np.stack([e.target for e in pol.keypose_events])
+    assert len(events) >= 3
+    got = checks.reference_switch_steps(np.stack(qs), taken, p.policy.keypose_threshold, p.policy.action_horizon)
+    assert got == events

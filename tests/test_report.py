@@ -1,0 +1,133 @@
+"""report.py: Wilson interval by hand, Table 1 rows, generated sentences, keypose traces, plots."""
+
+import math
+
+import matplotlib
+import numpy as np
+import pytest
+
+matplotlib.use("Agg")
+
+from bikc_lite import report  # noqa: E402
+from bikc_lite.evaluate import stage_rates  # noqa: E402
+from bikc_lite.sim import STAGE_NAMES, STAGE_REWARDS  # noqa: E402
+
+
+def test_wilson_hand_computed():
+    # 5 of 10, z = 1.96: centre 0.5, half-width 1.96 * sqrt(0.025 + 3.8416 / 400) / 1.38416 = 0.26341
+    lo, hi = report.wilson_interval(5, 10, z=1.96)
+    assert lo == pytest.approx(0.5 - 0.263411, abs=1e-5) and hi == pytest.approx(0.5 + 0.263411, abs=1e-5)
+    # 0 of 50: lower 0, upper z^2 / (n + z^2) = 3.8416 / 53.8416
+    lo, hi = report.wilson_interval(0, 50, z=1.96)
+    assert lo == 0.0 and hi == pytest.approx(3.8416 / 53.8416, rel=1e-9)
+    lo, hi = report.wilson_interval(50, 50, z=1.96)
+    assert hi == 1.0 and lo == pytest.approx(50 / 53.8416, rel=1e-9)
+    # FACTS.md: about +-14 points at p = 0.5, n = 50
+    lo, hi = report.wilson_interval(25, 50)
+    assert 0.13 < (hi - lo) / 2 < 0.14
+
+
+def test_wilson_edge_cases():
+    assert report.wilson_interval(0, 0) == (0.0, 1.0)
+    with pytest.raises(ValueError):
+        report.wilson_interval(3, 2)
+    with pytest.raises(ValueError):
+        report.wilson_interval(-1, 2)
+
+
+def _report(task, max_rewards, latency=1.0):
+    names, levels = STAGE_NAMES[task], STAGE_REWARDS[task]
+    cond, cum, overall = stage_rates(max_rewards, levels, names)
+    return {"task": task, "episodes": len(max_rewards), "stage_names": list(names), "stage_rewards": list(levels),
+            "stage_success": cond, "stage_success_cumulative": cum, "overall_success": overall,
+            "max_reward_per_episode": list(max_rewards), "latency_ms": {"mean": latency, "p50": latency, "p95": latency}}
+
+
+def _paper_like(task, method, n=100):
+    """Max rewards whose cumulative counts follow the paper's conditional rates."""
+    rates = report.PAPER_TABLE1[task][method]
+    levels = STAGE_REWARDS[task]
+    counts, prev = [], n
+    for r in rates:
+        prev = round(prev * r / 100)
+        counts.append(prev)
+    rewards = [0] * (n - counts[0])
+    for i, lvl in enumerate(levels):
+        nxt = counts[i + 1] if i + 1 < len(counts) else 0
+        rewards += [lvl] * (counts[i] - nxt)
+    return rewards
+
+
+def test_reached_and_overall():
+    assert report.reached_counts([0, 1, 2, 2, 4], (1, 2, 4)) == [4, 3, 1]
+    rate, lo, hi = report.overall_with_interval(_report("transfer_cube", [0, 1, 2, 2, 4]))
+    assert rate == pytest.approx(0.2) and (lo, hi) == pytest.approx(report.wilson_interval(1, 5))
+
+
+def test_paper_overall_is_the_product():
+    assert report.paper_overall("insertion", "BiKC") == pytest.approx(0.98 * 0.96 * 0.43)
+    assert report.paper_overall("transfer_cube", "DP") == pytest.approx(0.96 ** 3)
+
+
+def test_table1_rows_and_markdown():
+    reps = {"insertion": {"bikc": _report("insertion", [0, 2, 3, 4], 2.0), "cp": _report("insertion", [0, 0, 1, 1], 2.5),
+                          "dp": _report("insertion", [4, 4, 4, 4], 20.0)}}
+    rows = report.table1_rows(reps)
+    assert [r["row"] for r in rows] == ["To grasp", "To contact", "To insert", "overall", "latency"]
+    assert rows[0]["ours"]["bikc"] == pytest.approx((0.75, 0.75))
+    assert rows[1]["ours"]["cp"] == (None, 0.0)                  # nobody grasped: no attempts at contact
+    assert rows[0]["paper"] == pytest.approx({"ACT": 0.93, "DP": 0.83, "CP": 0.83, "BiKC": 0.98})
+    assert rows[3]["ours"]["dp"][0] == 1.0 and rows[4]["ours"]["dp"] == 20.0
+    md = report.table1_markdown(reps)
+    lines = md.splitlines()
+    assert lines[0].startswith("| Task | Sub-stage | ACT (paper) | DP (paper) | DP (ours) | CP (paper) | CP (ours)")
+    assert len(lines) == 2 + 5
+    assert "| Insertion | To grasp | 93 | 83 | 100 (100) | 83 | 0 (0) | 98 | 75 (75) |" in md
+    assert "– (0)" in md and "20.00" in md
+
+
+def test_sentences_follow_the_numbers():
+    n = 100
+    same = {t: {k: _report(t, _paper_like(t, report.PAPER_NAMES[k], n), lat) for k, lat in
+                (("bikc", 2.0), ("cp", 2.0), ("dp", 20.0))} for t in ("transfer_cube", "insertion")}
+    text = "\n".join(report.comparison_sentences(same))
+    assert "inside our 95% interval for DP, CP and BiKC" in text
+    assert "10.0x BiKC's" in text and "meets the target of 5x" in text
+    assert "'To insert'" in text and "the same stage" in text
+    worse = {t: dict(v) for t, v in same.items()}
+    worse["insertion"]["bikc"] = _report("insertion", [0] * n, 5.0)
+    text = "\n".join(report.comparison_sentences(worse, dp_label="DP-10"))
+    assert "below it for BiKC (0% vs 40%)" in text
+    assert "DP-10's mean latency per chunk is 4.0x BiKC's" in text and "misses" in text
+    assert "'To grasp' here (conditional 0%)" in text and "opposite sign" in text
+    # a tie at the top is called a tie
+    tie = {"transfer_cube": {k: _report("transfer_cube", [4, 0]) for k in ("dp", "cp", "bikc")}}
+    assert "a tie" in report.comparison_sentences(tie)[1]
+
+
+def test_latency_ratio_missing():
+    assert report.latency_ratio({"dp": {"latency_ms": {"mean": 10.0}}, "bikc": {"latency_ms": {"mean": 2.0}}}) == 5.0
+    assert report.latency_ratio({"dp": {"latency_ms": {"mean": 10.0}}}) is None
+    assert report.latency_ratio({"dp": {"latency_ms": {"mean": None}}, "bikc": {"latency_ms": {"mean": 2.0}}}) is None
+
+
+def test_targets_over_time_by_hand():
+    a, b = np.ones(3), 2 * np.ones(3)
+    tg = report.targets_over_time([(2, a, math.inf), (5, b, 0.1)], 7, dim=3)
+    assert np.isnan(tg[:2]).all() and (tg[2:5] == 1).all() and (tg[5:] == 2).all()
+    q = np.zeros((7, 3))
+    dev = report.deviation_over_time(q, tg)
+    assert np.isnan(dev[:2]).all() and dev[2:5] == pytest.approx(np.sqrt(3)) and dev[5:] == pytest.approx(np.sqrt(12))
+
+
+def test_plots_run():
+    class R:
+        qpos = np.linspace(0, 1, 40)[:, None] * np.ones((1, 14))
+        targets = [(0, np.full(14, 0.5), math.inf), (24, np.ones(14), 0.2)]
+    fig = report.plot_rollout_keyposes(R(), joints=(0, 13), epsilon=0.3, action_horizon=8, title="t")
+    assert len(fig.axes) == 3
+    reps = {"transfer_cube": {k: _report("transfer_cube", [0, 1, 4]) for k in ("dp", "cp", "bikc")}}
+    fig = report.plot_table1(reps)
+    assert len(fig.axes) == 1
+    import matplotlib.pyplot as plt
+    plt.close("all")
