@@ -160,8 +160,8 @@ class PolicyConfig:
     """Memory tokens made from a state observation (the image mode uses feature-map cells)."""
     ddim_steps: int = 10
     """DDIM steps of the DP baseline at inference (paper: 10 in simulation)."""
-    keypose_threshold: float = 0.3
-    """epsilon: switch to the next target when ||q - target||_2 (raw joints) < this (official: 0.25..0.35)."""
+    keypose_threshold: float = 0.15
+    """epsilon: switch to the next target when ||q - target||_2 (raw 14-D joints) < this (official: 0.25..0.35)."""
 
 
 @dataclass(frozen=True)
@@ -195,6 +195,20 @@ class TrainConfig:
 
 
 @dataclass(frozen=True)
+class EvalConfig:
+    """Closed-loop evaluation sizes used by the notebooks (the ``eval`` command takes flags)."""
+
+    episodes: int = 50
+    """Rollouts per policy and task (paper: 50)."""
+    seed: int = 1000
+    """First evaluation seed; demos use seeds 0..49, so these are unseen (LeRobot's 1000 + i)."""
+    videos: int = 4
+    """Rollouts recorded as videos in notebook 06."""
+    max_steps: int | None = None
+    """Cap on the rollout length (None: 400 for Transfer, 500 for Insertion, as ACT)."""
+
+
+@dataclass(frozen=True)
 class Preset:
     """All settings of one preset."""
 
@@ -212,6 +226,8 @@ class Preset:
     """Policy network sizes."""
     train: TrainConfig = field(default_factory=TrainConfig)
     """Policy training settings."""
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    """Closed-loop evaluation sizes."""
 
     def replace(self, **changes) -> "Preset":
         """Return a copy with top-level fields replaced (sub-configs are frozen dataclasses)."""
@@ -235,6 +251,7 @@ def _smoke() -> Preset:
                             predictor_ffn=64, predictor_dropout=0.0, state_tokens=2),
         train=TrainConfig(batch_size=16, lr=1e-3, warmup_steps=5, generator_steps=20, predictor_steps=20,
                           val_every=10, val_batches=1, checkpoint_every=10),
+        eval=EvalConfig(episodes=2, videos=2, max_steps=40),
     )
 
 
@@ -291,7 +308,7 @@ def preset_from_dict(d: dict) -> Preset:
     """
     subs = {f.name: f.type for f in dataclasses.fields(Preset) if f.name != "name"}
     classes = {"consistency": ConsistencyConfig, "diffusion": DiffusionConfig, "toy": ToyConfig,
-               "demos": DemoConfig, "policy": PolicyConfig, "train": TrainConfig}
+               "demos": DemoConfig, "policy": PolicyConfig, "train": TrainConfig, "eval": EvalConfig}
     kwargs = {}
     for key in subs:
         if key in d:

@@ -207,6 +207,8 @@ def add_arguments(p) -> None:
     p.add_argument("--json", required=True, help="where to write the results")
     p.add_argument("--videos", type=int, default=0, help="record the first K rollouts")
     p.add_argument("--video-dir", default=None, help="folder for the videos (default: beside --json)")
+    p.add_argument("--epsilon", type=float, default=None,
+                   help="BiKC keypose switching threshold (default: the checkpoint's policy.keypose_threshold)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
     p.add_argument("--no-progress", action="store_true")
 
@@ -219,6 +221,13 @@ def main(args) -> int:
     if out.exists() and not args.overwrite:
         raise FileExistsError(f"{out} exists; pass --overwrite to replace it")
     policy = load_policy(args.checkpoint, task=args.task)
+    if args.epsilon is not None:
+        import dataclasses
+
+        if args.epsilon <= 0:
+            raise ValueError(f"--epsilon must be > 0, got {args.epsilon}")
+        policy.preset = policy.preset.replace(policy=dataclasses.replace(policy.preset.policy,
+                                                                         keypose_threshold=args.epsilon))
     meta = json.loads((Path(args.checkpoint) / "policy.json").read_text())
     clash = demo_seeds_of(meta) & set(range(args.seed, args.seed + args.episodes))
     if clash:
@@ -227,7 +236,7 @@ def main(args) -> int:
     report, rollouts = evaluate_policy(policy, args.task, args.episodes, args.seed, steps=args.steps,
                                        videos=args.videos, progress=not args.no_progress)
     report = {"task": report.pop("task"), "policy": policy.kind, "checkpoint": str(Path(args.checkpoint).resolve()),
-              **report}
+              **report, "keypose_threshold": policy.preset.policy.keypose_threshold}
     if args.videos:
         vdir = Path(args.video_dir) if args.video_dir else out.parent / (out.stem + "_videos")
         report["videos"] = [str(save_video(vdir / f"rollout_seed{r.seed}.mp4", r.frames, fps=50))

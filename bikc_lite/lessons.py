@@ -69,10 +69,12 @@ def checkpoint_preset(folder) -> str | None:
 
 
 def _matches(folder: Path, task: str, kind: str, obs: str, preset: Preset) -> bool:
+    """True when ``folder`` holds a policy of this task/kind/obs trained with exactly this preset's settings."""
     if checkpoint_preset(folder) != preset.name:
         return False
     meta = json.loads((folder / "policy.json").read_text())
-    return (meta.get("task"), meta.get("kind"), meta.get("obs")) == (task, kind, obs)
+    same_settings = meta.get("preset") == json.loads(json.dumps(preset.to_dict()))
+    return same_settings and (meta.get("task"), meta.get("kind"), meta.get("obs")) == (task, kind, obs)
 
 
 def load_or_train(task: str, kind: str, demos, preset: Preset | None = None, *, obs: str = "state",
@@ -80,7 +82,7 @@ def load_or_train(task: str, kind: str, demos, preset: Preset | None = None, *, 
     """A trained policy of ``kind`` for ``task``: loaded when a matching checkpoint exists, else trained.
 
     Looks in ``run_folder(task, kind)`` and then in ``<that>_<preset>`` for a checkpoint with
-    the same preset name, task, policy and observation mode. Otherwise trains one with
+    the same preset (name and every setting), task, policy and observation mode. Otherwise trains one with
     :func:`bikc_lite.train.train_policy` on ``demos`` (preset-sized) and saves it in
     ``run_folder(task, kind)`` when that holds no policy yet, else in ``<that>_<preset>``
     (so a checkpoint of another preset is never overwritten). Everything runs on the CPU

@@ -354,6 +354,7 @@ class Policy:
                 self.last_keypose = q.copy()
                 self._predict_target(cur, np.inf)
             else:
+                # NOTE(bikc): epsilon 0.15 instead of the official 0.25..0.35: at 0.3 lesson policies switch before the grasp closes (sweep in README).
                 dev = float(np.linalg.norm(q - self.target_keypose))
                 if dev < self.preset.policy.keypose_threshold:
                     self.last_keypose = self.target_keypose
