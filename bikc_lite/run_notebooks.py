@@ -17,6 +17,7 @@ from pathlib import Path
 
 from .config import PRESET_ENV, preset_name
 from .utils import atomic_path, data_root, write_json
+from .viz import HEADLESS_ENV
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -55,8 +56,9 @@ def execute_notebook(path: Path, preset: str, *, out_dir: Path | None = None,
     from nbclient.exceptions import CellExecutionError, CellTimeoutError
 
     nb = nbformat.read(path, as_version=4)
-    old = {k: os.environ.get(k) for k in (PRESET_ENV, "MUJOCO_GL", "PYDEVD_DISABLE_FILE_VALIDATION")}
+    old = {k: os.environ.get(k) for k in (PRESET_ENV, "MUJOCO_GL", "PYDEVD_DISABLE_FILE_VALIDATION", HEADLESS_ENV)}
     os.environ[PRESET_ENV] = preset
+    os.environ[HEADLESS_ENV] = "1"  # widgets draw once, without live output areas (see viz.interactive_plot)
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ["PYDEVD_DISABLE_FILE_VALIDATION"] = "1"
     client = NotebookClient(nb, timeout=timeout, kernel_name="python3",

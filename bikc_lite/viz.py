@@ -332,3 +332,33 @@ def frame_slider(frames, *, description: str = "step", width: int | None = None)
     widgets.jslink((play, "value"), (slider, "value"))
     slider.observe(lambda change: setattr(image, "value", png(change["new"])), names="value")
     return widgets.VBox([widgets.HBox([play, slider]), image])
+
+
+# ----------------------------------------------------------------------------- live controls
+HEADLESS_ENV = "BIKC_LITE_HEADLESS"
+
+
+def headless() -> bool:
+    """True when a notebook runs unattended (``python -m bikc_lite notebooks`` and the tests set ``$BIKC_LITE_HEADLESS=1``)."""
+    return os.environ.get(HEADLESS_ENV, "") not in ("", "0")
+
+
+def interactive_plot(fn, controls: Mapping, *, per_row: int = 3):
+    """Widgets in ``controls`` (name -> ipywidget) that redraw ``fn(**values)`` live.
+
+    Unattended (see :func:`headless`) the picture is drawn once with the initial values and
+    no live output area is created: an executed copy cannot respond to sliders anyway, and
+    nbclient can stall for a whole cell timeout on ipywidgets' Output areas (seen here:
+    600 s after a notebook's ``interactive_output`` cell, intermittently, under load).
+    """
+    import ipywidgets as widgets
+    from IPython.display import display
+
+    if headless():
+        fn(**{name: w.value for name, w in controls.items()})
+        return None
+    boxes = list(controls.values())
+    rows = [widgets.HBox(boxes[i:i + per_row]) for i in range(0, len(boxes), per_row)]
+    out = widgets.interactive_output(fn, dict(controls))
+    display(widgets.VBox([*rows, out]))
+    return out

@@ -38,3 +38,15 @@ def test_a_failing_cell_is_named(tmp_path):
     nbformat.write(nb, p)
     with pytest.raises(NotebookFailed, match=r"(?s)99_broken.ipynb: cell 1 failed.*boom here"):
         execute_notebook(p, "smoke", timeout=60)
+
+
+def test_interactive_plot_draws_once_when_unattended(monkeypatch):
+    import ipywidgets as widgets
+
+    from bikc_lite import viz
+
+    calls = []
+    monkeypatch.setenv(viz.HEADLESS_ENV, "1")
+    out = viz.interactive_plot(lambda a, b: calls.append((a, b)),
+                               {"a": widgets.IntSlider(value=3), "b": widgets.FloatSlider(value=0.5)})
+    assert out is None and calls == [(3, 0.5)]

@@ -195,7 +195,7 @@ def test_online_keypose_update_rule():
     near = {"qpos": np.full(14, 0.5) + eps / 20, "object_poses": np.zeros(7)}  # deviation eps*sqrt(14)/20 < eps
     pol.predict_action_chunk(near)
     assert pol.predictor.calls == 2 and np.allclose(pol.last_keypose, 0.5) and np.allclose(pol.target_keypose, -0.5)
-    assert [round(e.deviation, 6) for e in pol.keypose_events][1] == pytest.approx(eps * np.sqrt(14) / 20, rel=1e-5)
+    assert pol.keypose_events[1].deviation == pytest.approx(eps * np.sqrt(14) / 20, rel=1e-5)
 
 
 def test_select_action_executes_action_horizon_per_chunk():
