@@ -1,0 +1,70 @@
+"""The train command end to end in the smoke preset, for both observation modes."""
+
+import json
+
+import numpy as np
+import pytest
+
+from bikc_lite.__main__ import main as cli
+from bikc_lite.config import get_preset
+from bikc_lite.policies import load_policy
+from bikc_lite.sim import make_task
+from bikc_lite.sim.scripted import ensure_demos
+from bikc_lite.train import EMA
+
+
+@pytest.fixture(scope="module")
+def image_demos(tmp_path_factory):
+    size = get_preset("smoke").policy.image_size
+    paths = ensure_demos("transfer_cube", 2, 11, tmp_path_factory.mktemp("d") / "tc_top", camera="top",
+                         image_size=size, progress=False)
+    return paths[0].parent
+
+
+def test_image_policy_trains_saves_and_acts(image_demos, tmp_path, capsys):
+    out = tmp_path / "ck"
+    rc = cli(["train", "--task", "transfer_cube", "--policy", "bikc", "--obs", "image", "--demos", str(image_demos),
+              "--out", str(out), "--preset", "smoke", "--no-progress"])
+    assert rc == 0 and "checkpoint:" in capsys.readouterr().out
+    rep = json.loads((out / "train.json").read_text())
+    assert rep["obs"] == "image" and rep["generator"]["steps"] == get_preset("smoke").train.generator_steps
+    assert "keypose_l2_raw_per_stage" in rep["offline"] and "action_mae_raw" in rep["offline"]
+    pol = load_policy(out, obs="image")
+    size = pol.preset.policy.image_size
+    task = make_task("transfer_cube", cameras=("top",), image_size=size)
+    obs = task.reset(2000)
+    a = pol.select_action(obs)
+    assert a.shape == (14,) and np.all(np.isfinite(a))
+    # a second run into the same folder is refused without --overwrite
+    assert cli(["train", "--task", "transfer_cube", "--policy", "cp", "--obs", "image", "--demos", str(image_demos),
+                "--out", str(out), "--preset", "smoke", "--no-progress"]) == 2
+    assert "--overwrite" in capsys.readouterr().err
+
+
+def test_train_refuses_bad_names(tmp_path, capsys):
+    assert cli(["train", "--task", "stack", "--policy", "bikc", "--demos", str(tmp_path), "--out", str(tmp_path / "o"),
+                "--preset", "smoke"]) == 2
+    assert "transfer_cube, insertion" in capsys.readouterr().err
+    assert cli(["train", "--task", "insertion", "--policy", "bikc", "--demos", str(tmp_path / "none"),
+                "--out", str(tmp_path / "o"), "--preset", "smoke"]) == 2
+    assert "not a folder" in capsys.readouterr().err
+
+
+def test_ema_schedule_and_average():
+    import torch
+
+    m = torch.nn.Linear(1, 1, bias=False)
+    with torch.no_grad():
+        m.weight.fill_(0.0)
+    ema = EMA(m, power=0.75, max_decay=0.9999)
+    assert ema.decay(0) == 0.0 and ema.decay(10**9) == 0.9999
+    assert ema.decay(1) == pytest.approx(1 - 2 ** -0.75)
+    with torch.no_grad():
+        m.weight.fill_(1.0)
+    ema.update(m, 0)  # decay 0: copy
+    assert ema.shadow.weight.item() == 1.0
+    with torch.no_grad():
+        m.weight.fill_(3.0)
+    ema.update(m, 1)  # d = 1 - 2^-0.75: 1*d + 3*(1-d)
+    d = 1 - 2 ** -0.75
+    assert ema.shadow.weight.item() == pytest.approx(d + 3 * (1 - d))
