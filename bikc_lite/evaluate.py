@@ -20,6 +20,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from .utils import progress as progress_bar
 from .utils import versions, write_json
 
 EVAL_STEPS = {"transfer_cube": 400, "insertion": 500}
@@ -135,7 +136,7 @@ def evaluate_policy(policy, task_name: str, episodes: int, seed: int = DEFAULT_E
     task = make_task(task_name, cameras=cams, image_size=size)
     ghost = make_task(task_name) if videos and getattr(policy, "kind", "") == "bikc" else None
     rollouts: list[Rollout] = []
-    bar = _bar(range(episodes), progress)
+    bar = progress_bar(range(episodes), "rollouts", progress)
     for i in bar:
         r = rollout(policy, task, seed + i, steps, record=i < videos, camera=video_camera, size=video_size,
                     ghost=ghost)
@@ -167,23 +168,6 @@ def _stats(x: list[float]) -> dict:
     if not x:
         return {"mean": None, "p50": None, "p95": None}
     return {"mean": float(np.mean(x)), "p50": float(statistics.median(x)), "p95": float(np.percentile(x, 95))}
-
-
-def _bar(it, enabled):
-    if not enabled:
-        class _Q:
-            def __init__(self, it):
-                self.it = it
-
-            def __iter__(self):
-                return iter(self.it)
-
-            def set_postfix(self, **_):
-                pass
-        return _Q(it)
-    from tqdm.auto import tqdm
-
-    return tqdm(it, desc="rollouts", mininterval=0.5)
 
 
 def demo_seeds_of(checkpoint_meta: dict) -> set[int]:

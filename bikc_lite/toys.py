@@ -30,6 +30,7 @@ from .config import ConsistencyConfig, Preset, ToyConfig, get_preset, preset_nam
 from .diffusion import DDPM
 from .nets import SinusoidalEmbedding
 from .utils import cosine_lr, versions, write_json
+from .utils import progress as progress_bar
 
 # --------------------------------------------------------------------------- data
 
@@ -154,7 +155,7 @@ def train_toy(method: str, data: torch.Tensor, preset: Preset | None = None, *, 
     opt = torch.optim.AdamW(net.parameters(), lr=tcfg.lr, weight_decay=0.0)
     ddpm = DDPM(preset.diffusion)
     result = TrainResult(net, method)
-    bar = _progress(range(steps), f"train {method}", progress)
+    bar = progress_bar(range(steps), f"train {method}", progress)
     t0 = time.perf_counter()
     for k in bar:
         for group in opt.param_groups:
@@ -175,23 +176,6 @@ def train_toy(method: str, data: torch.Tensor, preset: Preset | None = None, *, 
     result.seconds = time.perf_counter() - t0
     net.cpu().eval()
     return result
-
-
-def _progress(it, desc: str, enabled: bool):
-    if not enabled:
-        class _Quiet:
-            def __init__(self, it):
-                self.it = it
-
-            def __iter__(self):
-                return iter(self.it)
-
-            def set_postfix(self, **_):
-                pass
-        return _Quiet(it)
-    from tqdm.auto import tqdm
-
-    return tqdm(it, desc=desc, mininterval=0.5)
 
 
 # --------------------------------------------------------------------------- samplers

@@ -23,6 +23,7 @@ from torch.utils.data import DataLoader
 from .config import Preset, get_preset, preset_name
 from .policies import OBS_MODES, POLICY_KINDS, Policy, build_policy, check_choice, obs_keys_for
 from .utils import atomic_path, cosine_lr, seed_everything, versions, write_json
+from .utils import progress as progress_bar
 
 
 def _to(batch, device):
@@ -81,7 +82,7 @@ def fit(model: torch.nn.Module, loss_fn, train_set, val_batches, *, steps: int, 
     if ema is not None and start > 0 and "ema" in state:
         ema.shadow.load_state_dict(state["ema"])
     it = _forever(loader)
-    bar = _bar(range(start, steps), f"train {name}", progress)
+    bar = progress_bar(range(start, steps), f"train {name}", progress, mininterval=1.0)
     t0 = time.perf_counter()
     for step in bar:
         for grp in opt.param_groups:
@@ -157,23 +158,6 @@ def evaluate_loss(model, loss_fn, batches, device, step, steps) -> float:
     torch.set_rng_state(torch_state)
     model.train(was)
     return float(np.mean(vals))
-
-
-def _bar(it, desc, enabled):
-    if not enabled:
-        class _Q:
-            def __init__(self, it):
-                self.it = it
-
-            def __iter__(self):
-                return iter(self.it)
-
-            def set_postfix(self, **_):
-                pass
-        return _Q(it)
-    from tqdm.auto import tqdm
-
-    return tqdm(it, desc=desc, mininterval=1.0)
 
 
 # --------------------------------------------------------------------------- offline metrics

@@ -84,3 +84,25 @@ def cosine_lr(step: int, total_steps: int, peak: float, warmup_steps: int = 0) -
     span = max(1, total_steps - warmup_steps)
     frac = min(1.0, (step - warmup_steps) / span)
     return 0.5 * peak * (1.0 + math.cos(math.pi * frac))
+
+
+class _Quiet:
+    """Stand-in for a tqdm bar when progress is off: iterates, ignores postfix updates."""
+
+    def __init__(self, it):
+        self.it = it
+
+    def __iter__(self):
+        return iter(self.it)
+
+    def set_postfix(self, **_):
+        pass
+
+
+def progress(it, desc: str, enabled: bool = True, mininterval: float = 0.5):
+    """A tqdm progress bar over ``it`` (notebook-aware), or a silent iterator when disabled."""
+    if not enabled:
+        return _Quiet(it)
+    from tqdm.auto import tqdm
+
+    return tqdm(it, desc=desc, mininterval=mininterval)
