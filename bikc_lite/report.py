@@ -57,7 +57,9 @@ def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, floa
     d = 1 + z * z / n
     centre = (p + z * z / (2 * n)) / d
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return max(0.0, centre - half), min(1.0, centre + half)
+    lo = 0.0 if successes == 0 else max(0.0, centre - half)  # exact ends (no 1e-17 rounding)
+    hi = 1.0 if successes == n else min(1.0, centre + half)
+    return lo, hi
 
 
 def reached_counts(max_rewards: Sequence[int], stage_rewards: Sequence[int]) -> list[int]:
@@ -331,8 +333,8 @@ def plot_table1(reports: Mapping[str, Mapping[str, Mapping]], kinds: Sequence[st
             rate, lo, hi = overall_with_interval(r)
             xs = x + (i - (len(kinds) - 1) / 2) * width
             ax.bar(xs, cond + [100 * rate], width, label=f"{PAPER_NAMES.get(k, k)} (ours)", alpha=0.85)
-            ax.errorbar(xs[-1], 100 * rate, yerr=[[100 * (rate - lo)], [100 * (hi - rate)]], color="k", capsize=3,
-                        lw=1)
+            ax.errorbar(xs[-1], 100 * rate, yerr=[[100 * max(0.0, rate - lo)], [100 * max(0.0, hi - rate)]],
+                        color="k", capsize=3, lw=1)
             m = PAPER_NAMES.get(k, k)
             if m in paper.get(task, {}):
                 ax.plot(xs, list(paper[task][m]) + [100 * paper_overall(task, m, paper)], "D", color="k", ms=4,
