@@ -131,3 +131,17 @@ def test_plots_run():
     assert len(fig.axes) == 1
     import matplotlib.pyplot as plt
     plt.close("all")
+
+
+def test_wilson_exact_ends_and_plot_with_a_zero_rate_policy():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from bikc_lite import report as rp
+
+    assert rp.wilson_interval(0, 50)[0] == 0.0 and rp.wilson_interval(50, 50)[1] == 1.0
+    zero = {"stage_names": ["a", "b", "c"], "stage_success": {"a": 0.0, "b": None, "c": None},
+            "stage_success_cumulative": {"a": 0.0, "b": 0.0, "c": 0.0}, "overall_success": 0.0,
+            "episodes": 50, "max_reward_per_episode": [0] * 50, "stage_rewards": [1, 2, 4]}
+    fig = rp.plot_table1({"transfer_cube": {"dp": zero, "cp": zero, "bikc": zero}})
+    assert fig is not None
