@@ -4,6 +4,7 @@ import pytest
 import torch
 
 from bikc_lite import checks, consistency as cm
+from checker_contract import assert_checker_contract
 
 CASES = [
     (checks.check_karras_sigmas, cm.karras_sigmas,
@@ -19,18 +20,7 @@ CASES = [
 
 @pytest.mark.parametrize("checker,reference,broken", CASES)
 def test_checker_pass_fail_unsolved(checker, reference, broken, capsys):
-    ok = checker(reference)
-    assert ok.check.status == "pass" and "PASS" in capsys.readouterr().out
-    bad = checker(broken)
-    assert bad.check.status == "fail" and "FAILED" in capsys.readouterr().out
-
-    def stub(*args, **kwargs):
-        raise NotImplementedError
-
-    fallback = checker(stub)
-    assert fallback.check.status == "unsolved" and "REFERENCE" in capsys.readouterr().out
-    with pytest.raises(checks.CheckFailed):
-        checker(stub, strict=True)
+    assert_checker_contract(checker, reference, broken, capsys)
 
 
 def test_fallback_returns_reference_values():

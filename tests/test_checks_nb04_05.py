@@ -9,6 +9,7 @@ from bikc_lite import consistency as cm
 from bikc_lite.config import get_preset
 from bikc_lite.nets import FiLM
 from bikc_lite.policies import KeyposePredictor, TrajectoryGenerator
+from checker_contract import assert_checker_contract
 
 
 def memory_without_type_embeddings(model, obs, last):
@@ -60,18 +61,7 @@ CASES = [
 
 @pytest.mark.parametrize("checker,reference,broken", CASES, ids=lambda f: getattr(f, "__name__", "?"))
 def test_checker_pass_fail_unsolved(checker, reference, broken, capsys):
-    ok = checker(reference)
-    assert ok.check.status == "pass" and "PASS" in capsys.readouterr().out
-    bad = checker(broken)
-    assert bad.check.status == "fail" and "FAILED" in capsys.readouterr().out
-
-    def stub(*args, **kwargs):
-        raise NotImplementedError
-
-    fallback = checker(stub)
-    assert fallback.check.status == "unsolved" and "REFERENCE" in capsys.readouterr().out
-    with pytest.raises(checks.CheckFailed):
-        checker(stub, strict=True)
+    assert_checker_contract(checker, reference, broken, capsys)
 
 
 def _stub(*a, **k):

@@ -6,6 +6,8 @@ import torch
 
 from bikc_lite import checks
 from bikc_lite.evaluate import stage_rates
+from checker_contract import assert_checker_contract
+from fakes import ScriptedPredictor
 
 
 def _zero_not_none(max_rewards, stage_rewards, stage_names):
@@ -43,18 +45,7 @@ CASES = [
 
 @pytest.mark.parametrize("checker,reference,broken", CASES)
 def test_checker_pass_fail_unsolved(checker, reference, broken, capsys):
-    ok = checker(reference)
-    assert ok.check.status == "pass" and "PASS" in capsys.readouterr().out
-    bad = checker(broken)
-    assert bad.check.status == "fail" and "FAILED" in capsys.readouterr().out
-
-    def stub(*args, **kwargs):
-        raise NotImplementedError
-
-    fallback = checker(stub)
-    assert fallback.check.status == "unsolved" and "REFERENCE" in capsys.readouterr().out
-    with pytest.raises(checks.CheckFailed):
-        checker(stub, strict=True)
+    assert_checker_contract(checker, reference, broken, capsys)
 
 
 def test_fallback_is_the_reference():
@@ -68,19 +59,6 @@ def test_fallback_is_the_reference():
     assert g([0, 0, 1], (1, 2, 4), ("a", "b", "c"))[0]["c"] is None
 
 
-class _ScriptedPredictor(torch.nn.Module):
-    """Returns the next of a fixed list of normalized keyposes at each call."""
-
-    def __init__(self, targets):
-        super().__init__()
-        self.targets, self.calls = targets, 0
-
-    def forward(self, obs, last):
-        t = self.targets[min(self.calls, len(self.targets) - 1)]
-        self.calls += 1
-        return torch.as_tensor(t, dtype=torch.float32).unsqueeze(0)
-
-
 def test_reference_rule_reproduces_the_policy():
     """Replaying a real BiKC Policy's recorded joints gives exactly the steps it switched at."""
     from bikc_lite.config import get_preset
@@ -92,7 +70,7 @@ def test_reference_rule_reproduces_the_policy():
     norm = Normalizer({"qpos": unit, "action": unit, "object_poses": {"min": -np.ones(7), "max": np.ones(7)}})
     pol = build_policy("bikc", "transfer_cube", "state", norm, p, "cpu")
     targets = np.stack([np.full(14, 0.2), np.full(14, -0.1), np.full(14, 0.3), np.zeros(14)])
-    pol.predictor = _ScriptedPredictor(targets)
+    pol.predictor = ScriptedPredictor(targets)
     pol.reset(0)
     q, qs = np.zeros(14), []
     for t in range(100):   # a fake arm that moves 15% of the way to the policy's current target each step

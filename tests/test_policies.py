@@ -9,6 +9,7 @@ from bikc_lite.datasets import Normalizer
 from bikc_lite.nets import ConditionalUnet1D, FiLM, sine_position_2d
 from bikc_lite.policies import (KeyposePredictor, TrajectoryGenerator, build_policy, load_policy,
                                 obs_keys_for, state_dim_for)
+from fakes import ScriptedPredictor
 
 P = get_preset("smoke")
 H, HO = P.policy.horizon, P.policy.obs_horizon
@@ -168,23 +169,10 @@ def test_save_load_round_trip_and_mismatch_errors(tmp_path):
         load_policy(tmp_path)
 
 
-class _ScriptedPredictor(torch.nn.Module):
-    """Returns the next of a fixed list of (normalized) keyposes each call."""
-
-    def __init__(self, targets):
-        super().__init__()
-        self.targets, self.calls = targets, 0
-
-    def forward(self, obs, last):
-        t = self.targets[min(self.calls, len(self.targets) - 1)]
-        self.calls += 1
-        return torch.as_tensor(t, dtype=torch.float32).unsqueeze(0)
-
-
 def test_online_keypose_update_rule():
     pol = build_policy("bikc", "transfer_cube", "state", _normalizer("transfer_cube"), P, "cpu")
     targets = [np.full(14, 0.5), np.full(14, -0.5), np.zeros(14)]
-    pol.predictor = _ScriptedPredictor(targets)
+    pol.predictor = ScriptedPredictor(targets)
     pol.reset()
     eps = P.policy.keypose_threshold
     far = {"qpos": np.zeros(14), "object_poses": np.zeros(7)}
