@@ -675,7 +675,10 @@ def main(args: argparse.Namespace) -> int:
     if not args.no_store:
         print(f"stored in each episode file under '{KEYPOSE_EXTRA}'")
     if args.json:
-        write_json(args.json, {k: summary[k] for k in ("task", "config", "episodes", "count_histogram")})
+        from .utils import versions
+
+        write_json(args.json, {**{k: summary[k] for k in ("task", "config", "episodes", "count_histogram")},
+                               "versions": versions()})
         print(f"wrote {args.json}")
     return 0
 

@@ -34,7 +34,7 @@ from . import consistency as cm
 from .config import Preset, get_preset, preset_from_dict
 from .diffusion import DDPM
 from .nets import ConditionalUnet1D, ImageEncoder, ResNetGN, StateEncoder, sine_position_2d
-from .utils import atomic_path, write_json
+from .utils import atomic_path, versions, write_json
 
 POLICY_KINDS = ("bikc", "cp", "dp")
 OBS_MODES = ("state", "image")
@@ -401,7 +401,7 @@ class Policy:
         write_json(folder / "policy.json", {
             "format": CHECKPOINT_FORMAT, "library_version": __version__, "kind": self.kind, "task": self.task,
             "obs": self.obs_mode, "preset": self.preset.to_dict(), "normalizer": self.normalizer.state_dict(),
-            "train": self.train_info})
+            "train": self.train_info, "versions": versions()})
         return folder
 
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .config import PRESET_ENV, preset_name
-from .utils import atomic_path, data_root, write_json
+from .utils import atomic_path, data_root, versions, write_json
 from .viz import HEADLESS_ENV
 
 REPO = Path(__file__).resolve().parents[1]
@@ -122,7 +122,8 @@ def run_all(preset: str, *, only: list[str] | None = None, out_dir: Path | None 
         print(f"[{i}/{len(paths)}] {path.name} done in {dt:.1f} s", flush=True)
     total = time.perf_counter() - total0
     write_json(out_dir / "times.json", {"preset": preset, "total_seconds": round(total, 1),
-                                        "notebooks": {r.path.name: round(r.seconds, 1) for r in runs}})
+                                        "notebooks": {r.path.name: round(r.seconds, 1) for r in runs},
+                                        "versions": versions()})
     print(f"all {len(runs)} notebooks ran in {total / 60:.1f} min; executed copies in {out_dir}")
     return runs
 
