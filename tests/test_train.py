@@ -68,3 +68,36 @@ def test_ema_schedule_and_average():
     ema.update(m, 1)  # d = 1 - 2^-0.75: 1*d + 3*(1-d)
     d = 1 - 2 ** -0.75
     assert ema.shadow.weight.item() == pytest.approx(d + 3 * (1 - d))
+
+
+def test_fit_resumes_from_its_checkpoint(tmp_path, capsys):
+    import dataclasses
+
+    import torch
+
+    from bikc_lite.train import fit
+
+    preset = get_preset("smoke")
+    preset = preset.replace(train=dataclasses.replace(preset.train, checkpoint_every=5, batch_size=4))
+    data = [{"x": torch.randn(3), "y": torch.randn(1)} for _ in range(16)]
+    steps_seen = []
+
+    def loss_fn(model, batch, step, steps):
+        steps_seen.append(step)
+        if crash_at is not None and step == crash_at:
+            raise RuntimeError("simulated crash")
+        return ((model(batch["x"]) - batch["y"]) ** 2).mean()
+
+    torch.manual_seed(0)
+    model = torch.nn.Linear(3, 1)
+    crash_at = 12
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        fit(model, loss_fn, data, [], steps=20, preset=preset, device="cpu", seed=0, name="m", out=tmp_path,
+            progress=False)
+    assert (tmp_path / "resume_m.pt").is_file()  # written at step 10
+    crash_at, steps_seen[:] = None, []
+    r = fit(torch.nn.Linear(3, 1), loss_fn, data, [], steps=20, preset=preset, device="cpu", seed=0, name="m",
+            out=tmp_path, progress=False)
+    assert "resuming m from step 10" in capsys.readouterr().out
+    assert steps_seen == list(range(10, 20)) and len(r["losses"]) == 20
+    assert not (tmp_path / "resume_m.pt").exists()  # cleaned up after a finished run
