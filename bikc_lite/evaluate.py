@@ -29,6 +29,12 @@ DEFAULT_EVAL_SEED = 1000
 """First evaluation seed by default (LeRobot's convention: seeds 1000 + i), far from demo seeds 0..49."""
 
 
+def reached_counts(max_rewards: Sequence[int], stage_rewards: Sequence[int]) -> list[int]:
+    """Episodes that reached each stage (max reward >= its level): one count per stage."""
+    r = np.asarray(max_rewards)
+    return [int((r >= lvl).sum()) for lvl in stage_rewards]
+
+
 def stage_rates(max_rewards: Sequence[int], stage_rewards: Sequence[int],
                 stage_names: Sequence[str]) -> tuple[dict, dict, float]:
     """(conditional per-stage rates, cumulative rates, overall success) from per-episode max rewards.
@@ -41,8 +47,7 @@ def stage_rates(max_rewards: Sequence[int], stage_rewards: Sequence[int],
     n = len(max_rewards)
     if n == 0:
         raise ValueError("stage_rates: no episodes")
-    r = np.asarray(max_rewards)
-    reached = [int((r >= lvl).sum()) for lvl in stage_rewards]
+    reached = reached_counts(max_rewards, stage_rewards)
     cond, cum = {}, {}
     prev = n
     for name, k in zip(stage_names, reached):

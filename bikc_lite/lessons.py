@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from .config import Preset, get_preset
+from .train import fixed_batches  # noqa: F401  (re-exported for the notebooks)
 from .utils import data_root
 
 KEYPOSE_NAMES = {"transfer_cube": ("start", "grasp", "hand-over", "end"),
@@ -159,15 +160,6 @@ def paired_batches(traj_set, keypose_set, n_batches: int, batch_size: int, seed:
         b["last_keypose"] = torch.stack([keypose_set[i]["last_keypose"] for i in chunk])
         out.append(b)
     return out
-
-
-def fixed_batches(dataset, n_batches: int, batch_size: int, seed: int = 0) -> list[dict]:
-    """A fixed list of collated batches of distinct random samples (e.g. validation batches for ``train.fit``)."""
-    from torch.utils.data import default_collate
-
-    rng = np.random.default_rng(seed)
-    idx = rng.choice(len(dataset), size=min(len(dataset), n_batches * batch_size), replace=False)
-    return [default_collate([dataset[int(i)] for i in idx[j:j + batch_size]]) for j in range(0, len(idx), batch_size)]
 
 
 def window_batch(traj_set, keypose_set, indices: Sequence[int]) -> dict:

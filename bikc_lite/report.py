@@ -25,6 +25,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from .evaluate import reached_counts  # noqa: F401  (part of this module's API)
+
 PAPER_TABLE1 = {
     "transfer_cube": {"ACT": (97, 90, 86), "DP": (96, 96, 96), "CP": (96, 93, 93), "BiKC": (96, 95, 95)},
     "insertion": {"ACT": (93, 90, 32), "DP": (83, 47, 37), "CP": (83, 53, 38), "BiKC": (98, 96, 43)},
@@ -60,12 +62,6 @@ def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, floa
     lo = 0.0 if successes == 0 else max(0.0, centre - half)  # exact ends (no 1e-17 rounding)
     hi = 1.0 if successes == n else min(1.0, centre + half)
     return lo, hi
-
-
-def reached_counts(max_rewards: Sequence[int], stage_rewards: Sequence[int]) -> list[int]:
-    """Episodes that reached each stage (max reward >= its level): one count per stage."""
-    r = np.asarray(max_rewards)
-    return [int((r >= lvl).sum()) for lvl in stage_rewards]
 
 
 def overall_with_interval(report: Mapping) -> tuple[float, float, float]:

@@ -37,14 +37,17 @@ def _forever(loader):
         yield from loader
 
 
-def _fixed_batches(dataset, n_batches: int, batch_size: int, seed: int):
-    """A fixed list of validation batches (the same windows at every evaluation)."""
+def fixed_batches(dataset, n_batches: int, batch_size: int, seed: int = 0) -> list[dict]:
+    """A fixed list of collated batches of distinct random samples (the same windows at every evaluation).
+
+    Empty when ``dataset`` is None or empty.
+    """
     if dataset is None or len(dataset) == 0:
         return []
-    g = np.random.default_rng(seed)
-    idx = g.choice(len(dataset), size=min(len(dataset), n_batches * batch_size), replace=False)
     from torch.utils.data import default_collate
 
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(len(dataset), size=min(len(dataset), n_batches * batch_size), replace=False)
     return [default_collate([dataset[int(i)] for i in idx[j:j + batch_size]])
             for j in range(0, len(idx), batch_size)]
 
@@ -234,10 +237,10 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
               "demos": str(demos), "train_episodes": len(data["train_files"]), "val_episodes": len(data["val_files"]),
               "versions": versions()}
     traj_tr, traj_va = data["traj"]
-    traj_val = _fixed_batches(traj_va, tc.val_batches, tc.batch_size, seed)
+    traj_val = fixed_batches(traj_va, tc.val_batches, tc.batch_size, seed)
     if kind == "bikc":
         kp_tr, kp_va = data["keypose"]
-        kp_val = _fixed_batches(kp_va, tc.val_batches, tc.batch_size, seed)
+        kp_val = fixed_batches(kp_va, tc.val_batches, tc.batch_size, seed)
         psteps = predictor_steps or tc.predictor_steps
         r = fit(policy.predictor, lambda m, b, s, n: m.loss(b), kp_tr, kp_val, steps=psteps, preset=preset,
                 device=device, seed=seed, name="predictor", out=out, progress=progress)
