@@ -12,6 +12,7 @@ The checkpoint folder holds ``policy.pt`` + ``policy.json`` (see :mod:`bikc_lite
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from pathlib import Path
@@ -228,6 +229,14 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
     out.mkdir(parents=True, exist_ok=True)
     device = device or default_device()
     seed_everything(seed)
+    # the checkpoint's stored preset names the steps actually run, so a --steps run is never
+    # mistaken for one trained with the preset's own budget (lessons.load_or_train compares presets)
+    ran = {k: v for k, v in (("generator_steps", steps), ("predictor_steps", predictor_steps)) if v is not None}
+    for k, v in ran.items():
+        if not isinstance(v, int) or v < 1:
+            raise ValueError(f"{k.replace('_', ' ')} must be a positive integer; got {v!r}")
+    if ran:
+        preset = preset.replace(train=dataclasses.replace(preset.train, **ran))
     pc, tc = preset.policy, preset.train
     data = make_datasets(demos, obs_keys_for(obs, pc.camera), tc.val_fraction, seed, pc.obs_horizon, pc.horizon,
                          task=task)
@@ -241,12 +250,12 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
     if kind == "bikc":
         kp_tr, kp_va = data["keypose"]
         kp_val = fixed_batches(kp_va, tc.val_batches, tc.batch_size, seed)
-        psteps = predictor_steps or tc.predictor_steps
+        psteps = tc.predictor_steps
         r = fit(policy.predictor, lambda m, b, s, n: m.loss(b), kp_tr, kp_val, steps=psteps, preset=preset,
                 device=device, seed=seed, name="predictor", out=out, progress=progress)
         report["predictor"] = _summary(r)
         report["offline"] = offline_keypose_error(policy, kp_val)
-    gsteps = steps or tc.generator_steps
+    gsteps = tc.generator_steps
     r = fit(policy.generator, lambda m, b, s, n: m.loss(b, s, n)[0], traj_tr, traj_val, steps=gsteps,
             preset=preset, device=device, seed=seed, name="generator", out=out, progress=progress,
             val_metric=lambda m, batches: offline_action_error(policy, batches, m)["action_mse_normalized"])

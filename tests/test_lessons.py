@@ -144,3 +144,20 @@ def test_same_normalizer(held):
     other = Normalizer.from_state_dict(n.state_dict())
     other.stats["qpos"]["max"] = other.stats["qpos"]["max"] + 1
     assert not lessons.same_normalizer(n, other)
+
+
+def test_a_run_with_other_step_counts_is_not_taken_for_the_presets_own(demos, tmp_path, monkeypatch):
+    from bikc_lite.train import train_policy
+
+    monkeypatch.setenv("BIKC_LITE_DATA", str(tmp_path))
+    main = tmp_path / "runs" / TASK / "cp"
+    want = P.train.generator_steps + 3
+    _, report = train_policy(TASK, "cp", demos, main, preset=P, steps=want, progress=False, device="cpu")
+    stored = json.loads((main / "policy.json").read_text())["preset"]["train"]
+    assert report["generator"]["steps"] == want and stored["generator_steps"] == want
+    # the preset asks for P.train.generator_steps: the longer run is left alone, a new one trained beside it
+    _, report2, msg = lessons.load_or_train(TASK, "cp", demos, P)
+    assert msg.startswith("trained") and report2["generator"]["steps"] == P.train.generator_steps
+    for bad in (0, -5, 2.5):
+        with pytest.raises(ValueError, match="generator steps must be a positive integer"):
+            train_policy(TASK, "cp", demos, tmp_path / "bad", preset=P, steps=bad, progress=False, device="cpu")
