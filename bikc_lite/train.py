@@ -223,12 +223,6 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
     preset = preset or get_preset()
     check_choice("policy", kind, POLICY_KINDS)
     check_choice("observation mode", obs, OBS_MODES)
-    out = Path(out)
-    if (out / "policy.pt").exists() and not overwrite:
-        raise FileExistsError(f"{out} already holds a trained policy; pass --overwrite or another --out")
-    out.mkdir(parents=True, exist_ok=True)
-    device = device or default_device()
-    seed_everything(seed)
     # the checkpoint's stored preset names the steps actually run, so a --steps run is never
     # mistaken for one trained with the preset's own budget (lessons.load_or_train compares presets)
     ran = {k: v for k, v in (("generator_steps", steps), ("predictor_steps", predictor_steps)) if v is not None}
@@ -237,6 +231,12 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
             raise ValueError(f"{k.replace('_', ' ')} must be a positive integer; got {v!r}")
     if ran:
         preset = preset.replace(train=dataclasses.replace(preset.train, **ran))
+    out = Path(out)
+    if (out / "policy.pt").exists() and not overwrite:
+        raise FileExistsError(f"{out} already holds a trained policy; pass --overwrite or another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    device = device or default_device()
+    seed_everything(seed)
     pc, tc = preset.policy, preset.train
     data = make_datasets(demos, obs_keys_for(obs, pc.camera), tc.val_fraction, seed, pc.obs_horizon, pc.horizon,
                          task=task)
@@ -250,13 +250,11 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
     if kind == "bikc":
         kp_tr, kp_va = data["keypose"]
         kp_val = fixed_batches(kp_va, tc.val_batches, tc.batch_size, seed)
-        psteps = tc.predictor_steps
-        r = fit(policy.predictor, lambda m, b, s, n: m.loss(b), kp_tr, kp_val, steps=psteps, preset=preset,
+        r = fit(policy.predictor, lambda m, b, s, n: m.loss(b), kp_tr, kp_val, steps=tc.predictor_steps, preset=preset,
                 device=device, seed=seed, name="predictor", out=out, progress=progress)
         report["predictor"] = _summary(r)
         report["offline"] = offline_keypose_error(policy, kp_val)
-    gsteps = tc.generator_steps
-    r = fit(policy.generator, lambda m, b, s, n: m.loss(b, s, n)[0], traj_tr, traj_val, steps=gsteps,
+    r = fit(policy.generator, lambda m, b, s, n: m.loss(b, s, n)[0], traj_tr, traj_val, steps=tc.generator_steps,
             preset=preset, device=device, seed=seed, name="generator", out=out, progress=progress,
             val_metric=lambda m, batches: offline_action_error(policy, batches, m)["action_mse_normalized"])
     report["generator"] = _summary(r)
