@@ -15,6 +15,7 @@ sigma_data of the consistency scalings), so the DDPM clipping to [-1, 1] is harm
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import statistics
 import time
@@ -29,7 +30,7 @@ from . import consistency as cm
 from .config import ConsistencyConfig, Preset, ToyConfig, get_preset, preset_name
 from .diffusion import DDPM
 from .nets import SinusoidalEmbedding
-from .utils import cosine_lr, versions, write_json
+from .utils import adamw, cosine_lr, versions, write_json
 from .utils import progress as progress_bar
 
 # --------------------------------------------------------------------------- data
@@ -135,6 +136,17 @@ class TrainResult:
 METHODS = ("ct", "ddpm")
 
 
+def toy_consistency(preset: Preset | None = None) -> ConsistencyConfig:
+    """The consistency settings of the toy experiments: the preset's, with the toy's own curriculum.
+
+    The toys always use the paper's step curriculum (s0, s1) = ``toy.curriculum``, so notebook
+    01 shows N(k) doubling through its stages even where a preset's policies use another one.
+    """
+    preset = preset or get_preset()
+    s0, s1 = preset.toy.curriculum
+    return dataclasses.replace(preset.consistency, s0=s0, s1=s1)
+
+
 def train_toy(method: str, data: torch.Tensor, preset: Preset | None = None, *, seed: int = 0,
               steps: int | None = None, progress: bool = True, device=None) -> TrainResult:
     """Train a fresh :class:`ToyDenoiser` on ``data`` ``(n, 2)`` with 'ct' or 'ddpm'.
@@ -152,7 +164,7 @@ def train_toy(method: str, data: torch.Tensor, preset: Preset | None = None, *, 
     gen = torch.Generator().manual_seed(seed + 1)
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     net = make_denoiser(tcfg).to(device)
-    opt = torch.optim.AdamW(net.parameters(), lr=tcfg.lr, weight_decay=0.0)
+    opt = adamw(net.parameters(), tcfg.lr, 0.0)
     ddpm = DDPM(preset.diffusion)
     result = TrainResult(net, method)
     bar = progress_bar(range(steps), f"train {method}", progress)
@@ -163,7 +175,7 @@ def train_toy(method: str, data: torch.Tensor, preset: Preset | None = None, *, 
         idx = torch.randint(0, data.shape[0], (tcfg.batch_size,), generator=gen)
         x = data[idx].to(device)
         if method == "ct":
-            loss, info = cm.ct_loss(net, x, None, k, steps, preset.consistency, generator=gen)
+            loss, info = cm.ct_loss(net, x, None, k, steps, toy_consistency(preset), generator=gen)
             result.n_points.append(info.n_points)
         else:
             loss = ddpm.loss(net, x, None, generator=gen)
@@ -199,8 +211,8 @@ def draw(sampler: str, net: nn.Module, n: int, preset: Preset | None = None, *,
                          f"with k >= 1, e.g. {', '.join(SAMPLER_NAMES)}")
     k = int(k)
     if kind == "ct":
-        return cm.sample_multistep(net, (n, 2), ct_sigmas(k, preset.consistency), None,
-                                   preset.consistency, generator=gen)
+        cfg = toy_consistency(preset)
+        return cm.sample_multistep(net, (n, 2), ct_sigmas(k, cfg), None, cfg, generator=gen)
     return DDPM(preset.diffusion).sample(net, (n, 2), None, steps=k, sampler=kind, generator=gen)
 
 

@@ -23,7 +23,7 @@ from torch.utils.data import DataLoader
 
 from .config import Preset, get_preset, preset_name
 from .policies import OBS_MODES, POLICY_KINDS, Policy, build_policy, check_choice, obs_keys_for
-from .utils import atomic_path, cosine_lr, seed_everything, versions, write_json
+from .utils import adamw, atomic_path, cosine_lr, seed_everything, versions, write_json
 from .utils import progress as progress_bar
 
 
@@ -69,7 +69,7 @@ def fit(model: torch.nn.Module, loss_fn, train_set, val_batches, *, steps: int, 
     g = torch.Generator().manual_seed(seed)
     loader = DataLoader(train_set, batch_size=tc.batch_size, shuffle=True, drop_last=len(train_set) > tc.batch_size,
                         generator=g, num_workers=0)
-    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    opt = adamw(model.parameters(), tc.lr, tc.weight_decay)
     start, losses, val, metric = 0, [], [], []
     resume = out / f"resume_{name}.pt" if out is not None else None
     if resume is not None and resume.is_file():

@@ -101,3 +101,28 @@ def test_fit_resumes_from_its_checkpoint(tmp_path, capsys):
     assert "resuming m from step 10" in capsys.readouterr().out
     assert steps_seen == list(range(10, 20)) and len(r["losses"]) == 20
     assert not (tmp_path / "resume_m.pt").exists()  # cleaned up after a finished run
+
+
+def test_adamw_first_step_matches_the_closed_form():
+    # AdamW's first step: m_hat = g, v_hat = g^2, so p1 = p0 (1 - lr wd) - lr g / (|g| + eps)
+    import torch
+
+    from bikc_lite.utils import adamw
+
+    p0 = torch.tensor([0.5, -1.0, 2.0, 0.0], dtype=torch.float32)
+    g = torch.tensor([0.3, -2.0, 1e-3, 0.7], dtype=torch.float32)
+    p = torch.nn.Parameter(p0.clone())
+    opt = adamw([p], lr=0.01, weight_decay=0.1)
+    p.grad = g.clone()
+    opt.step()
+    want = p0 * (1 - 0.01 * 0.1) - 0.01 * g / (g.abs() + 1e-8)
+    assert torch.allclose(p.detach(), want, rtol=1e-5, atol=1e-7)
+    # and a second step agrees with the default (unfused) implementation
+    q = torch.nn.Parameter(p0.clone())
+    ref = torch.optim.AdamW([q], lr=0.01, weight_decay=0.1)
+    q.grad = g.clone()
+    ref.step()
+    p.grad, q.grad = -g.clone(), -g.clone()
+    opt.step()
+    ref.step()
+    assert torch.allclose(p.detach(), q.detach(), rtol=1e-5, atol=1e-7)
