@@ -96,8 +96,6 @@ class ToyConfig:
     """Random 1-D projections of the sliced Wasserstein distance."""
     timing_repeats: int = 20
     """Repeats when timing one sampled batch (the median is reported)."""
-    curriculum: tuple[int, int] = (10, 160)
-    """(s0, s1) of the toy's step curriculum N(k): always the paper's, whatever the policies use."""
 
 
 @dataclass(frozen=True)
@@ -259,10 +257,10 @@ def _smoke() -> Preset:
 
 def _lesson() -> Preset:
     # NOTE(bikc): lesson policies are CPU-sized (UNet 32-64-128, 2-layer d=128 predictor, 5000 steps at lr 1e-3); the paper trains 500 epochs at lr 1e-4.
-    # NOTE(bikc): lesson CT keeps N = 11 points all run (s0 = s1 = 10): at 5000 steps it fits 1.7x closer than the paper's 10 -> 160 curriculum.
+    # NOTE(bikc): lesson CT keeps N = 11 points all run (s0 = s1 = 10) and sigma_max = 10 (paper: 10 -> 160, 80): at 5000 steps it fits 2.4x closer (README).
     return Preset(
         name="lesson",
-        consistency=ConsistencyConfig(s0=10, s1=10),
+        consistency=ConsistencyConfig(s0=10, s1=10, sigma_max=10.0),
         policy=PolicyConfig(down_dims=(32, 64, 128), noise_emb_dim=64, keypose_hidden=128, keypose_emb_dim=64,
                             state_feat_dim=64, image_feat_dim=64, resnet_widths=(16, 32, 64, 128),
                             image_size=(96, 128), predictor_dim=128, predictor_heads=4, predictor_layers=2,

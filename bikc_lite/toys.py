@@ -15,7 +15,6 @@ sigma_data of the consistency scalings), so the DDPM clipping to [-1, 1] is harm
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import statistics
 import time
@@ -137,14 +136,16 @@ METHODS = ("ct", "ddpm")
 
 
 def toy_consistency(preset: Preset | None = None) -> ConsistencyConfig:
-    """The consistency settings of the toy experiments: the preset's, with the toy's own curriculum.
+    """The consistency settings of the toy experiments: always the paper's (Appendix A).
 
-    The toys always use the paper's step curriculum (s0, s1) = ``toy.curriculum``, so notebook
-    01 shows N(k) doubling through its stages even where a preset's policies use another one.
+    That is :class:`ConsistencyConfig`'s defaults (curriculum s0 = 10 -> s1 = 160, sigma_max = 80),
+    whatever ``preset.consistency`` holds: the lesson preset's policies use a fixed, coarser grid
+    (see :func:`bikc_lite.config.get_preset`), but notebook 01 teaches the paper's algorithm.
+    ``preset`` is accepted for symmetry with the other toy functions and only validated.
     """
-    preset = preset or get_preset()
-    s0, s1 = preset.toy.curriculum
-    return dataclasses.replace(preset.consistency, s0=s0, s1=s1)
+    if preset is not None and not isinstance(preset, Preset):
+        raise TypeError(f"preset must be a Preset, got {type(preset).__name__}")
+    return ConsistencyConfig()
 
 
 def train_toy(method: str, data: torch.Tensor, preset: Preset | None = None, *, seed: int = 0,

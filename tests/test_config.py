@@ -27,9 +27,9 @@ def test_presets_are_ordered_by_size():
     s, l, p = (config.get_preset(n) for n in ("smoke", "lesson", "paper"))
     assert s.toy.ct_steps < l.toy.ct_steps < p.toy.ct_steps
     assert s.consistency == p.consistency == config.ConsistencyConfig()  # the paper's CT settings
-    # the lesson preset changes only the curriculum (N = 11 throughout), nothing else of CT
-    assert dataclasses.replace(l.consistency, s0=10, s1=160) == p.consistency
-    assert (l.consistency.s0, l.consistency.s1) == (10, 10)
+    # the lesson preset changes only the grid (N = 11 throughout, sigma_max 10), nothing else of CT
+    assert dataclasses.replace(l.consistency, s0=10, s1=160, sigma_max=80.0) == p.consistency
+    assert (l.consistency.s0, l.consistency.s1, l.consistency.sigma_max) == (10, 10, 10.0)
 
 
 def test_every_config_field_has_a_docstring():

@@ -90,13 +90,13 @@ def test_toy_command_bad_names(tmp_path, capsys, argv, needle):
 
 
 def test_toys_keep_the_papers_curriculum_whatever_the_policies_use():
-    # the lesson policies hold N = 11 fixed; the toys must still walk 11 -> 161 (Appendix A)
+    # the lesson policies hold N = 11 fixed up to sigma_max 10; the toys must still walk 11 -> 161 to 80
     from bikc_lite.config import get_preset
 
     lesson = get_preset("lesson")
-    assert (lesson.consistency.s0, lesson.consistency.s1) == (10, 10)
+    assert (lesson.consistency.s0, lesson.consistency.s1, lesson.consistency.sigma_max) == (10, 10, 10.0)
     cfg = toys.toy_consistency(lesson)
-    assert (cfg.s0, cfg.s1) == (10, 160) and cfg.sigma_max == lesson.consistency.sigma_max
+    assert (cfg.s0, cfg.s1, cfg.sigma_max) == (10, 160, 80.0)  # Appendix A
     small = lesson.replace(toy=toys.ToyConfig(hidden=16, blocks=1, emb_dim=8, batch_size=32, warmup_steps=1))
     r = toys.train_toy("ct", toys.sample_toy("two_moons", 200, seed=0), small, steps=10, progress=False)
     # K = 10 over log2(16) + 1 = 5 stages: K' = 2, so N doubles every two steps and ends at s1 + 1
