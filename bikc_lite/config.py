@@ -317,3 +317,54 @@ def preset_from_dict(d: dict) -> Preset:
             vals = {k: tuple(v) if isinstance(v, list) else v for k, v in d[key].items()}
             kwargs[key] = classes[key](**vals)
     return Preset(name=d["name"], **kwargs)
+
+
+SECTIONS = ("consistency", "diffusion", "toy", "demos", "policy", "train", "eval")
+
+
+def _parse_value(text: str, current, where: str):
+    """Parse ``text`` into the type of ``current`` (the field's present value)."""
+    try:
+        if isinstance(current, bool):
+            low = text.strip().lower()
+            if low not in ("true", "false", "1", "0"):
+                raise ValueError
+            return low in ("true", "1")
+        if isinstance(current, int):
+            return int(text)
+        if isinstance(current, float):
+            return float(text)
+        if isinstance(current, tuple):
+            kind = type(current[0]) if current else int
+            return tuple(kind(x) for x in text.replace("x", ",").split(",") if x.strip())
+        if current is None:
+            return None if text.strip().lower() == "none" else int(text)
+        return text
+    except ValueError:
+        raise ValueError(f"{where}: cannot read {text!r} as {type(current).__name__} "
+                         f"(its current value is {current!r})") from None
+
+
+def override(preset: Preset, assignments) -> Preset:
+    """Return ``preset`` with ``section.field=value`` assignments applied (``train --set``).
+
+    Values are parsed to the field's type: ints, floats, booleans (true/false), tuples as
+    comma-separated numbers (``policy.down_dims=64,128,256``). Unknown sections or fields and
+    unreadable values raise a ValueError naming what is valid. The changed preset keeps its
+    name, and the checkpoint stores the changed values, so such a run is never taken for one
+    of the preset's own (``lessons.load_or_train`` compares whole presets).
+    """
+    for item in assignments or ():
+        key, eq, text = str(item).partition("=")
+        section, dot, name = key.strip().partition(".")
+        if not eq or not dot:
+            raise ValueError(f"--set {item!r}: expected section.field=value, e.g. consistency.sigma_max=80")
+        if section not in SECTIONS:
+            raise ValueError(f"--set {item!r}: unknown section {section!r}; valid: {', '.join(SECTIONS)}")
+        sub = getattr(preset, section)
+        names = [f.name for f in dataclasses.fields(sub)]
+        if name not in names:
+            raise ValueError(f"--set {item!r}: {section} has no field {name!r}; valid: {', '.join(names)}")
+        value = _parse_value(text, getattr(sub, name), f"--set {item!r}")
+        preset = preset.replace(**{section: dataclasses.replace(sub, **{name: value})})
+    return preset

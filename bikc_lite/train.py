@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from .config import Preset, get_preset, preset_name
+from .config import Preset, get_preset, override, preset_name
 from .policies import OBS_MODES, POLICY_KINDS, Policy, build_policy, check_choice, obs_keys_for
 from .utils import adamw, atomic_path, cosine_lr, seed_everything, versions, write_json
 from .utils import progress as progress_bar
@@ -286,12 +286,15 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=None, help="generator steps (default: the preset's)")
     p.add_argument("--predictor-steps", type=int, default=None, help="BiKC predictor steps (default: the preset's)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="change one preset field for this run, e.g. consistency.sigma_max=80 (repeatable; "
+                        "stored in the checkpoint)")
     p.add_argument("--overwrite", action="store_true", help="replace a policy already in --out")
     p.add_argument("--no-progress", action="store_true")
 
 
 def main(args) -> int:
-    preset = get_preset(preset_name(args.preset))
+    preset = override(get_preset(preset_name(args.preset)), args.set)
     check_choice("task", args.task, ("transfer_cube", "insertion"))
     if not Path(args.demos).is_dir():
         raise FileNotFoundError(f"--demos {args.demos} is not a folder of episodes")

@@ -43,3 +43,30 @@ def test_every_config_field_has_a_docstring():
                     assert isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant), \
                         f"{node.name}.{stmt.target.id} has no docstring"
     assert all(dataclasses.is_dataclass(c) for c in (config.Preset, config.ToyConfig))
+
+
+def test_override_parses_to_the_field_types_and_leaves_the_rest():
+    base = config.get_preset("lesson")
+    p = config.override(base, ["consistency.sigma_max=80", "consistency.s1=160", "policy.down_dims=64,128,256",
+                               "eval.max_steps=120", "train.ema_power=0"])
+    assert p.consistency.sigma_max == 80.0 and isinstance(p.consistency.sigma_max, float)
+    assert p.consistency.s1 == 160 and p.policy.down_dims == (64, 128, 256)
+    assert p.eval.max_steps == 120 and p.train.ema_power == 0.0
+    # everything not named is unchanged, and the base preset is not mutated
+    assert dataclasses.replace(p.consistency, sigma_max=base.consistency.sigma_max, s1=base.consistency.s1) == base.consistency
+    assert p.diffusion == base.diffusion and p.train.lr == base.train.lr and base.consistency.s1 == 10
+    # the stored dict round-trips
+    assert config.preset_from_dict(p.to_dict()) == p
+    assert config.override(base, []) == base
+
+
+@pytest.mark.parametrize("item, needle", [
+    ("sigma_max=80", "expected section.field=value"),
+    ("consistency.sigma_max", "expected section.field=value"),
+    ("model.depth=3", "unknown section 'model'; valid: consistency, diffusion"),
+    ("consistency.sigmamax=3", "consistency has no field 'sigmamax'; valid: sigma_min, sigma_max"),
+    ("train.batch_size=big", "cannot read 'big' as int"),
+])
+def test_override_refuses_bad_assignments_by_name(item, needle):
+    with pytest.raises(ValueError, match=needle.replace("(", r"\(")):
+        config.override(config.get_preset("lesson"), [item])

@@ -48,6 +48,21 @@ def test_train_refuses_bad_names(tmp_path, capsys):
     assert cli(["train", "--task", "insertion", "--policy", "bikc", "--demos", str(tmp_path / "none"),
                 "--out", str(tmp_path / "o"), "--preset", "smoke"]) == 2
     assert "not a folder" in capsys.readouterr().err
+    # a bad --set is refused by name before anything is written
+    assert cli(["train", "--task", "insertion", "--policy", "cp", "--demos", str(tmp_path), "--out", str(tmp_path / "o"),
+                "--preset", "smoke", "--set", "consistency.sigmamax=3"]) == 2
+    assert "no field 'sigmamax'" in capsys.readouterr().err and not (tmp_path / "o").exists()
+
+
+def test_set_changes_the_run_and_is_stored_with_it(image_demos, tmp_path, capsys):
+    out = tmp_path / "ck"
+    rc = cli(["train", "--task", "transfer_cube", "--policy", "cp", "--obs", "image", "--demos", str(image_demos),
+              "--out", str(out), "--preset", "smoke", "--no-progress",
+              "--set", "consistency.sigma_max=7.5", "--set", "consistency.s1=20"])
+    assert rc == 0
+    pol = load_policy(out, obs="image")
+    assert pol.preset.consistency.sigma_max == 7.5 and pol.preset.consistency.s1 == 20
+    assert pol.preset.consistency.s0 == get_preset("smoke").consistency.s0  # untouched fields stay
 
 
 def test_ema_schedule_and_average():
