@@ -5,10 +5,12 @@ One switch picks every size in the project: the environment variable
 
 - ``smoke``: seconds per notebook; used by the tests and CI. Proves the code runs,
   not that it learns.
-- ``lesson`` (default): CPU-sized models and step counts that still learn.
+- ``lesson`` (default): CPU-sized models and step counts that still learn, with a fixed,
+  coarser consistency-training noise grid (11 points up to sigma 10) that learns faster there.
 - ``paper``: the paper's sizes (Appendix B), meant for a GPU.
 
-Numbers live here, never as literals scattered through notebooks. Every field has a
+Numbers live here, never as literals scattered through notebooks; :func:`override` changes
+single fields (``train --set section.field=value``). Every field has a
 docstring (the string literal right below it) saying what it means.
 """
 
@@ -320,51 +322,73 @@ def preset_from_dict(d: dict) -> Preset:
 
 
 SECTIONS = ("consistency", "diffusion", "toy", "demos", "policy", "train", "eval")
+TRAINING_SECTIONS = ("consistency", "diffusion", "policy", "train")
+"""The sections that change what ``train`` produces (``train --set`` accepts only these)."""
 
 
-def _parse_value(text: str, current, where: str):
-    """Parse ``text`` into the type of ``current`` (the field's present value)."""
+def _parse_value(text: str, annotation: str, where: str):
+    """Parse ``text`` by a field's annotation string ('int', 'float', 'bool', 'str',
+    'int | None', 'tuple[int, int]', 'tuple[int, ...]'); raise ValueError saying what was expected."""
+    import math
+
+    text = text.strip()
+    ann = annotation.replace(" ", "")
     try:
-        if isinstance(current, bool):
-            low = text.strip().lower()
-            if low not in ("true", "false", "1", "0"):
+        if ann.endswith("|None"):
+            return None if text.lower() == "none" else _parse_value(text, ann[:-len("|None")], where)
+        if ann == "bool":
+            if text.lower() not in ("true", "false", "1", "0"):
                 raise ValueError
-            return low in ("true", "1")
-        if isinstance(current, int):
+            return text.lower() in ("true", "1")
+        if ann == "int":
             return int(text)
-        if isinstance(current, float):
-            return float(text)
-        if isinstance(current, tuple):
-            kind = type(current[0]) if current else int
-            return tuple(kind(x) for x in text.replace("x", ",").split(",") if x.strip())
-        if current is None:
-            return None if text.strip().lower() == "none" else int(text)
-        return text
+        if ann == "float":
+            value = float(text)
+            if not math.isfinite(value):
+                raise ValueError
+            return value
+        if ann.startswith("tuple["):
+            kinds = ann[len("tuple["):-1].split(",")
+            items = [x.strip() for x in text.replace("x", ",").split(",")]
+            if any(not x for x in items):
+                raise ValueError
+            if kinds[-1] != "...":
+                if len(items) != len(kinds):
+                    raise ValueError
+            return tuple(_parse_value(x, kinds[0], where) for x in items)
+        if ann == "str":
+            if not text:
+                raise ValueError
+            return text
     except ValueError:
-        raise ValueError(f"{where}: cannot read {text!r} as {type(current).__name__} "
-                         f"(its current value is {current!r})") from None
+        raise ValueError(f"{where}: cannot read {text!r} as {annotation} (tuples: comma-separated, "
+                         f"e.g. 64,128,256 or 240x320; floats must be finite)") from None
+    raise ValueError(f"{where}: fields of type {annotation} cannot be set from the command line")
 
 
-def override(preset: Preset, assignments) -> Preset:
+def override(preset: Preset, assignments, sections=SECTIONS) -> Preset:
     """Return ``preset`` with ``section.field=value`` assignments applied (``train --set``).
 
-    Values are parsed to the field's type: ints, floats, booleans (true/false), tuples as
-    comma-separated numbers (``policy.down_dims=64,128,256``). Unknown sections or fields and
-    unreadable values raise a ValueError naming what is valid. The changed preset keeps its
-    name, and the checkpoint stores the changed values, so such a run is never taken for one
-    of the preset's own (``lessons.load_or_train`` compares whole presets).
+    Values are parsed by the field's declared type: ints, finite floats, booleans (true/false),
+    ``None`` where the field allows it, tuples as comma-separated numbers
+    (``policy.down_dims=64,128,256``; fixed-size ones such as ``policy.image_size=96x128``
+    must have the right length). Sections outside ``sections``, unknown fields and unreadable
+    values raise a ValueError naming what is valid. The changed preset keeps its name and
+    the checkpoint stores the changed values, so such a run is never taken for one of the
+    preset's own (``lessons.load_or_train`` compares whole presets).
     """
     for item in assignments or ():
         key, eq, text = str(item).partition("=")
         section, dot, name = key.strip().partition(".")
         if not eq or not dot:
             raise ValueError(f"--set {item!r}: expected section.field=value, e.g. consistency.sigma_max=80")
-        if section not in SECTIONS:
-            raise ValueError(f"--set {item!r}: unknown section {section!r}; valid: {', '.join(SECTIONS)}")
+        if section not in sections:
+            raise ValueError(f"--set {item!r}: unknown section {section!r} here; valid: {', '.join(sections)}")
         sub = getattr(preset, section)
-        names = [f.name for f in dataclasses.fields(sub)]
-        if name not in names:
-            raise ValueError(f"--set {item!r}: {section} has no field {name!r}; valid: {', '.join(names)}")
-        value = _parse_value(text, getattr(sub, name), f"--set {item!r}")
+        fields = {f.name: f for f in dataclasses.fields(sub)}
+        if name not in fields:
+            raise ValueError(f"--set {item!r}: {section} has no field {name!r}; valid: {', '.join(fields)}")
+        annotation = fields[name].type if isinstance(fields[name].type, str) else fields[name].type.__name__
+        value = _parse_value(text, annotation, f"--set {item!r}")
         preset = preset.replace(**{section: dataclasses.replace(sub, **{name: value})})
     return preset

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from .config import Preset, get_preset, override, preset_name
+from .config import TRAINING_SECTIONS, Preset, get_preset, override, preset_name
 from .policies import OBS_MODES, POLICY_KINDS, Policy, build_policy, check_choice, obs_keys_for
 from .utils import adamw, atomic_path, cosine_lr, seed_everything, versions, write_json
 from .utils import progress as progress_bar
@@ -77,6 +77,8 @@ def fit(model: torch.nn.Module, loss_fn, train_set, val_batches, *, steps: int, 
         if state.get("steps") == steps:
             model.load_state_dict(state["model"])
             opt.load_state_dict(state["opt"])
+            for grp in opt.param_groups:  # the saved groups carry the writer's fused/foreach flags
+                grp.update({k: opt.defaults[k] for k in ("fused", "foreach") if k in opt.defaults})
             start, losses, val, metric = state["step"], state["losses"], state["val"], state.get("metric", [])
             torch.set_rng_state(state["rng"])
             print(f"resuming {name} from step {start} ({resume})")
@@ -215,8 +217,13 @@ def offline_keypose_error(policy: Policy, batches) -> dict:
 
 def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = None, obs: str = "state",
                  seed: int = 0, steps: int | None = None, predictor_steps: int | None = None,
-                 progress: bool = True, device: str | None = None, overwrite: bool = False) -> tuple[Policy, dict]:
-    """Train a policy on the episodes in ``demos`` and save it to ``out``; return (policy, report)."""
+                 progress: bool = True, device: str | None = None, overwrite: bool = False,
+                 overrides=()) -> tuple[Policy, dict]:
+    """Train a policy on the episodes in ``demos`` and save it to ``out``; return (policy, report).
+
+    ``overrides`` lists the ``--set`` assignments already applied to ``preset``; they are only
+    recorded in ``train.json`` (as "overrides"), so a reader sees what differs from the preset.
+    """
     from .datasets import make_datasets
     from .policies import default_device
 
@@ -242,7 +249,8 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
                          task=task)
     policy = build_policy(kind, task, obs, data["normalizer"], preset, device, seed)
     t_all = time.perf_counter()
-    report = {"task": task, "policy": kind, "obs": obs, "preset": preset.name, "seed": seed, "device": device,
+    report = {"task": task, "policy": kind, "obs": obs, "preset": preset.name, "overrides": list(overrides),
+              "seed": seed, "device": device,
               "demos": str(demos), "train_episodes": len(data["train_files"]), "val_episodes": len(data["val_files"]),
               "versions": versions()}
     traj_tr, traj_va = data["traj"]
@@ -294,13 +302,13 @@ def add_arguments(p) -> None:
 
 
 def main(args) -> int:
-    preset = override(get_preset(preset_name(args.preset)), args.set)
+    preset = override(get_preset(preset_name(args.preset)), args.set, TRAINING_SECTIONS)
     check_choice("task", args.task, ("transfer_cube", "insertion"))
     if not Path(args.demos).is_dir():
         raise FileNotFoundError(f"--demos {args.demos} is not a folder of episodes")
     policy, rep = train_policy(args.task, args.policy, args.demos, args.out, preset=preset, obs=args.obs,
                                seed=args.seed, steps=args.steps, predictor_steps=args.predictor_steps,
-                               progress=not args.no_progress, overwrite=args.overwrite)
+                               progress=not args.no_progress, overwrite=args.overwrite, overrides=args.set)
     parts = [f"{k} loss {rep[k]['final_loss']:.4f} (val {rep[k]['final_val_loss']})"
              for k in ("predictor", "generator") if k in rep]
     print(f"trained {args.policy} on {args.task} in {rep['wall_seconds'] / 60:.1f} min: " + "; ".join(parts))

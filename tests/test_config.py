@@ -3,6 +3,7 @@
 import ast
 import dataclasses
 import inspect
+import re
 
 import pytest
 
@@ -51,7 +52,11 @@ def test_override_parses_to_the_field_types_and_leaves_the_rest():
                                "eval.max_steps=120", "train.ema_power=0"])
     assert p.consistency.sigma_max == 80.0 and isinstance(p.consistency.sigma_max, float)
     assert p.consistency.s1 == 160 and p.policy.down_dims == (64, 128, 256)
-    assert p.eval.max_steps == 120 and p.train.ema_power == 0.0
+    assert p.eval.max_steps == 120 and p.train.ema_power == 0.0 and isinstance(p.train.ema_power, float)
+    q = config.override(config.get_preset("smoke"), ["eval.max_steps=None", "diffusion.clip_sample=false",
+                                                     "policy.image_size=96x128", "diffusion.beta_schedule= linear "])
+    assert q.eval.max_steps is None and q.diffusion.clip_sample is False
+    assert q.policy.image_size == (96, 128) and q.diffusion.beta_schedule == "linear"
     # everything not named is unchanged, and the base preset is not mutated
     assert dataclasses.replace(p.consistency, sigma_max=base.consistency.sigma_max, s1=base.consistency.s1) == base.consistency
     assert p.diffusion == base.diffusion and p.train.lr == base.train.lr and base.consistency.s1 == 10
@@ -63,10 +68,20 @@ def test_override_parses_to_the_field_types_and_leaves_the_rest():
 @pytest.mark.parametrize("item, needle", [
     ("sigma_max=80", "expected section.field=value"),
     ("consistency.sigma_max", "expected section.field=value"),
-    ("model.depth=3", "unknown section 'model'; valid: consistency, diffusion"),
+    ("model.depth=3", "unknown section 'model' here; valid: consistency, diffusion"),
     ("consistency.sigmamax=3", "consistency has no field 'sigmamax'; valid: sigma_min, sigma_max"),
     ("train.batch_size=big", "cannot read 'big' as int"),
+    ("train.batch_size=1.5", "cannot read '1.5' as int"),
+    ("policy.image_size=96", "cannot read '96' as tuple[int, int]"),
+    ("policy.down_dims=64,,128", "cannot read '64,,128' as tuple[int, ...]"),
+    ("consistency.sigma_max=inf", "floats must be finite"),
+    ("diffusion.clip_sample=maybe", "cannot read 'maybe' as bool"),
 ])
 def test_override_refuses_bad_assignments_by_name(item, needle):
-    with pytest.raises(ValueError, match=needle.replace("(", r"\(")):
+    with pytest.raises(ValueError, match=re.escape(needle)):
         config.override(config.get_preset("lesson"), [item])
+
+
+def test_train_sections_exclude_what_training_ignores():
+    with pytest.raises(ValueError, match="unknown section 'eval' here; valid: consistency, diffusion, policy, train"):
+        config.override(config.get_preset("lesson"), ["eval.episodes=3"], config.TRAINING_SECTIONS)

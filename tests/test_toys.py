@@ -101,3 +101,12 @@ def test_toys_keep_the_papers_curriculum_whatever_the_policies_use():
     r = toys.train_toy("ct", toys.sample_toy("two_moons", 200, seed=0), small, steps=10, progress=False)
     # K = 10 over log2(16) + 1 = 5 stages: K' = 2, so N doubles every two steps and ends at s1 + 1
     assert r.n_points == [11, 11, 21, 21, 41, 41, 81, 81, 161, 161]
+    # and one-step toy sampling starts at the paper's sigma_max = 80, not the lesson policies' 10
+    seen = []
+
+    def spy(x_in, noise, cond):
+        seen.append(float(noise[0]))
+        return r.net(x_in, noise, cond)
+
+    toys.draw("ct_1", spy, 5, lesson)
+    assert seen == [pytest.approx(lesson.consistency.noise_input_scale * math.log(80.0))]

@@ -63,6 +63,8 @@ def test_set_changes_the_run_and_is_stored_with_it(image_demos, tmp_path, capsys
     pol = load_policy(out, obs="image")
     assert pol.preset.consistency.sigma_max == 7.5 and pol.preset.consistency.s1 == 20
     assert pol.preset.consistency.s0 == get_preset("smoke").consistency.s0  # untouched fields stay
+    rep = json.loads((out / "train.json").read_text())
+    assert rep["overrides"] == ["consistency.sigma_max=7.5", "consistency.s1=20"]
 
 
 def test_ema_schedule_and_average():
@@ -141,3 +143,7 @@ def test_adamw_first_step_matches_the_closed_form():
     opt.step()
     ref.step()
     assert torch.allclose(p.detach(), q.detach(), rtol=1e-5, atol=1e-7)
+    # where this torch has the fused CPU kernel (2.4 and later), the helper uses it
+    major, minor = (int(x) for x in torch.__version__.split(".")[:2])
+    if (major, minor) >= (2, 4):
+        assert opt.defaults["fused"] is True
