@@ -17,6 +17,7 @@ docstring (the string literal right below it) saying what it means.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from dataclasses import dataclass, field
 
@@ -284,6 +285,8 @@ def _paper() -> Preset:
 
 
 PRESETS = {"smoke": _smoke, "lesson": _lesson, "paper": _paper}
+SECTIONS = tuple(f.name for f in dataclasses.fields(Preset) if f.name != "name")
+"""The sub-config fields of :class:`Preset`: consistency, diffusion, toy, demos, policy, train, eval."""
 
 
 def preset_name(preset: str | None = None) -> str:
@@ -310,18 +313,16 @@ def preset_from_dict(d: dict) -> Preset:
 
     Lists become tuples again; unknown fields raise a TypeError naming them.
     """
-    subs = {f.name: f.type for f in dataclasses.fields(Preset) if f.name != "name"}
     classes = {"consistency": ConsistencyConfig, "diffusion": DiffusionConfig, "toy": ToyConfig,
                "demos": DemoConfig, "policy": PolicyConfig, "train": TrainConfig, "eval": EvalConfig}
     kwargs = {}
-    for key in subs:
+    for key in SECTIONS:
         if key in d:
             vals = {k: tuple(v) if isinstance(v, list) else v for k, v in d[key].items()}
             kwargs[key] = classes[key](**vals)
     return Preset(name=d["name"], **kwargs)
 
 
-SECTIONS = ("consistency", "diffusion", "toy", "demos", "policy", "train", "eval")
 TRAINING_SECTIONS = ("consistency", "diffusion", "policy", "train")
 """The sections that change what ``train`` produces (``train --set`` accepts only these)."""
 
@@ -329,8 +330,6 @@ TRAINING_SECTIONS = ("consistency", "diffusion", "policy", "train")
 def _parse_value(text: str, annotation: str, where: str):
     """Parse ``text`` by a field's annotation string ('int', 'float', 'bool', 'str',
     'int | None', 'tuple[int, int]', 'tuple[int, ...]'); raise ValueError saying what was expected."""
-    import math
-
     text = text.strip()
     ann = annotation.replace(" ", "")
     try:

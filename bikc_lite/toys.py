@@ -141,10 +141,8 @@ def toy_consistency(preset: Preset | None = None) -> ConsistencyConfig:
     That is :class:`ConsistencyConfig`'s defaults (curriculum s0 = 10 -> s1 = 160, sigma_max = 80),
     whatever ``preset.consistency`` holds: the lesson preset's policies use a fixed, coarser grid
     (see :func:`bikc_lite.config.get_preset`), but notebook 01 teaches the paper's algorithm.
-    ``preset`` is accepted for symmetry with the other toy functions and only validated.
+    ``preset`` is accepted for symmetry with the other toy functions; it does not change the result.
     """
-    if preset is not None and not isinstance(preset, Preset):
-        raise TypeError(f"preset must be a Preset, got {type(preset).__name__}")
     return ConsistencyConfig()
 
 
