@@ -155,7 +155,7 @@ class CTLossInfo:
 
 def ct_loss(net: Network, x: torch.Tensor, cond, k: int, total_steps: int,
             cfg: ConsistencyConfig = ConsistencyConfig(), *,
-            generator: torch.Generator | None = None,
+            rng: torch.Generator | None = None,
             target_net: Network | None = None) -> tuple[torch.Tensor, CTLossInfo]:
     """Consistency-training loss at training step ``k`` of ``total_steps`` (eq. cm_loss / traj_loss).
 
@@ -169,10 +169,10 @@ def ct_loss(net: Network, x: torch.Tensor, cond, k: int, total_steps: int,
     sigmas = karras_sigmas(n_points, cfg.sigma_min, cfg.sigma_max, cfg.rho)
     probs = index_probabilities(sigmas, cfg)
     b = x.shape[0]
-    idx = torch.multinomial(probs, b, replacement=True, generator=generator)
+    idx = torch.multinomial(probs, b, replacement=True, rng=rng)
     sig_lo = sigmas[idx].to(x.dtype).to(x.device)
     sig_hi = sigmas[idx + 1].to(x.dtype).to(x.device)
-    z = torch.randn(x.shape, generator=generator, dtype=x.dtype).to(x.device)
+    z = torch.randn(x.shape, rng=rng, dtype=x.dtype).to(x.device)
     student = denoise(net, x + _bcast(sig_hi, x) * z, sig_hi, cond, cfg)
     with torch.no_grad():
         target = denoise(target_net if target_net is not None else net, x + _bcast(sig_lo, x) * z, sig_lo, cond, cfg)
@@ -186,17 +186,17 @@ def ct_loss(net: Network, x: torch.Tensor, cond, k: int, total_steps: int,
 @torch.no_grad()
 def sample_onestep(net: Network, shape: tuple, cond=None,
                    cfg: ConsistencyConfig = ConsistencyConfig(), *,
-                   generator: torch.Generator | None = None, device=None,
+                   rng: torch.Generator | None = None, device=None,
                    clip: bool = False) -> torch.Tensor:
     """One network call: x = f_theta(sigma_max z, sigma_max), z ~ N(0, I); shape ``shape``."""
-    return sample_multistep(net, shape, [cfg.sigma_max], cond, cfg, generator=generator,
+    return sample_multistep(net, shape, [cfg.sigma_max], cond, cfg, rng=rng,
                             device=device, clip=clip)
 
 
 @torch.no_grad()
 def sample_multistep(net: Network, shape: tuple, sigmas, cond=None,
                      cfg: ConsistencyConfig = ConsistencyConfig(), *,
-                     generator: torch.Generator | None = None, device=None,
+                     rng: torch.Generator | None = None, device=None,
                      clip: bool = False, return_path: bool = False):
     """Multistep consistency sampling (Song et al. 2023, Algorithm 1).
 
@@ -210,14 +210,14 @@ def sample_multistep(net: Network, shape: tuple, sigmas, cond=None,
         raise ValueError(f"sigmas must be a non-empty strictly descending list, got {sigmas}")
     if any(s <= cfg.sigma_min or s > cfg.sigma_max for s in sigmas):
         raise ValueError(f"every sigma must lie in ({cfg.sigma_min}, {cfg.sigma_max}], got {sigmas}")
-    x = torch.randn(shape, generator=generator) * sigmas[0]
+    x = torch.randn(shape, rng=rng) * sigmas[0]
     if device is not None:
         x = x.to(device)
     path = []
     x0 = denoise(net, x, torch.full((shape[0],), sigmas[0], device=x.device), cond, cfg)
     path.append((x, x0))
     for s in sigmas[1:]:
-        z = torch.randn(shape, generator=generator).to(x0.device)
+        z = torch.randn(shape, rng=rng).to(x0.device)
         x = x0 + math.sqrt(s * s - cfg.sigma_min ** 2) * z
         x0 = denoise(net, x, torch.full((shape[0],), s, device=x.device), cond, cfg)
         path.append((x, x0))

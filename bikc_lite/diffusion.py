@@ -71,11 +71,11 @@ class DDPM:
         return _bcast(ab.sqrt(), x0) * x0 + _bcast((1 - ab).sqrt(), x0) * noise
 
     def loss(self, net: Network, x0: torch.Tensor, cond=None, *,
-             generator: torch.Generator | None = None) -> torch.Tensor:
+             rng: torch.Generator | None = None) -> torch.Tensor:
         """E_{t, eps} ||eps - F(x_t, t, cond)||^2 with t ~ U{0..T-1} (mean over elements)."""
         b = x0.shape[0]
-        t = torch.randint(0, self.num_steps, (b,), generator=generator).to(x0.device)
-        noise = torch.randn(x0.shape, generator=generator, dtype=x0.dtype).to(x0.device)
+        t = torch.randint(0, self.num_steps, (b,), rng=rng).to(x0.device)
+        noise = torch.randn(x0.shape, rng=rng, dtype=x0.dtype).to(x0.device)
         pred = net(self.add_noise(x0, noise, t), t.to(x0.dtype), cond)
         return F.mse_loss(pred, noise)
 
@@ -100,7 +100,7 @@ class DDPM:
 
     @torch.no_grad()
     def sample(self, net: Network, shape: tuple, cond=None, *, steps: int | None = None,
-               sampler: str = "ddim", generator: torch.Generator | None = None, device=None,
+               sampler: str = "ddim", rng: torch.Generator | None = None, device=None,
                return_path: bool = False):
         """Draw ``shape`` samples with ``steps`` network calls.
 
@@ -116,7 +116,7 @@ class DDPM:
         if steps is None:
             steps = self.num_steps if sampler == "ddpm" else self.cfg.eval_steps
         ts = self.timesteps(steps)
-        x = torch.randn(shape, generator=generator)
+        x = torch.randn(shape, rng=rng)
         if device is not None:
             x = x.to(device)
         path = [x]
@@ -133,7 +133,7 @@ class DDPM:
             else:
                 x = math.sqrt(ab_prev) * x0 + math.sqrt(max(1 - ab_prev - sig ** 2, 0.0)) * eps
                 if sig > 0:
-                    x = x + sig * torch.randn(shape, generator=generator).to(x.device)
+                    x = x + sig * torch.randn(shape, rng=rng).to(x.device)
             path.append(x)
         if self.cfg.clip_sample:
             x = x.clamp(-1.0, 1.0)

@@ -174,10 +174,10 @@ def train_toy(method: str, data: torch.Tensor, preset: Preset | None = None, *, 
         idx = torch.randint(0, data.shape[0], (tcfg.batch_size,), generator=gen)
         x = data[idx].to(device)
         if method == "ct":
-            loss, info = cm.ct_loss(net, x, None, k, steps, toy_consistency(preset), generator=gen)
+            loss, info = cm.ct_loss(net, x, None, k, steps, toy_consistency(preset), rng=gen)
             result.n_points.append(info.n_points)
         else:
-            loss = ddpm.loss(net, x, None, generator=gen)
+            loss = ddpm.loss(net, x, None, rng=gen)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -211,8 +211,8 @@ def draw(sampler: str, net: nn.Module, n: int, preset: Preset | None = None, *,
     k = int(k)
     if kind == "ct":
         cfg = toy_consistency(preset)
-        return cm.sample_multistep(net, (n, 2), ct_sigmas(k, cfg), None, cfg, generator=gen)
-    return DDPM(preset.diffusion).sample(net, (n, 2), None, steps=k, sampler=kind, generator=gen)
+        return cm.sample_multistep(net, (n, 2), ct_sigmas(k, cfg), None, cfg, rng=gen)
+    return DDPM(preset.diffusion).sample(net, (n, 2), None, steps=k, sampler=kind, rng=gen)
 
 
 def ct_sigmas(k: int, cfg: ConsistencyConfig = ConsistencyConfig()) -> list[float]:

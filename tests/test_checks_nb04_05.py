@@ -41,12 +41,12 @@ def film_one_plus_scale(x, cond, proj):
 
 def ct_loss_with_steps_reversed(gen, batch, step, total, rng):
     cond = gen.condition(batch["obs"], batch["target_keypose"])
-    return cm.ct_loss(gen.unet, batch["action"], cond, total - 1 - step, total, gen.preset.consistency, generator=rng)
+    return cm.ct_loss(gen.unet, batch["action"], cond, total - 1 - step, total, gen.preset.consistency, rng=rng)
 
 
 def ct_loss_without_keypose(gen, batch, step, total, rng):
     return cm.ct_loss(gen.unet, batch["action"], gen.encoder(batch["obs"]), step, total,
-                      gen.preset.consistency, generator=rng)
+                      gen.preset.consistency, rng=rng)
 
 
 CASES = [
@@ -90,7 +90,7 @@ def test_fallbacks_keep_the_exercise_signature_and_return_reference_values():
     batch = {"obs": {"qpos": torch.randn(2, 2, 14), "object_poses": torch.randn(2, 2, 7)},
              "target_keypose": torch.randn(2, 14), "action": torch.rand(2, 16, 14) * 2 - 1}
     loss, info = checks.check_keypose_ct_loss(_stub)(gen, batch, 3, 10, torch.Generator().manual_seed(1))
-    ref, ref_info = gen.loss(batch, 3, 10, generator=torch.Generator().manual_seed(1))
+    ref, ref_info = gen.loss(batch, 3, 10, rng=torch.Generator().manual_seed(1))
     assert torch.allclose(loss, ref) and info.n_points == ref_info["n_points"]
 
 

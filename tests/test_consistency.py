@@ -100,11 +100,11 @@ class _Tiny(torch.nn.Module):
 
 def _fixed_loss(net, data, cfg):
     g = torch.Generator().manual_seed(123)
-    return cm.ct_loss(net, data, None, 0, 10, cfg, generator=g)[0].item()
+    return cm.ct_loss(net, data, None, 0, 10, cfg, rng=g)[0].item()
 
 
 def _near_modes(net, cfg):
-    x = cm.sample_onestep(net, (400, 2), None, cfg, generator=torch.Generator().manual_seed(9))
+    x = cm.sample_onestep(net, (400, 2), None, cfg, rng=torch.Generator().manual_seed(9))
     d = torch.minimum((x - 0.6).norm(dim=1), (x + 0.6).norm(dim=1))
     return (d < 0.2).float().mean().item()
 
@@ -121,7 +121,7 @@ def test_ct_loss_decreases_and_one_step_samples_learn_the_modes():
     opt = torch.optim.Adam(net.parameters(), lr=2e-3)
     g = torch.Generator().manual_seed(1)
     for k in range(600):
-        loss, _ = cm.ct_loss(net, data[torch.randint(0, 512, (128,), generator=g)], None, k, 600, cfg, generator=g)
+        loss, _ = cm.ct_loss(net, data[torch.randint(0, 512, (128,), generator=g)], None, k, 600, cfg, rng=g)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -136,8 +136,8 @@ def test_target_network_default_is_stopgrad_copy():
     copy = _Tiny()
     copy.load_state_dict(net.state_dict())
     x = torch.randn(32, 2) * 0.5
-    a, _ = cm.ct_loss(net, x, None, 3, 10, generator=torch.Generator().manual_seed(5))
-    b, _ = cm.ct_loss(net, x, None, 3, 10, generator=torch.Generator().manual_seed(5), target_net=copy)
+    a, _ = cm.ct_loss(net, x, None, 3, 10, rng=torch.Generator().manual_seed(5))
+    b, _ = cm.ct_loss(net, x, None, 3, 10, rng=torch.Generator().manual_seed(5), target_net=copy)
     assert a.item() == pytest.approx(b.item(), rel=1e-6)
     a.backward()
     assert all(p.grad is not None for p in net.parameters())
@@ -147,7 +147,7 @@ def test_target_network_default_is_stopgrad_copy():
 def test_onestep_sampling_closed_form_with_zero_network():
     zero = lambda x_in, noise, cond: torch.zeros_like(x_in)  # noqa: E731
     cfg = ConsistencyConfig()
-    out = cm.sample_onestep(zero, (4, 3), None, cfg, generator=torch.Generator().manual_seed(0))
+    out = cm.sample_onestep(zero, (4, 3), None, cfg, rng=torch.Generator().manual_seed(0))
     z = torch.randn((4, 3), generator=torch.Generator().manual_seed(0))
     c_skip = 0.25 / ((80 - 0.002) ** 2 + 0.25)
     assert torch.allclose(out, c_skip * 80 * z, atol=1e-6)
@@ -155,7 +155,7 @@ def test_onestep_sampling_closed_form_with_zero_network():
 
 def test_multistep_shapes_clipping_and_validation():
     net = _Tiny()
-    x = cm.sample_multistep(net, (7, 2), [80.0, 5.0, 0.5], clip=True, generator=torch.Generator().manual_seed(0))
+    x = cm.sample_multistep(net, (7, 2), [80.0, 5.0, 0.5], clip=True, rng=torch.Generator().manual_seed(0))
     assert x.shape == (7, 2) and x.abs().max() <= 1.0
     _, path = cm.sample_multistep(net, (7, 2), [80.0, 0.5], return_path=True)
     assert len(path) == 2

@@ -51,7 +51,7 @@ def _oracle(c, d):
 def test_oracle_network_recovers_the_point(sampler, steps):
     d = DDPM()
     c = torch.tensor([0.3, -0.5])
-    x = d.sample(_oracle(c, d), (64, 2), sampler=sampler, steps=steps, generator=torch.Generator().manual_seed(0))
+    x = d.sample(_oracle(c, d), (64, 2), sampler=sampler, steps=steps, rng=torch.Generator().manual_seed(0))
     assert torch.allclose(x, c.expand(64, 2), atol=1e-4)
 
 

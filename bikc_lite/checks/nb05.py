@@ -33,7 +33,7 @@ def reference_keypose_ct_loss(generator, batch: dict, step: int, total_steps: in
 
     cond = torch.cat([generator.encoder(batch["obs"]), generator.keypose_mlp(batch["target_keypose"])], dim=1)
     return ct_loss(generator.unet, batch["action"], cond, step, total_steps, generator.preset.consistency,
-                   generator=rng)
+                   rng=rng)
 
 
 def check_film(fn: Callable, **kw) -> Callable:
