@@ -16,7 +16,7 @@ import sys
 COMMANDS = {
     "toy": ("bikc_lite.toys", "train consistency (CT) and DDPM models on a 2-D toy and compare samplers"),
     "demos": ("bikc_lite.sim.scripted", "record scripted ALOHA demonstrations as HDF5 episodes"),
-    "keyposes": ("bikc_lite.keyposes", "find per-arm and merged bimanual keyposes in demo episodes"),
+    "keyposes": ("bikc_lite.keyposes_cli", "find per-arm and merged bimanual keyposes in demo episodes"),
     "train": ("bikc_lite.train", "train BiKC (keypose predictor + trajectory generator), CP or DP"),
     "eval": ("bikc_lite.evaluate", "closed-loop evaluation of a trained policy in simulation"),
     "notebooks": ("bikc_lite.run_notebooks", "execute every notebook in order (the main job)"),

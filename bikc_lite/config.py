@@ -68,7 +68,7 @@ class DiffusionConfig:
     clip_sample: bool = True
     """Clip the predicted clean sample (and the output) to [-1, 1] at every step."""
     eval_steps: int = 10
-    """DDIM steps at inference (paper: 10 in simulation)."""
+    """DDIM steps at inference, of the DP baseline and the toys' default DDIM sampler (paper: 10 in simulation)."""
 
 
 @dataclass(frozen=True)
@@ -99,11 +99,13 @@ class ToyConfig:
     """Random 1-D projections of the sliced Wasserstein distance."""
     timing_repeats: int = 20
     """Repeats when timing one sampled batch (the median is reported)."""
+    consistency: ConsistencyConfig = field(default_factory=ConsistencyConfig)
+    """Consistency settings of the toys: always the paper's (curriculum 10 -> 160, sigma_max 80), whatever the policies use."""
 
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """Scripted-demonstration settings used by notebooks (the CLI takes its own flags)."""
+    """Scripted-demonstration settings: the defaults of the ``demos`` command and of the notebooks."""
 
     episodes: int = 50
     """Demonstrations per task that the notebooks generate when none exist."""
@@ -161,10 +163,6 @@ class PolicyConfig:
     """Dropout of the keypose predictor."""
     state_tokens: int = 4
     """Memory tokens made from a state observation (the image mode uses feature-map cells)."""
-    ddim_steps: int = 10
-    """DDIM steps of the DP baseline at inference (paper: 10 in simulation)."""
-    keypose_threshold: float = 0.15
-    """epsilon: switch to the next target when ||q - target||_2 (raw 14-D joints) < this (official: 0.25..0.35)."""
 
 
 @dataclass(frozen=True)
@@ -199,7 +197,7 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class EvalConfig:
-    """Closed-loop evaluation sizes used by the notebooks (the ``eval`` command takes flags)."""
+    """Closed-loop evaluation settings: the defaults of the ``eval`` command and of the notebooks."""
 
     episodes: int = 50
     """Rollouts per policy and task (paper: 50)."""
@@ -209,6 +207,8 @@ class EvalConfig:
     """Rollouts recorded as videos in notebook 06."""
     max_steps: int | None = None
     """Cap on the rollout length (None: 400 for Transfer, 500 for Insertion, as ACT)."""
+    keypose_threshold: float = 0.15
+    """epsilon of BiKC's online loop: switch to the next target when ||q - target||_2 (raw 14-D joints) < this (official: 0.25..0.35)."""
 
 
 @dataclass(frozen=True)
@@ -218,7 +218,7 @@ class Preset:
     name: str
     """'smoke', 'lesson' or 'paper'."""
     consistency: ConsistencyConfig = field(default_factory=ConsistencyConfig)
-    """Consistency-model settings."""
+    """Consistency-training settings of the policies (BiKC, CP); the toys have their own (``toy.consistency``)."""
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     """DDPM/DDIM baseline settings."""
     toy: ToyConfig = field(default_factory=ToyConfig)
@@ -308,37 +308,74 @@ def get_preset(preset: str | None = None) -> Preset:
     return PRESETS[preset_name(preset)]()
 
 
+_SECTION_CLASSES = {"consistency": ConsistencyConfig, "diffusion": DiffusionConfig, "toy": ToyConfig,
+                    "demos": DemoConfig, "policy": PolicyConfig, "train": TrainConfig, "eval": EvalConfig}
+
+
+def _from_dict(cls, values: dict):
+    """A config dataclass from its :func:`dataclasses.asdict` form (lists -> tuples, nested configs rebuilt)."""
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in values:
+            continue
+        v = values[f.name]
+        if dataclasses.is_dataclass(f.default_factory if f.default_factory is not dataclasses.MISSING else None) \
+                and isinstance(v, dict):
+            v = _from_dict(f.default_factory, v)
+        elif isinstance(v, list):
+            v = tuple(v)
+        kwargs[f.name] = v
+    unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls)})
+    if unknown:
+        raise TypeError(f"{cls.__name__} has no field(s) {', '.join(unknown)}")
+    return cls(**kwargs)
+
+
+def _migrate(d: dict) -> dict:
+    """Presets stored by earlier versions: policy.keypose_threshold -> eval.keypose_threshold,
+    policy.ddim_steps -> diffusion.eval_steps (the value each consumer now reads)."""
+    d = {k: dict(v) if isinstance(v, dict) else v for k, v in d.items()}
+    pol = d.get("policy", {})
+    if "keypose_threshold" in pol:
+        d.setdefault("eval", {})["keypose_threshold"] = pol.pop("keypose_threshold")
+    if "ddim_steps" in pol:
+        d.setdefault("diffusion", {})["eval_steps"] = pol.pop("ddim_steps")
+    return d
+
+
 def preset_from_dict(d: dict) -> Preset:
     """Rebuild a :class:`Preset` from :meth:`Preset.to_dict` output (e.g. read from a checkpoint).
 
-    Lists become tuples again; unknown fields raise a TypeError naming them.
+    Lists become tuples again; presets stored by earlier versions are migrated; unknown
+    fields raise a TypeError naming them.
     """
-    classes = {"consistency": ConsistencyConfig, "diffusion": DiffusionConfig, "toy": ToyConfig,
-               "demos": DemoConfig, "policy": PolicyConfig, "train": TrainConfig, "eval": EvalConfig}
-    kwargs = {}
-    for key in SECTIONS:
-        if key in d:
-            vals = {k: tuple(v) if isinstance(v, list) else v for k, v in d[key].items()}
-            kwargs[key] = classes[key](**vals)
+    d = _migrate(d)
+    kwargs = {key: _from_dict(_SECTION_CLASSES[key], d[key]) for key in SECTIONS if key in d}
     return Preset(name=d["name"], **kwargs)
 
 
 TRAINING_SECTIONS = ("consistency", "diffusion", "policy", "train")
 """The sections that change what ``train`` produces (``train --set`` accepts only these)."""
 
+_TRUE, _FALSE = ("true", "1", "yes", "on"), ("false", "0", "no", "off")
 
-def _parse_value(text: str, annotation: str, where: str):
+
+def parse_value(text: str, annotation: str, where: str):
     """Parse ``text`` by a field's annotation string ('int', 'float', 'bool', 'str',
-    'int | None', 'tuple[int, int]', 'tuple[int, ...]'); raise ValueError saying what was expected."""
+    'int | None', 'tuple[int, int]', 'tuple[str, ...]'); raise ValueError saying what was expected.
+
+    Booleans: true/false, 1/0, yes/no, on/off. Tuples: comma-separated (numbers also as
+    ``240x320``). Floats must be finite.
+    """
     text = text.strip()
     ann = annotation.replace(" ", "")
     try:
         if ann.endswith("|None"):
-            return None if text.lower() == "none" else _parse_value(text, ann[:-len("|None")], where)
+            return None if text.lower() == "none" else parse_value(text, ann[:-len("|None")], where)
         if ann == "bool":
-            if text.lower() not in ("true", "false", "1", "0"):
+            if text.lower() not in _TRUE + _FALSE:
                 raise ValueError
-            return text.lower() in ("true", "1")
+            return text.lower() in _TRUE
         if ann == "int":
             return int(text)
         if ann == "float":
@@ -348,46 +385,73 @@ def _parse_value(text: str, annotation: str, where: str):
             return value
         if ann.startswith("tuple["):
             kinds = ann[len("tuple["):-1].split(",")
-            items = [x.strip() for x in text.replace("x", ",").split(",")]
+            sep = text if kinds[0] == "str" else text.replace("x", ",")
+            items = [x.strip() for x in sep.split(",")]
+            if kinds[-1] == "..." and items == [""]:
+                return ()
             if any(not x for x in items):
                 raise ValueError
-            if kinds[-1] != "...":
-                if len(items) != len(kinds):
-                    raise ValueError
-            return tuple(_parse_value(x, kinds[0], where) for x in items)
+            if kinds[-1] != "..." and len(items) != len(kinds):
+                raise ValueError
+            return tuple(parse_value(x, kinds[0], where) for x in items)
         if ann == "str":
             if not text:
                 raise ValueError
             return text
     except ValueError:
-        raise ValueError(f"{where}: cannot read {text!r} as {annotation} (tuples: comma-separated, "
-                         f"e.g. 64,128,256 or 240x320; floats must be finite)") from None
+        raise ValueError(f"{where}: cannot read {text!r} as {annotation} (booleans: true/false; tuples: "
+                         f"comma-separated, e.g. 64,128,256 or 240x320; floats must be finite)") from None
     raise ValueError(f"{where}: fields of type {annotation} cannot be set from the command line")
+
+
+def set_field(config, name: str, text: str, where: str):
+    """A copy of the frozen dataclass ``config`` with field ``name`` parsed from ``text`` by its declared type.
+
+    Unknown fields and unreadable values raise a ValueError (prefixed by ``where``) naming what is valid.
+    """
+    fields = {f.name: f for f in dataclasses.fields(config)}
+    if name not in fields:
+        raise ValueError(f"{where}: {type(config).__name__} has no field {name!r}; valid: {', '.join(fields)}")
+    annotation = fields[name].type if isinstance(fields[name].type, str) else fields[name].type.__name__
+    return dataclasses.replace(config, **{name: parse_value(text, annotation, where)})
+
+
+def split_assignment(item: str, dotted: bool) -> tuple[str, str, str]:
+    """``'section.field=value'`` -> (section, field, value), or ``'field=value'`` -> ('', field, value)."""
+    key, eq, text = str(item).partition("=")
+    if dotted:
+        section, dot, name = key.strip().partition(".")
+        if not eq or not dot:
+            raise ValueError(f"--set {item!r}: expected section.field=value, e.g. consistency.sigma_max=80")
+        return section, name.strip(), text
+    if not eq or not key.strip():
+        raise ValueError(f"--set {item!r}: expected field=value, e.g. merge_gap=10")
+    return "", key.strip(), text
+
+
+def override_fields(config, assignments):
+    """``config`` (any frozen config dataclass) with ``field=value`` assignments applied (``keyposes --set``)."""
+    for item in assignments or ():
+        _, name, text = split_assignment(item, dotted=False)
+        config = set_field(config, name, text, f"--set {item!r}")
+    return config
 
 
 def override(preset: Preset, assignments, sections=SECTIONS) -> Preset:
     """Return ``preset`` with ``section.field=value`` assignments applied (``train --set``).
 
-    Values are parsed by the field's declared type: ints, finite floats, booleans (true/false),
-    ``None`` where the field allows it, tuples as comma-separated numbers
+    Values are parsed by the field's declared type (:func:`parse_value`): ints, finite floats,
+    booleans, ``None`` where the field allows it, tuples as comma-separated numbers
     (``policy.down_dims=64,128,256``; fixed-size ones such as ``policy.image_size=96x128``
     must have the right length). Sections outside ``sections``, unknown fields and unreadable
     values raise a ValueError naming what is valid. The changed preset keeps its name and
     the checkpoint stores the changed values, so such a run is never taken for one of the
-    preset's own (``lessons.load_or_train`` compares whole presets).
+    preset's own (:func:`bikc_lite.runs.load_or_train` compares whole presets).
     """
     for item in assignments or ():
-        key, eq, text = str(item).partition("=")
-        section, dot, name = key.strip().partition(".")
-        if not eq or not dot:
-            raise ValueError(f"--set {item!r}: expected section.field=value, e.g. consistency.sigma_max=80")
+        section, name, text = split_assignment(item, dotted=True)
         if section not in sections:
             raise ValueError(f"--set {item!r}: unknown section {section!r} here; valid: {', '.join(sections)}")
-        sub = getattr(preset, section)
-        fields = {f.name: f for f in dataclasses.fields(sub)}
-        if name not in fields:
-            raise ValueError(f"--set {item!r}: {section} has no field {name!r}; valid: {', '.join(fields)}")
-        annotation = fields[name].type if isinstance(fields[name].type, str) else fields[name].type.__name__
-        value = _parse_value(text, annotation, f"--set {item!r}")
-        preset = preset.replace(**{section: dataclasses.replace(sub, **{name: value})})
+        sub = set_field(getattr(preset, section), name, text, f"--set {item!r}")
+        preset = preset.replace(**{section: sub})
     return preset

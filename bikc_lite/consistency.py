@@ -169,10 +169,10 @@ def ct_loss(net: Network, x: torch.Tensor, cond, k: int, total_steps: int,
     sigmas = karras_sigmas(n_points, cfg.sigma_min, cfg.sigma_max, cfg.rho)
     probs = index_probabilities(sigmas, cfg)
     b = x.shape[0]
-    idx = torch.multinomial(probs, b, replacement=True, rng=rng)
+    idx = torch.multinomial(probs, b, replacement=True, generator=rng)
     sig_lo = sigmas[idx].to(x.dtype).to(x.device)
     sig_hi = sigmas[idx + 1].to(x.dtype).to(x.device)
-    z = torch.randn(x.shape, rng=rng, dtype=x.dtype).to(x.device)
+    z = torch.randn(x.shape, generator=rng, dtype=x.dtype).to(x.device)
     student = denoise(net, x + _bcast(sig_hi, x) * z, sig_hi, cond, cfg)
     with torch.no_grad():
         target = denoise(target_net if target_net is not None else net, x + _bcast(sig_lo, x) * z, sig_lo, cond, cfg)
@@ -210,17 +210,33 @@ def sample_multistep(net: Network, shape: tuple, sigmas, cond=None,
         raise ValueError(f"sigmas must be a non-empty strictly descending list, got {sigmas}")
     if any(s <= cfg.sigma_min or s > cfg.sigma_max for s in sigmas):
         raise ValueError(f"every sigma must lie in ({cfg.sigma_min}, {cfg.sigma_max}], got {sigmas}")
-    x = torch.randn(shape, rng=rng) * sigmas[0]
+    x = torch.randn(shape, generator=rng) * sigmas[0]
     if device is not None:
         x = x.to(device)
     path = []
     x0 = denoise(net, x, torch.full((shape[0],), sigmas[0], device=x.device), cond, cfg)
     path.append((x, x0))
     for s in sigmas[1:]:
-        z = torch.randn(shape, rng=rng).to(x0.device)
+        z = torch.randn(shape, generator=rng).to(x0.device)
         x = x0 + math.sqrt(s * s - cfg.sigma_min ** 2) * z
         x0 = denoise(net, x, torch.full((shape[0],), s, device=x.device), cond, cfg)
         path.append((x, x0))
     if clip:
         x0 = x0.clamp(-1.0, 1.0)
     return (x0, path) if return_path else x0
+
+
+def sampling_sigmas(k: int, cfg: ConsistencyConfig = ConsistencyConfig()) -> list[float]:
+    """Descending noise levels of k-step consistency sampling, starting at sigma_max.
+
+    k = 1: [sigma_max] (one network call); k = 2: [sigma_max, cfg.two_step_sigma];
+    k > 2: the first k levels of a (k+1)-point Karras grid, from the top.
+    """
+    if not isinstance(k, int) or k < 1:
+        raise ValueError(f"consistency sampling needs k >= 1 steps, got {k!r}")
+    if k == 1:
+        return [cfg.sigma_max]
+    if k == 2:
+        # NOTE(bikc): the paper samples in one step only; two-step sampling re-noises to 0.821 (iCT's choice).
+        return [cfg.sigma_max, cfg.two_step_sigma]
+    return karras_sigmas(k + 1, cfg.sigma_min, cfg.sigma_max, cfg.rho).tolist()[::-1][:k]

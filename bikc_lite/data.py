@@ -304,6 +304,12 @@ def read_extra(path, name: str) -> dict[str, np.ndarray]:
         return {k: f[key][k][()] for k in f[key].keys()}
 
 
+def has_extra(path, name: str) -> bool:
+    """Whether the episode file holds the group ``/extra/<name>``."""
+    with _open(Path(path)) as f:
+        return f"{_EXTRA_ROOT}/{name}" in f
+
+
 def read_extra_attrs(path, name: str) -> dict:
     """Attributes of the group ``/extra/<name>``."""
     path = Path(path)
@@ -312,3 +318,55 @@ def read_extra_attrs(path, name: str) -> dict:
         if key not in f:
             raise ValueError(f"{path}: no extra group '/{key}'")
         return {k: _decode_attr(v) for k, v in f[key].attrs.items()}
+
+
+# --------------------------------------------------------------------------- keyposes and tasks
+
+KEYPOSE_GROUP = "keyposes"
+"""Name of the ``/extra`` group that stores an episode's keyposes."""
+
+
+def write_keyposes(path, left, right, merged, config: Mapping) -> Path:
+    """Store keyposes inside the episode file (``/extra/keyposes``) without touching its arrays.
+
+    Arrays ``left``, ``right``, ``merged`` (int steps); attribute ``config`` = the keypose
+    settings that produced them (:meth:`bikc_lite.keyposes.KeyposeConfig.to_dict`).
+    """
+    arrays = {"left": np.asarray(left, dtype=np.int64), "right": np.asarray(right, dtype=np.int64),
+              "merged": np.asarray(merged, dtype=np.int64)}
+    return write_extra(path, KEYPOSE_GROUP, arrays, attrs={"config": dict(config)})
+
+
+def read_keyposes(path) -> dict | None:
+    """Keyposes stored by :func:`write_keyposes`: ``{"left", "right", "merged"}`` int arrays and
+    ``"config"`` (the settings dict, or None when absent); None when the file holds none."""
+    if not has_extra(path, KEYPOSE_GROUP):
+        return None
+    extra = read_extra(path, KEYPOSE_GROUP)
+    if "merged" not in extra:
+        return None
+    out = {k: np.asarray(extra[k], dtype=np.int64) for k in ("left", "right", "merged") if k in extra}
+    cfg = read_extra_attrs(path, KEYPOSE_GROUP).get("config")
+    out["config"] = cfg if isinstance(cfg, dict) else None
+    return out
+
+
+def episode_task(episode: Episode, folder=None) -> str:
+    """The task of an episode: its ``task`` attribute (or ACT's ``task_name`` / ``sim_task``),
+    else the first of its folder's names that names a task, else 'generic'."""
+    from .aloha import canonical_task
+
+    attrs = getattr(episode, "attrs", {}) or {}
+    for key in ("task", "task_name", "sim_task"):
+        if key in attrs:
+            try:
+                return canonical_task(attrs[key].decode() if isinstance(attrs[key], bytes) else attrs[key])
+            except ValueError:
+                pass
+    folder = Path(folder) if folder is not None else (Path(episode.path).parent if episode.path else None)
+    for part in ((folder.name, *[p.name for p in folder.parents]) if folder is not None else ()):
+        try:
+            return canonical_task(part)
+        except ValueError:
+            continue
+    return "generic"

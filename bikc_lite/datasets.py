@@ -16,25 +16,24 @@ Stage bookkeeping (:func:`stage_table`): the stored keyposes end with T-1 (the l
 recorded step); the paper writes t_M = T. The last stage therefore runs to T-1
 inclusive, targets k_M = q_{T-1} and pads with a_{T-1}.
 
-Also here: :class:`Normalizer` (per-dimension min/max to [-1, 1], fitted on the
-training episodes only, saved with any model trained on them) and
-:func:`split_episodes` (train/validation split by episode, never by step).
+Also here: :func:`fit_normalizer` (the :class:`~bikc_lite.normalizer.Normalizer` of the
+training episodes), :func:`split_episodes` (train/validation split by episode, never by
+step) and :func:`fixed_batches` (the same held-out windows at every evaluation).
 
 The episode-file I/O lives in :mod:`bikc_lite.data`; this module holds the learning datasets.
 """
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset
+from torch.utils.data import Dataset, default_collate
 
-from .keyposes import QPOS_DIM, KeyposeConfig, check_joint_arrays
+from .keyposes import KeyposeConfig, check_joint_arrays
 from .normalizer import Normalizer
 
 NORMALIZED_KEYS = ("qpos", "qvel", "action", "object_poses")
@@ -45,8 +44,8 @@ NORMALIZED_KEYS = ("qpos", "qvel", "action", "object_poses")
 
 
 @dataclass
-class DemoEpisode:
-    """One demonstration in memory, the part the datasets use."""
+class StagedEpisode:
+    """One demonstration in memory with its merged keyposes (stages), the part the datasets use."""
 
     qpos: np.ndarray
     """``(T, 14)`` joint positions q_t (the keyposes are rows of it)."""
@@ -137,7 +136,7 @@ def trajectory_indices(keyposes: np.ndarray, length: int, obs_horizon: int = 2,
     return {"obs": obs, "action": np.minimum(raw, end - 1), "is_pad": raw >= end, "target": st["target"]}
 
 
-def fit_normalizer(episodes: Sequence[DemoEpisode], obs_keys: Sequence[str] = ("qpos",)) -> Normalizer:
+def fit_normalizer(episodes: Sequence[StagedEpisode], obs_keys: Sequence[str] = ("qpos",)) -> Normalizer:
     """Min/max of qpos, action and every low-dimensional observation key over ``episodes``."""
     if not episodes:
         raise ValueError("fit_normalizer: no episodes to fit on")
@@ -183,7 +182,7 @@ def _obs_tensor(key: str, x: np.ndarray, normalizer: Normalizer | None) -> torch
 
 
 class _StepDataset(Dataset):
-    def __init__(self, episodes: Sequence[DemoEpisode], obs_keys: Sequence[str], normalizer: Normalizer | None,
+    def __init__(self, episodes: Sequence[StagedEpisode], obs_keys: Sequence[str], normalizer: Normalizer | None,
                  min_length: int):
         self.episodes = list(episodes)
         if not self.episodes:
@@ -201,6 +200,12 @@ class _StepDataset(Dataset):
 
     def __len__(self) -> int:
         return int(self._offsets[-1])
+
+    def episode_start(self, episode: int) -> int:
+        """Index of the first sample (step 0) of ``episode``; the inverse of :meth:`locate` at t = 0."""
+        if not 0 <= episode < len(self.episodes):
+            raise IndexError(f"episode {episode} out of range for {len(self.episodes)} episodes")
+        return int(self._offsets[episode])
 
     def locate(self, index: int) -> tuple[int, int]:
         """(episode number, step t) of sample ``index``."""
@@ -226,7 +231,7 @@ class KeyposeDataset(_StepDataset):
     both keyposes) use the normalizer's 'qpos' statistics when a normalizer is given.
     """
 
-    def __init__(self, episodes: Sequence[DemoEpisode], obs_keys: Sequence[str] = ("qpos",),
+    def __init__(self, episodes: Sequence[StagedEpisode], obs_keys: Sequence[str] = ("qpos",),
                  normalizer: Normalizer | None = None):
         super().__init__(episodes, obs_keys, normalizer, min_length=2)
         self._tables = [stage_table(ep.keyposes, ep.length) for ep in self.episodes]
@@ -250,7 +255,7 @@ class TrajectoryDataset(_StepDataset):
     at least H steps.
     """
 
-    def __init__(self, episodes: Sequence[DemoEpisode], obs_keys: Sequence[str] = ("qpos",),
+    def __init__(self, episodes: Sequence[StagedEpisode], obs_keys: Sequence[str] = ("qpos",),
                  normalizer: Normalizer | None = None, obs_horizon: int = 2, horizon: int = 16):
         super().__init__(episodes, obs_keys, normalizer, min_length=max(horizon, obs_horizon, 2))
         self.obs_horizon, self.horizon = int(obs_horizon), int(horizon)
@@ -274,25 +279,26 @@ class TrajectoryDataset(_StepDataset):
 
 
 def load_demo_episodes(paths: Sequence, obs_keys: Sequence[str] = ("qpos",), cfg: KeyposeConfig | None = None,
-                       task: str | None = None) -> list[DemoEpisode]:
-    """Read episode files into :class:`DemoEpisode` s with their merged keyposes.
+                       task: str | None = None) -> list[StagedEpisode]:
+    """Read episode files into :class:`StagedEpisode` s with their merged keyposes.
 
     Keyposes come from the file (stored by ``python -m bikc_lite keyposes``) or, when
     missing, are computed with ``cfg`` (default :meth:`KeyposeConfig.for_task` of ``task``,
-    else of the task named by the file's attributes or folder) without writing anything. ``obs_keys``: 'qpos', 'qvel', 'object_poses', 'images/<camera>'.
+    else of the task named by the file's attributes or folder) without writing anything.
+    ``obs_keys``: 'qpos', 'qvel', 'object_poses', 'images/<camera>'.
     """
-    from .data import read_episode
-    from .keyposes import _infer_task, episode_keyposes, load_keyposes
+    from .data import episode_task, read_episode, read_keyposes
+    from .keyposes_cli import episode_keyposes
 
     cams = [k.split("/", 1)[1] for k in obs_keys if k.startswith("images/")]
     out = []
     for path in paths:
         ep = read_episode(path, images=cams)
-        stored = load_keyposes(path)
+        stored = read_keyposes(path)
         if stored is not None:
             kp = stored["merged"]
         else:
-            use = cfg or KeyposeConfig.for_task(task or _infer_task(Path(path).parent, ep))
+            use = cfg or KeyposeConfig.for_task(task or episode_task(ep, Path(path).parent))
             kp = episode_keyposes(ep, use).merged
         obs = {}
         for key in obs_keys:
@@ -309,7 +315,7 @@ def load_demo_episodes(paths: Sequence, obs_keys: Sequence[str] = ("qpos",), cfg
                 if arr is None:
                     raise ValueError(f"{path}: no {key!r} array (observation {key!r} requested)")
                 obs[key] = np.asarray(arr, dtype=np.float64).reshape(len(arr), -1)
-        out.append(DemoEpisode(ep.qpos, ep.action, kp, obs, name=Path(path).name))
+        out.append(StagedEpisode(ep.qpos, ep.action, kp, obs, name=Path(path).name))
     return out
 
 
@@ -321,11 +327,9 @@ def make_datasets(demos: str | Path, obs_keys: Sequence[str] = ("qpos",), val_fr
     Returns ``{"normalizer", "train_files", "val_files", "keypose": (train, val),
     "traj": (train, val)}`` (a validation dataset is None when the split leaves no episode).
     """
-    from .keyposes import _episode_files
+    from .data import list_episodes
 
-    files = _episode_files(Path(demos))
-    if not files:
-        raise FileNotFoundError(f"no episode_*.hdf5 files in {demos}")
+    files = list_episodes(Path(demos))  # FileNotFoundError naming the folder when missing or empty
     train_files, val_files = split_episodes(files, val_fraction, seed)
     train = load_demo_episodes(train_files, obs_keys, cfg, task)
     val = load_demo_episodes(val_files, obs_keys, cfg, task) if val_files else []
@@ -342,41 +346,31 @@ def make_datasets(demos: str | Path, obs_keys: Sequence[str] = ("qpos",), val_fr
             "keypose": (ktr, kva), "traj": (ttr, tva)}
 
 
-__all__ = ["DemoEpisode", "KeyposeDataset", "TrajectoryDataset", "Normalizer", "split_episodes",
-           "stage_table", "trajectory_indices", "check_keyposes", "fit_normalizer", "load_demo_episodes",
-           "make_datasets", "NORMALIZED_KEYS", "QPOS_DIM"]
+# --------------------------------------------------------------------------- fixed batches
 
 
-def plot_traj_window(episode: DemoEpisode, t: int, obs_horizon: int = 2, horizon: int = 16,
-                     joints: Sequence[int] = (1, 2, 13), span: int = 60):
-    """Picture of the T_traj sample at step ``t``: the recorded actions around it, the stage
-    boundaries, the observed history, the H actions of the window with the padded ones
-    marked, and the target keypose. Returns the matplotlib figure."""
-    import matplotlib.pyplot as plt
+def fixed_batches(dataset, n_batches: int, batch_size: int, seed: int = 0, *, keypose_set=None) -> list[dict]:
+    """A fixed list of collated batches of distinct random samples (the same windows at every evaluation).
 
-    idx = trajectory_indices(episode.keyposes, episode.length, obs_horizon, horizon)
-    st = stage_table(episode.keyposes, episode.length)
-    lo, hi = max(0, t - span // 3), min(episode.length, t + horizon + span // 2)
-    fig, axes = plt.subplots(len(joints), 1, figsize=(10, 1.9 * len(joints) + 0.5), sharex=True)
-    axes = np.atleast_1d(axes)
-    steps = np.arange(lo, hi)
-    win = t + np.arange(horizon)
-    for ax, j in zip(axes, joints):
-        ax.plot(steps, episode.action[lo:hi, j], color="0.6", lw=1, label="recorded actions a_t")
-        ax.plot(idx["obs"][t], episode.qpos[idx["obs"][t], j], "o", color="tab:blue", label=f"observed q (H_o={obs_horizon})")
-        a = episode.action[idx["action"][t], j]
-        pad = idx["is_pad"][t]
-        ax.plot(win[~pad], a[~pad], "s", color="tab:green", ms=4, label="window actions")
-        if pad.any():
-            ax.plot(win[pad], a[pad], "x", color="tab:red", ms=6, label="padded with a_{t_{j+1}-1}")
-            ax.axvspan(win[pad][0] - 0.5, win[-1] + 0.5, color="tab:red", alpha=0.08)
-        tgt = int(idx["target"][t])
-        ax.plot([tgt], [episode.qpos[tgt, j]], "*", color="tab:purple", ms=14, label="target keypose k_{j+1}")
-        for k in episode.keyposes:
-            if lo <= k < hi:
-                ax.axvline(k, color="tab:purple", lw=0.8, ls="--")
-        ax.set_ylabel(f"dim {j}")
-    axes[0].legend(fontsize=7, ncol=3, loc="upper center", bbox_to_anchor=(0.5, 1.55))
-    axes[-1].set_xlabel(f"step (window at t={t}, stage {int(st['stage'][t])} ends at {int(st['end'][t])})")
-    fig.tight_layout()
-    return fig
+    ``n_batches * batch_size`` sample indices (at most all) drawn without replacement by a
+    NumPy generator seeded with ``seed``, in batches of ``batch_size``. With ``keypose_set``
+    (a :class:`KeyposeDataset` of the same episodes, one sample per step like ``dataset``),
+    each batch also gets ``last_keypose (B, 14)`` = k_j of the same steps. Empty when
+    ``dataset`` is None or empty.
+    """
+    if dataset is None or len(dataset) == 0:
+        return []
+    if keypose_set is not None and len(keypose_set) != len(dataset):
+        raise ValueError(f"the datasets differ in size ({len(dataset)} vs {len(keypose_set)} samples); "
+                         f"pairing needs the same episodes in both")
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(len(dataset), size=min(len(dataset), n_batches * batch_size), replace=False)
+    return [window_batch(dataset, idx[j:j + batch_size], keypose_set) for j in range(0, len(idx), batch_size)]
+
+
+def window_batch(dataset, indices: Sequence[int], keypose_set=None) -> dict:
+    """One collated batch of the given sample indices (with ``last_keypose`` from ``keypose_set``, if given)."""
+    b = default_collate([dataset[int(i)] for i in indices])
+    if keypose_set is not None:
+        b["last_keypose"] = torch.stack([keypose_set[int(i)]["last_keypose"] for i in indices])
+    return b

@@ -74,8 +74,8 @@ class DDPM:
              rng: torch.Generator | None = None) -> torch.Tensor:
         """E_{t, eps} ||eps - F(x_t, t, cond)||^2 with t ~ U{0..T-1} (mean over elements)."""
         b = x0.shape[0]
-        t = torch.randint(0, self.num_steps, (b,), rng=rng).to(x0.device)
-        noise = torch.randn(x0.shape, rng=rng, dtype=x0.dtype).to(x0.device)
+        t = torch.randint(0, self.num_steps, (b,), generator=rng).to(x0.device)
+        noise = torch.randn(x0.shape, generator=rng, dtype=x0.dtype).to(x0.device)
         pred = net(self.add_noise(x0, noise, t), t.to(x0.dtype), cond)
         return F.mse_loss(pred, noise)
 
@@ -116,7 +116,7 @@ class DDPM:
         if steps is None:
             steps = self.num_steps if sampler == "ddpm" else self.cfg.eval_steps
         ts = self.timesteps(steps)
-        x = torch.randn(shape, rng=rng)
+        x = torch.randn(shape, generator=rng)
         if device is not None:
             x = x.to(device)
         path = [x]
@@ -133,7 +133,7 @@ class DDPM:
             else:
                 x = math.sqrt(ab_prev) * x0 + math.sqrt(max(1 - ab_prev - sig ** 2, 0.0)) * eps
                 if sig > 0:
-                    x = x + sig * torch.randn(shape, rng=rng).to(x.device)
+                    x = x + sig * torch.randn(shape, generator=rng).to(x.device)
             path.append(x)
         if self.cfg.clip_sample:
             x = x.clamp(-1.0, 1.0)

@@ -1,10 +1,12 @@
 """Closed-loop evaluation in simulation (paper Sec. 5): ``python -m bikc_lite eval ...``.
 
-N rollouts on seeds S, S+1, ... (never the demonstration seeds), 400 steps for Transfer
-and 500 for Insertion by default. Per episode: the maximum staged reward, which sub-stages
-it reached (a stage is reached when max reward >= its level in
-:data:`bikc_lite.sim.STAGE_REWARDS`), the inference latency of every chunk (predictor
-calls included) and the wall duration. Per-stage success as the paper reports it —
+N rollouts on seeds S, S+1, ... (never the demonstration seeds), ``eval_steps`` of the
+task (:data:`bikc_lite.aloha.TASKS`: 400 for Transfer, 500 for Insertion) by default.
+Per episode: the maximum staged reward, which sub-stages it reached (a stage is reached
+when max reward >= its level in the task's ``stage_rewards``), the inference latency of
+every chunk (predictor calls included) and the wall duration. The command's defaults
+(episodes, first seed, rollout cap, BiKC's epsilon) come from the checkpoint preset's
+``eval`` section (:class:`bikc_lite.config.EvalConfig`). Per-stage success as the paper reports it —
 successes of a stage over successes of the stage before, so the overall rate is their
 product — and cumulatively (fraction of all episodes reaching the stage).
 """
@@ -20,13 +22,22 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from .aloha import TASK_NAMES, task_spec
+from .config import EvalConfig
 from .utils import progress as progress_bar
 from .utils import versions, write_json
 
-EVAL_STEPS = {"transfer_cube": 400, "insertion": 500}
-"""Rollout length per task (ACT / the official BiKC evaluation)."""
-DEFAULT_EVAL_SEED = 1000
-"""First evaluation seed by default (LeRobot's convention: seeds 1000 + i), far from demo seeds 0..49."""
+
+def rollout_steps(task: str, eval_cfg: EvalConfig | None = None, steps: int | None = None) -> int:
+    """Steps of one evaluation rollout: ``steps`` when given, else the task's ``eval_steps`` capped
+    by ``eval_cfg.max_steps``. A ValueError for a non-positive count."""
+    if steps is None:
+        steps = task_spec(task).eval_steps
+        cap = eval_cfg.max_steps if eval_cfg is not None else None
+        steps = min(steps, cap) if cap is not None else steps
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"steps per rollout must be a positive integer, got {steps!r}")
+    return steps
 
 
 def reached_counts(max_rewards: Sequence[int], stage_rewards: Sequence[int]) -> list[int]:
@@ -119,7 +130,7 @@ def rollout(policy, task, seed: int, steps: int, *, record: bool = False, camera
                    events, frames)
 
 
-def evaluate_policy(policy, task_name: str, episodes: int, seed: int = DEFAULT_EVAL_SEED, *,
+def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfig.seed, *,
                     steps: int | None = None, videos: int = 0, video_camera: str = "top",
                     video_size: tuple[int, int] = (240, 320), progress: bool = True,
                     on_rollout: Callable[[Rollout], None] | None = None) -> tuple[dict, list[Rollout]]:
@@ -129,17 +140,18 @@ def evaluate_policy(policy, task_name: str, episodes: int, seed: int = DEFAULT_E
     command adds. The first chunk inference of the first episode is excluded from the
     latency statistics (warm-up).
     """
-    from .sim import make_task, STAGE_NAMES, STAGE_REWARDS
+    from .sim import make_task
 
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
-    steps = steps or EVAL_STEPS[task_name]
+    spec = task_spec(task_name)
+    steps = rollout_steps(task_name, None, steps)
     obs_mode = getattr(policy, "obs_mode", "state")
     cams, size = (), (240, 320)
     if obs_mode == "image":
-        cams, size = (policy.preset.policy.camera,), tuple(policy.preset.policy.image_size)
+        cams, size = (policy.spec.camera,), tuple(policy.spec.image_size)
     task = make_task(task_name, cameras=cams, image_size=size)
-    ghost = make_task(task_name) if videos and getattr(policy, "kind", "") == "bikc" else None
+    ghost = make_task(task_name) if videos and getattr(policy, "predictor", None) is not None else None
     rollouts: list[Rollout] = []
     bar = progress_bar(range(episodes), "rollouts", progress)
     for i in bar:
@@ -148,16 +160,16 @@ def evaluate_policy(policy, task_name: str, episodes: int, seed: int = DEFAULT_E
         rollouts.append(r)
         if on_rollout:
             on_rollout(r)
-        ok = sum(x.max_reward >= STAGE_REWARDS[task_name][-1] for x in rollouts)
+        ok = sum(x.max_reward >= spec.stage_rewards[-1] for x in rollouts)
         if progress:
             bar.set_postfix(success=f"{ok}/{len(rollouts)}")
     max_rewards = [r.max_reward for r in rollouts]
-    cond, cum, overall = stage_rates(max_rewards, STAGE_REWARDS[task_name], STAGE_NAMES[task_name])
+    cond, cum, overall = stage_rates(max_rewards, spec.stage_rewards, spec.stage_names)
     lat = [ms for r in rollouts for ms in r.latencies_ms][1:]
     report = {
         "task": task_name, "episodes": episodes, "seed": seed, "steps": steps, "obs": obs_mode,
-        "stage_names": list(STAGE_NAMES[task_name]),
-        "stage_rewards": list(STAGE_REWARDS[task_name]),
+        "stage_names": list(spec.stage_names),
+        "stage_rewards": list(spec.stage_rewards),
         "stage_success": cond, "stage_success_cumulative": cum, "overall_success": overall,
         "max_reward_per_episode": max_rewards,
         "latency_ms": _stats(lat),
@@ -188,44 +200,50 @@ def demo_seeds_of(checkpoint_meta: dict) -> set[int]:
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--task", required=True, help="transfer_cube | insertion")
+    p.add_argument("--task", required=True, help=" | ".join(TASK_NAMES))
     p.add_argument("--checkpoint", required=True, help="folder written by `train`")
-    p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--seed", type=int, default=DEFAULT_EVAL_SEED, help="first evaluation seed (default 1000)")
-    p.add_argument("--steps", type=int, default=None, help="steps per rollout (default 400 transfer, 500 insertion)")
+    p.add_argument("--episodes", type=int, default=None, help="rollouts (default: the checkpoint preset's eval.episodes, 50)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="first evaluation seed (default: the checkpoint preset's eval.seed, 1000)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="steps per rollout (default: the task's, 400 transfer, 500 insertion, capped by eval.max_steps)")
     p.add_argument("--json", required=True, help="where to write the results")
     p.add_argument("--videos", type=int, default=0, help="record the first K rollouts")
     p.add_argument("--video-dir", default=None, help="folder for the videos (default: beside --json)")
     p.add_argument("--epsilon", type=float, default=None,
-                   help="BiKC keypose switching threshold (default: the checkpoint's policy.keypose_threshold)")
+                   help="BiKC keypose switching threshold (default: the checkpoint preset's eval.keypose_threshold)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
     p.add_argument("--no-progress", action="store_true")
 
 
 def main(args) -> int:
-    from .policies import load_policy
+    from .policies import load_policy, read_checkpoint_meta
     from .viz import save_video
 
     out = Path(args.json)
     if out.exists() and not args.overwrite:
         raise FileExistsError(f"{out} exists; pass --overwrite to replace it")
+    task_spec(args.task)
     policy = load_policy(args.checkpoint, task=args.task)
+    ec = policy.preset.eval
     if args.epsilon is not None:
-        import dataclasses
-
-        if args.epsilon <= 0:
+        if not args.epsilon > 0:
             raise ValueError(f"--epsilon must be > 0, got {args.epsilon}")
-        policy.preset = policy.preset.replace(policy=dataclasses.replace(policy.preset.policy,
-                                                                         keypose_threshold=args.epsilon))
-    meta = json.loads((Path(args.checkpoint) / "policy.json").read_text())
-    clash = demo_seeds_of(meta) & set(range(args.seed, args.seed + args.episodes))
+        policy.keypose_threshold = float(args.epsilon)
+    episodes = ec.episodes if args.episodes is None else args.episodes
+    seed = ec.seed if args.seed is None else args.seed
+    if episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {episodes}")
+    steps = rollout_steps(args.task, ec, args.steps)
+    meta = read_checkpoint_meta(args.checkpoint)
+    clash = demo_seeds_of(meta) & set(range(seed, seed + episodes))
     if clash:
         raise ValueError(f"evaluation seeds {min(clash)}..{max(clash)} were demonstration seeds of this checkpoint; "
-                         f"choose --seed outside them (e.g. {DEFAULT_EVAL_SEED})")
-    report, rollouts = evaluate_policy(policy, args.task, args.episodes, args.seed, steps=args.steps,
+                         f"choose --seed outside them (e.g. {EvalConfig.seed})")
+    report, rollouts = evaluate_policy(policy, args.task, episodes, seed, steps=steps,
                                        videos=args.videos, progress=not args.no_progress)
     report = {"task": report.pop("task"), "policy": policy.kind, "checkpoint": str(Path(args.checkpoint).resolve()),
-              **report, "keypose_threshold": policy.preset.policy.keypose_threshold}
+              **report, "keypose_threshold": policy.keypose_threshold}
     if args.videos:
         vdir = Path(args.video_dir) if args.video_dir else out.parent / (out.stem + "_videos")
         report["videos"] = [str(save_video(vdir / f"rollout_seed{r.seed}.mp4", r.frames, fps=50))
@@ -234,7 +252,7 @@ def main(args) -> int:
     names = report["stage_names"]
     print(f"{policy.kind} on {args.task}: " + ", ".join(
         f"{n} {100 * report['stage_success'][n]:.0f}%" if report["stage_success"][n] is not None else f"{n} -"
-        for n in names) + f"; overall {100 * report['overall_success']:.0f}% of {args.episodes}")
+        for n in names) + f"; overall {100 * report['overall_success']:.0f}% of {episodes}")
     print(f"latency per chunk: mean {report['latency_ms']['mean']:.2f} ms, p95 {report['latency_ms']['p95']:.2f} ms; "
           f"wrote {out}")
     return 0

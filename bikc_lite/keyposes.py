@@ -10,8 +10,8 @@ families of heuristics and merges the two arms' keypose steps:
    onset of every opening and at the end of every closing (FACTS.md Sec. 2: none at the
    onset of closing);
 2. **motion stall** (:func:`motion_stall_keyposes`): the end-effector speed drops
-   through a threshold; end-effector positions come from MuJoCo forward kinematics of
-   the recorded joint positions (``bikc_lite.sim.ee_positions``);
+   through a threshold; end-effector positions are passed in by the caller (MuJoCo
+   forward kinematics of the recorded joints, :func:`bikc_lite.keyposes_cli.episode_keyposes`);
 3. **case-specific rules** (:func:`proximity_keyposes`, :func:`height_keyposes`): the
    distance between the two grippers, or a gripper's height above the table, drops
    below a threshold.
@@ -26,7 +26,10 @@ than ``merge_gap`` steps. Every threshold lives in :class:`KeyposeConfig`
 (:meth:`KeyposeConfig.for_task` gives the per-task defaults) and every heuristic can be
 switched off.
 
-Command line: ``python -m bikc_lite keyposes --demos DIR [--task T] [--json PATH]``.
+This module is the method only (pure NumPy). Reading and storing keyposes in episode
+files is :mod:`bikc_lite.data`; keyposes of episodes and folders, and the command line
+``python -m bikc_lite keyposes --demos DIR [--task T] [--json PATH]``, are
+:mod:`bikc_lite.keyposes_cli`; the figure is :func:`bikc_lite.plots.plot_keyposes`.
 
 Joint layout (ACT/ALOHA): ``qpos[:, 0:6]`` left arm joints, ``qpos[:, 6]`` left gripper,
 ``qpos[:, 7:13]`` right arm joints, ``qpos[:, 13]`` right gripper; the gripper entries
@@ -36,27 +39,17 @@ commanded gripper value.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
-import time
 from collections import Counter
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-ARMS = ("left", "right")
-"""The two arms, in qpos order."""
-GRIPPER_INDEX = {"left": 6, "right": 13}
-"""Column of each arm's gripper in the 14-D qpos / action vectors."""
-QPOS_DIM = 14
-"""Width of the bimanual joint vector: 2 x (6 joints + 1 gripper)."""
-DT = 0.02
-"""Control period of the ALOHA simulation (50 Hz)."""
+from .aloha import ARMS, DT, GRIPPER_INDEX, QPOS_DIM, TABLE_HEIGHT, canonical_task  # noqa: F401  (part of the API)
+
 KEYPOSE_EXTRA = "keyposes"
-"""Name of the group that stores keyposes inside an episode file."""
+"""Name of the group that stores keyposes inside an episode file (:func:`bikc_lite.data.write_keyposes`)."""
 
 
 # --------------------------------------------------------------------------- config
@@ -109,7 +102,7 @@ class KeyposeConfig:
     height_threshold: float = 0.05
     """Height (m) above the table top of rule (3b)."""
     table_height: float = 0.0
-    """World z of the table top (m); :meth:`for_task` takes ``bikc_lite.sim.TABLE_HEIGHT`` when available."""
+    """World z of the table top (m); :meth:`for_task` takes :data:`bikc_lite.aloha.TABLE_HEIGHT`."""
 
     merge_gap: int = 5
     """Merged keyposes closer than this many steps are merged into one (official: 5)."""
@@ -144,7 +137,7 @@ class KeyposeConfig:
         :meth:`official` gives the settings FACTS.md Sec. 2 reports for the official code.
         """
         name = canonical_task(task) if task else "generic"
-        base = dict(task=name, table_height=_table_height())
+        base = dict(task=name, table_height=TABLE_HEIGHT)
         if name in ("transfer_cube", "insertion"):
             # NOTE(bikc): merge gap 50 steps (1 s) instead of the official 5: with 5 the grippers' first opening from the start pose (~step 16) and, in Transfer, the right gripper's release onset (~273, 33 steps before the left grasp ends) stay as extra keyposes (6 instead of the paper's 4).
             base.update(merge_gap=50)
@@ -159,7 +152,7 @@ class KeyposeConfig:
         """The official code's settings as FACTS.md Sec. 2 reports them (merge gap 5;
         insertion: left-arm stall at 0.05 m/s, no hold)."""
         name = canonical_task(task) if task else "generic"
-        base = dict(task=name, table_height=_table_height(), merge_gap=5)
+        base = dict(task=name, table_height=TABLE_HEIGHT, merge_gap=5)
         if name == "insertion":
             base.update(stall=True, stall_arms=("left",), stall_speed=0.05, stall_hold=1)
         base.update(overrides)
@@ -178,26 +171,6 @@ class KeyposeConfig:
         """Whether any enabled heuristic needs end-effector positions (forward kinematics)."""
         return bool((self.stall and self.stall_arms) or (self.proximity and self.proximity_arms)
                     or (self.height and self.height_arms))
-
-
-def canonical_task(task: str) -> str:
-    """Map a task name (ours, ACT's 'sim_transfer_cube_scripted', a folder name) to ours."""
-    t = str(task).lower()
-    if "transfer" in t:
-        return "transfer_cube"
-    if "insertion" in t:
-        return "insertion"
-    if t == "generic":
-        return t
-    raise ValueError(f"unknown task {task!r}; expected 'transfer_cube', 'insertion' or 'generic'")
-
-
-def _table_height() -> float:
-    try:
-        from .sim import TABLE_HEIGHT  # provided by the simulation package
-        return float(TABLE_HEIGHT)
-    except Exception:  # the simulation is optional for the pure-array heuristics
-        return 0.0
 
 
 # --------------------------------------------------------------------------- signals
@@ -480,15 +453,15 @@ def find_keyposes(qpos: np.ndarray, action: np.ndarray | None = None, ee: np.nda
     qpos: ``(T, 14)`` recorded joint positions; action: ``(T, 14)`` commands (the gripper
     command is ``action[:, 6]`` / ``action[:, 13]``; None = position only); ee: ``(T, 2, 3)``
     left/right end-effector positions, needed only when a stall or case-specific rule is
-    on (computed by :func:`bikc_lite.sim.ee_positions` from qpos when None).
+    on (:func:`bikc_lite.keyposes_cli.episode_keyposes` computes them by forward kinematics).
     """
     cfg = cfg or KeyposeConfig()
     qpos, action = check_joint_arrays(qpos, action)
     T = len(qpos)
     if cfg.needs_ee:
         if ee is None:
-            from .sim import ee_positions
-            ee = ee_positions(qpos, task=cfg.task if cfg.task != "generic" else "transfer_cube")
+            raise ValueError("these settings use end-effector positions (stall, proximity or height rule): pass "
+                             "ee (T, 2, 3), e.g. bikc_lite.sim.ee_positions(qpos, task) or keyposes_cli.episode_keyposes")
         ee = np.asarray(ee, dtype=np.float64)
         if ee.shape != (T, 2, 3):
             raise ValueError(f"ee has shape {ee.shape}; expected (T, 2, 3) = (steps, left/right, xyz) with T = {T}")
@@ -515,231 +488,7 @@ def find_keyposes(qpos: np.ndarray, action: np.ndarray | None = None, ee: np.nda
     return KeyposeResult(per_arm["left"], per_arm["right"], merged, events, T)
 
 
-def episode_keyposes(episode, cfg: KeyposeConfig | None = None, ee: np.ndarray | None = None) -> KeyposeResult:
-    """:func:`find_keyposes` on an episode object (``.qpos``, ``.action``; see ``bikc_lite.data``)."""
-    qpos = getattr(episode, "qpos", None)
-    if qpos is None:
-        raise ValueError(f"episode {getattr(episode, 'path', '')} has no qpos array")
-    return find_keyposes(qpos, getattr(episode, "action", None), ee, cfg)
-
-
-# --------------------------------------------------------------------------- files
-
-
-def _episode_files(folder: Path) -> list[Path]:
-    from .data import list_episodes  # FileNotFoundError naming the folder when empty or missing
-    return [Path(p) for p in list_episodes(folder)]
-
-
-def store_keyposes(path, result: KeyposeResult, cfg: KeyposeConfig) -> None:
-    """Store keyposes inside the episode file (``/extra/keyposes``) without touching its arrays.
-
-    Arrays ``left``, ``right``, ``merged`` (int steps); attribute ``config`` = the
-    :class:`KeyposeConfig` that produced them.
-    """
-    from .data import write_extra
-    arrays = {"left": result.left, "right": result.right, "merged": result.merged}
-    write_extra(path, KEYPOSE_EXTRA, arrays, attrs={"config": cfg.to_dict()})
-
-
-def load_keyposes(path) -> dict | None:
-    """Keyposes stored by :func:`store_keyposes` (``{"left", "right", "merged"}`` int arrays), or None."""
-    from .data import read_extra
-    try:
-        extra = read_extra(path, KEYPOSE_EXTRA)
-    except ValueError as exc:
-        if "no extra group" in str(exc):
-            return None
-        raise
-    if "merged" not in extra:
-        return None
-    return {k: np.asarray(extra[k], dtype=np.int64) for k in ("left", "right", "merged") if k in extra}
-
-
 def count_histogram(counts: Sequence[int]) -> dict[str, int]:
     """{number of merged keyposes: number of episodes}, keys ascending."""
     c = Counter(int(n) for n in counts)
     return {str(k): c[k] for k in sorted(c)}
-
-
-def keyposes_for_folder(demos: str | Path, task: str | None = None, cfg: KeyposeConfig | None = None,
-                        store: bool = True, verbose: bool = False) -> dict:
-    """Keyposes of every episode in ``demos``; optionally stored inside each episode file.
-
-    Returns ``{"task", "config", "episodes": [{"file", "left", "right", "merged", "events",
-    "length"}], "count_histogram": {count: episodes}}``.
-    """
-    from .data import read_episode
-
-    folder = Path(demos)
-    files = _episode_files(folder)
-    if task is None:
-        task = _infer_task(folder, read_episode(files[0], images=False))
-    cfg = cfg or KeyposeConfig.for_task(task)
-    episodes = []
-    for path in files:
-        ep = read_episode(path, images=False)
-        res = episode_keyposes(ep, cfg)
-        if store:
-            store_keyposes(path, res, cfg)
-        episodes.append({"file": Path(path).name, **res.to_dict()})
-        if verbose:
-            print(f"  {Path(path).name}: {len(res.merged)} keyposes at {res.merged.tolist()}")
-    return {"task": cfg.task, "config": cfg.to_dict(), "episodes": episodes,
-            "count_histogram": count_histogram(len(e["merged"]) for e in episodes)}
-
-
-def _infer_task(folder: Path, episode) -> str:
-    attrs = getattr(episode, "attrs", {}) or {}
-    for key in ("task", "task_name", "sim_task"):
-        if key in attrs:
-            try:
-                return canonical_task(attrs[key].decode() if isinstance(attrs[key], bytes) else attrs[key])
-            except ValueError:
-                pass
-    for part in (folder.name, *[p.name for p in folder.parents]):
-        try:
-            return canonical_task(part)
-        except ValueError:
-            continue
-    return "generic"
-
-
-# --------------------------------------------------------------------------- command line
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Options of ``python -m bikc_lite keyposes``."""
-    parser.add_argument("--demos", required=True, help="folder of episode_*.hdf5 files")
-    parser.add_argument("--task", default=None,
-                        help="transfer_cube | insertion | generic (default: from the episode attributes or the folder name)")
-    parser.add_argument("--json", default=None, help="write the keyposes of every episode to this JSON file")
-    parser.add_argument("--no-store", action="store_true",
-                        help="do not store the keyposes inside the episode files")
-    parser.add_argument("--official", action="store_true",
-                        help="start from the official code's settings (FACTS.md Sec. 2) instead of this project's per-task defaults")
-    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                        help="override a KeyposeConfig field, e.g. --set merge_gap=10 --set stall=false")
-    parser.add_argument("--verbose", action="store_true", help="print each episode's keyposes")
-
-
-def _parse_override(text: str, cfg: KeyposeConfig) -> tuple[str, object]:
-    if "=" not in text:
-        raise ValueError(f"--set expects FIELD=VALUE, got {text!r}")
-    name, value = (s.strip() for s in text.split("=", 1))
-    fields = {f.name: f for f in dataclasses.fields(KeyposeConfig)}
-    if name not in fields:
-        raise ValueError(f"--set: unknown KeyposeConfig field {name!r}; fields: {', '.join(fields)}")
-    current = getattr(cfg, name)
-    if isinstance(current, bool):
-        if value.lower() not in ("1", "0", "true", "false", "yes", "no", "on", "off"):
-            raise ValueError(f"--set {name}: expected true/false, got {value!r}")
-        return name, value.lower() in ("1", "true", "yes", "on")
-    if isinstance(current, tuple):
-        return name, tuple(a for a in value.replace(" ", "").split(",") if a)
-    try:
-        return name, type(current)(value)
-    except ValueError:
-        raise ValueError(f"--set {name}: expected a {type(current).__name__}, got {value!r}") from None
-
-
-def main(args: argparse.Namespace) -> int:
-    """Run the keyposes command; print the per-episode counts and the count histogram."""
-    from .utils import write_json
-
-    folder = Path(args.demos)
-    task = canonical_task(args.task) if args.task else None
-    cfg = None
-    if task is not None or args.set or args.official:
-        if task is None:
-            from .data import read_episode
-            task = _infer_task(folder, read_episode(_episode_files(folder)[0], images=False))
-        cfg = (KeyposeConfig.official if args.official else KeyposeConfig.for_task)(task)
-        changes = dict(_parse_override(s, cfg) for s in args.set)
-        cfg = cfg.replace(**changes) if changes else cfg
-    t0 = time.perf_counter()
-    summary = keyposes_for_folder(folder, task, cfg, store=not args.no_store, verbose=args.verbose)
-    elapsed = time.perf_counter() - t0
-    n = len(summary["episodes"])
-    print(f"task {summary['task']}: {n} episodes in {folder} ({elapsed:.1f} s)")
-    counts = [len(e["merged"]) for e in summary["episodes"]]
-    print("merged keyposes per episode: " + " ".join(str(c) for c in counts))
-    print("count histogram (keyposes: episodes): "
-          + ", ".join(f"{k}: {v}" for k, v in summary["count_histogram"].items()))
-    mode = Counter(counts).most_common(1)[0][0]
-    typical = [e["merged"] for e in summary["episodes"] if len(e["merged"]) == mode]
-    steps = np.asarray(typical)
-    print(f"steps of the {mode} keyposes (min/median/max over {len(typical)} episodes):")
-    for j in range(mode):
-        print(f"  k_{j}: {steps[:, j].min()} / {int(np.median(steps[:, j]))} / {steps[:, j].max()}")
-    if not args.no_store:
-        print(f"stored in each episode file under '{KEYPOSE_EXTRA}'")
-    if args.json:
-        from .utils import versions
-
-        write_json(args.json, {**{k: summary[k] for k in ("task", "config", "episodes", "count_histogram")},
-                               "versions": versions()})
-        print(f"wrote {args.json}")
-    return 0
-
-
-# --------------------------------------------------------------------------- pictures
-
-
-_ARM_COLORS = {"left": "tab:green", "right": "tab:orange"}  # the paper's Fig. 5 colours
-_EVENT_MARKERS = {"open_onset": "^", "close_end": "v", "stall": "s", "proximity": "D", "height": "P"}
-
-
-def plot_keyposes(qpos: np.ndarray, action: np.ndarray, result: KeyposeResult, ee: np.ndarray | None = None,
-                  cfg: KeyposeConfig | None = None, title: str = ""):
-    """Gripper, joint and end-effector-speed curves of one episode with its keyposes.
-
-    Top: both grippers' position (solid) and command (dotted) with each arm's events
-    (marker per heuristic). Middle: the 12 arm joints with the merged keyposes as
-    vertical lines. Bottom (when ``ee`` ``(T, 2, 3)`` is given): end-effector speeds and the
-    stall threshold. Returns the matplotlib figure.
-    """
-    import matplotlib.pyplot as plt
-
-    cfg = cfg or KeyposeConfig()
-    qpos, action = check_joint_arrays(qpos, action)
-    T = len(qpos)
-    rows = 3 if ee is not None else 2
-    fig, axes = plt.subplots(rows, 1, figsize=(11, 2.4 * rows + 0.6), sharex=True)
-    t = np.arange(T)
-    ax = axes[0]
-    for arm in ARMS:
-        g, c = GRIPPER_INDEX[arm], _ARM_COLORS[arm]
-        ax.plot(t, qpos[:, g], color=c, lw=1.6, label=f"{arm} gripper position")
-        ax.plot(t, action[:, g], color=c, lw=1.0, ls=":", label=f"{arm} gripper command")
-        for name, steps in result.events.get(arm, {}).items():
-            steps = np.asarray(steps, dtype=int)
-            if steps.size:
-                ax.scatter(steps, qpos[steps, g], marker=_EVENT_MARKERS.get(name, "o"), s=60, color=c,
-                           edgecolor="k", zorder=5, label=f"{arm}: {name}")
-    ax.set_ylabel("gripper (0 closed, 1 open)")
-    ax.legend(fontsize=7, ncol=4, loc="upper center", bbox_to_anchor=(0.5, 1.42))
-    ax = axes[1]
-    for arm, cols in (("left", range(0, 6)), ("right", range(7, 13))):
-        for j in cols:
-            ax.plot(t, qpos[:, j], color=_ARM_COLORS[arm], lw=0.8, alpha=0.8)
-    ax.set_ylabel("arm joints (rad)")
-    if ee is not None:
-        ax = axes[2]
-        for k, arm in enumerate(ARMS):
-            ax.plot(t, ee_speed(ee[:, k], cfg.dt, cfg.stall_window), color=_ARM_COLORS[arm], lw=1.2,
-                    label=f"{arm} end-effector speed")
-        ax.axhline(cfg.stall_speed, color="k", ls="--", lw=0.8, label=f"stall threshold {cfg.stall_speed:g} m/s")
-        ax.set_ylim(0, max(0.3, 4 * cfg.stall_speed))  # the start-up transient would squash the rest
-        ax.set_ylabel("speed (m/s)")
-        ax.legend(fontsize=7, loc="upper right")
-    for ax in axes:
-        for j, s in enumerate(result.merged):
-            ax.axvline(s, color="tab:purple", lw=1.0, alpha=0.7)
-    for j, s in enumerate(result.merged):
-        axes[1].text(s, axes[1].get_ylim()[1], f" k{j}", color="tab:purple", va="top", fontsize=8)
-    axes[-1].set_xlabel("step t")
-    if title:
-        fig.suptitle(title, y=1.0)
-    fig.tight_layout()
-    return fig

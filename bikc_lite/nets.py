@@ -220,10 +220,10 @@ class ImageEncoder(nn.Module):
     """
 
     def __init__(self, obs_horizon: int = 2, feat_dim: int = 64, qpos_dim: int = 14,
-                 widths=(64, 128, 256, 512)):
+                 widths=(64, 128, 256, 512), n_groups: int = 8):
         super().__init__()
         self.obs_horizon = obs_horizon
-        self.trunk = ResNetGN(widths)
+        self.trunk = ResNetGN(widths, n_groups=n_groups)
         self.proj = nn.Linear(self.trunk.out_channels, feat_dim)
         self.out_dim = obs_horizon * (feat_dim + qpos_dim)
 

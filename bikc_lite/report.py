@@ -3,7 +3,8 @@
 - :data:`PAPER_TABLE1`: the paper's simulated per-sub-stage success rates (%), copied from
   its Table 1, with ACT's column (which the paper copies from the ACT paper).
 - :func:`wilson_interval`: the 95% Wilson score interval of a success rate.
-- :func:`reached_counts`, :func:`overall_with_interval`, :func:`paper_overall`.
+- :func:`overall_with_interval`, :func:`paper_overall` (stage counts come from
+  :func:`bikc_lite.evaluate.reached_counts`).
 - :func:`table1_rows` / :func:`table1_markdown`: per sub-stage success (conditional, as the
   paper computes it, and cumulative), overall success with its interval and latency per
   chunk, our numbers next to the paper's.
@@ -25,7 +26,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from .evaluate import reached_counts  # noqa: F401  (part of this module's API)
+from .aloha import TASKS
+from .evaluate import reached_counts
 
 PAPER_TABLE1 = {
     "transfer_cube": {"ACT": (97, 90, 86), "DP": (96, 96, 96), "CP": (96, 93, 93), "BiKC": (96, 95, 95)},
@@ -37,7 +39,7 @@ Insertion: To grasp, To contact, To insert), averaged over 3 training seeds x 50
 PAPER_NAMES = {"bikc": "BiKC", "cp": "CP", "dp": "DP"}
 """Our policy kinds -> the column names of the paper's Table 1."""
 
-TASK_TITLES = {"transfer_cube": "Transfer", "insertion": "Insertion"}
+TASK_TITLES = {name: spec.title for name, spec in TASKS.items()}
 """Row titles of Table 1."""
 
 Z95 = 1.959963984540054
@@ -74,7 +76,7 @@ def overall_with_interval(report: Mapping) -> tuple[float, float, float]:
 
 def paper_overall(task: str, method: str, paper: Mapping = PAPER_TABLE1) -> float:
     """The paper's overall success (fraction) = product of its per-stage rates, read as conditional."""
-    # NOTE(bikc): Table 1 does not say whether its rates are conditional; here they are read as conditional (issue 6), so the paper's overall is their product.
+    # NOTE(bikc): Table 1 does not say whether its rates are conditional; here they are read as conditional, so the paper's overall is their product.
     return float(np.prod([v / 100 for v in paper[task][method]]))
 
 

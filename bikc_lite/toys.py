@@ -15,8 +15,6 @@ sigma_data of the consistency scalings), so the DDPM clipping to [-1, 1] is harm
 
 from __future__ import annotations
 
-import math
-import statistics
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,7 +27,7 @@ from . import consistency as cm
 from .config import ConsistencyConfig, Preset, ToyConfig, get_preset, preset_name
 from .diffusion import DDPM
 from .nets import SinusoidalEmbedding
-from .utils import adamw, cosine_lr, versions, write_json
+from .utils import adamw, cosine_lr, time_call, versions, write_json
 from .utils import progress as progress_bar
 
 # --------------------------------------------------------------------------- data
@@ -136,14 +134,12 @@ METHODS = ("ct", "ddpm")
 
 
 def toy_consistency(preset: Preset | None = None) -> ConsistencyConfig:
-    """The consistency settings of the toy experiments: always the paper's (Appendix A).
+    """The consistency settings of the toy experiments, ``preset.toy.consistency``: the paper's (Appendix A).
 
-    That is :class:`ConsistencyConfig`'s defaults (curriculum s0 = 10 -> s1 = 160, sigma_max = 80),
-    whatever ``preset.consistency`` holds: the lesson preset's policies use a fixed, coarser grid
-    (see :func:`bikc_lite.config.get_preset`), but notebook 01 teaches the paper's algorithm.
-    ``preset`` is accepted for symmetry with the other toy functions; it does not change the result.
+    Curriculum s0 = 10 -> s1 = 160 and sigma_max = 80 in every preset, so notebook 01 teaches the
+    paper's algorithm; the policies have their own section (``preset.consistency``).
     """
-    return ConsistencyConfig()
+    return (preset or get_preset()).toy.consistency
 
 
 def train_toy(method: str, data: torch.Tensor, preset: Preset | None = None, *, seed: int = 0,
@@ -216,14 +212,8 @@ def draw(sampler: str, net: nn.Module, n: int, preset: Preset | None = None, *,
 
 
 def ct_sigmas(k: int, cfg: ConsistencyConfig = ConsistencyConfig()) -> list[float]:
-    """Descending noise levels of k-step consistency sampling, starting at sigma_max."""
-    if k == 1:
-        return [cfg.sigma_max]
-    if k == 2:
-        # NOTE(bikc): the paper samples in one step only; two-step sampling re-noises to 0.821 (iCT's choice).
-        return [cfg.sigma_max, cfg.two_step_sigma]
-    grid = cm.karras_sigmas(k + 1, cfg.sigma_min, cfg.sigma_max, cfg.rho).tolist()[::-1]
-    return grid[:k]
+    """Descending noise levels of k-step consistency sampling (:func:`bikc_lite.consistency.sampling_sigmas`)."""
+    return cm.sampling_sigmas(k, cfg)
 
 
 # --------------------------------------------------------------------------- metrics
@@ -274,17 +264,11 @@ def modes_covered(samples: torch.Tensor, centers: np.ndarray | None = None,
 
 def time_sampler(sampler: str, net: nn.Module, n: int, preset: Preset | None = None, *,
                  repeats: int = 20) -> float:
-    """Median wall time in milliseconds to draw one batch of ``n`` samples (after one warm-up)."""
-    draw(sampler, net, n, preset, seed=0)
-    times = []
-    for r in range(repeats):
-        t0 = time.perf_counter()
-        draw(sampler, net, n, preset, seed=r + 1)
-        times.append((time.perf_counter() - t0) * 1000)
-    return statistics.median(times)
+    """Median wall time in milliseconds to draw one batch of ``n`` samples (after one warm-up), by :func:`~bikc_lite.utils.time_call`."""
+    return time_call(lambda: draw(sampler, net, n, preset, seed=0), repeats=repeats, warmup=1)["median_ms"]
 
 
-def evaluate(sampler: str, net: nn.Module, heldout: torch.Tensor, dataset: str,
+def score_sampler(sampler: str, net: nn.Module, heldout: torch.Tensor, dataset: str,
              preset: Preset | None = None, *, seed: int = 0) -> dict:
     """{"swd", "modes", "on_mode", "ms_per_batch"} of one sampler against held-out data."""
     preset = preset or get_preset()
@@ -316,7 +300,7 @@ def run_toy(dataset: str, preset: Preset | None = None, *, seed: int = 0,
     samplers = {}
     for name in SAMPLER_NAMES:
         net = results["ct" if name.startswith("ct") else "ddpm"].net
-        samplers[name] = evaluate(name, net, heldout, dataset, preset, seed=seed + 1)
+        samplers[name] = score_sampler(name, net, heldout, dataset, preset, seed=seed + 1)
     report = {
         "dataset": dataset,
         "preset": preset.name,

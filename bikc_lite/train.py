@@ -13,7 +13,6 @@ The checkpoint folder holds ``policy.pt`` + ``policy.json`` (see :mod:`bikc_lite
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from pathlib import Path
 
@@ -21,8 +20,11 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from .aloha import TASK_NAMES, check_choice, task_spec
 from .config import TRAINING_SECTIONS, Preset, get_preset, override, preset_name
-from .policies import OBS_MODES, POLICY_KINDS, Policy, build_policy, check_choice, obs_keys_for
+from .datasets import fixed_batches
+from .metrics import action_error, keypose_error
+from .policies import OBS_MODES, POLICY_KINDS, Policy, build_policy, obs_spec
 from .utils import adamw, atomic_path, cosine_lr, seed_everything, versions, write_json
 from .utils import progress as progress_bar
 
@@ -36,21 +38,6 @@ def _to(batch, device):
 def _forever(loader):
     while True:
         yield from loader
-
-
-def fixed_batches(dataset, n_batches: int, batch_size: int, seed: int = 0) -> list[dict]:
-    """A fixed list of collated batches of distinct random samples (the same windows at every evaluation).
-
-    Empty when ``dataset`` is None or empty.
-    """
-    if dataset is None or len(dataset) == 0:
-        return []
-    from torch.utils.data import default_collate
-
-    rng = np.random.default_rng(seed)
-    idx = rng.choice(len(dataset), size=min(len(dataset), n_batches * batch_size), replace=False)
-    return [default_collate([dataset[int(i)] for i in idx[j:j + batch_size]])
-            for j in range(0, len(idx), batch_size)]
 
 
 def fit(model: torch.nn.Module, loss_fn, train_set, val_batches, *, steps: int, preset: Preset,
@@ -166,56 +153,9 @@ def evaluate_loss(model, loss_fn, batches, device, step, steps) -> float:
     return float(np.mean(vals))
 
 
-# --------------------------------------------------------------------------- offline metrics
-
-@torch.no_grad()
-def offline_action_error(policy: Policy, batches, generator=None) -> dict:
-    """Error of one sampled chunk per held-out window: normalized MSE and mean |error| in raw units.
-
-    BiKC gets the true target keypose (the predictor is checked separately). ``generator``
-    overrides ``policy.generator`` (e.g. its EMA copy during training).
-    """
-    if not batches:
-        return {}
-    gen_model = generator if generator is not None else policy.generator
-    norm = policy.normalizer
-    mse, mae, first = [], [], []
-    g = torch.Generator().manual_seed(0)
-    for b in batches:
-        b = _to(b, policy.device)
-        pred = gen_model.sample(b["obs"], b.get("target_keypose"), generator=g)
-        mse.append(((pred - b["action"]) ** 2).mean().item())
-        raw_p = norm.unnormalize("action", pred.cpu().double().numpy())
-        raw_t = norm.unnormalize("action", b["action"].cpu().double().numpy())
-        mae.append(np.abs(raw_p - raw_t).mean())
-        first.append(np.abs(raw_p[:, :8] - raw_t[:, :8]).mean())
-    return {"action_mse_normalized": float(np.mean(mse)), "action_mae_raw": float(np.mean(mae)),
-            "executed_action_mae_raw": float(np.mean(first))}
-
-
-@torch.no_grad()
-def offline_keypose_error(policy: Policy, batches) -> dict:
-    """Predicted-vs-true next keypose on held-out steps: normalized MSE overall, L2 (raw) per stage."""
-    if not batches or policy.predictor is None:
-        return {}
-    norm = policy.normalizer
-    per_stage: dict[int, list[float]] = {}
-    mse = []
-    for b in batches:
-        b = _to(b, policy.device)
-        pred = policy.predictor(b["obs"], b["last_keypose"])
-        mse.append(((pred - b["target_keypose"]) ** 2).mean().item())
-        err = np.linalg.norm(norm.unnormalize("qpos", pred.cpu().double().numpy())
-                             - norm.unnormalize("qpos", b["target_keypose"].cpu().double().numpy()), axis=1)
-        for s, e in zip(b["stage"].tolist(), err):
-            per_stage.setdefault(int(s), []).append(float(e))
-    return {"keypose_mse_normalized": float(np.mean(mse)),
-            "keypose_l2_raw_per_stage": {str(k): float(np.mean(v)) for k, v in sorted(per_stage.items())}}
-
-
 # --------------------------------------------------------------------------- the whole job
 
-def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = None, obs: str = "state",
+def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = None, obs_mode: str = "state",
                  seed: int = 0, steps: int | None = None, predictor_steps: int | None = None,
                  progress: bool = True, device: str | None = None, overwrite: bool = False,
                  overrides=()) -> tuple[Policy, dict]:
@@ -229,9 +169,9 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
 
     preset = preset or get_preset()
     check_choice("policy", kind, POLICY_KINDS)
-    check_choice("observation mode", obs, OBS_MODES)
+    spec = obs_spec(task, obs_mode, preset.policy)  # checks the task and the observation mode
     # the checkpoint's stored preset names the steps actually run, so a --steps run is never
-    # mistaken for one trained with the preset's own budget (lessons.load_or_train compares presets)
+    # mistaken for one trained with the preset's own budget (runs.load_or_train compares presets)
     ran = {k: v for k, v in (("generator_steps", steps), ("predictor_steps", predictor_steps)) if v is not None}
     for k, v in ran.items():
         if not isinstance(v, int) or v < 1:
@@ -245,28 +185,30 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
     device = device or default_device()
     seed_everything(seed)
     pc, tc = preset.policy, preset.train
-    data = make_datasets(demos, obs_keys_for(obs, pc.camera), tc.val_fraction, seed, pc.obs_horizon, pc.horizon,
-                         task=task)
-    policy = build_policy(kind, task, obs, data["normalizer"], preset, device, seed)
+    data = make_datasets(demos, spec.keys, tc.val_fraction, seed, pc.obs_horizon, pc.horizon, task=task)
+    policy = build_policy(kind, task, obs_mode, data["normalizer"], preset, device, seed)
+    norm = data["normalizer"]
     t_all = time.perf_counter()
-    report = {"task": task, "policy": kind, "obs": obs, "preset": preset.name, "overrides": list(overrides),
+    report = {"task": task, "policy": kind, "obs": obs_mode, "preset": preset.name, "overrides": list(overrides),
               "seed": seed, "device": device,
               "demos": str(demos), "train_episodes": len(data["train_files"]), "val_episodes": len(data["val_files"]),
               "versions": versions()}
     traj_tr, traj_va = data["traj"]
     traj_val = fixed_batches(traj_va, tc.val_batches, tc.batch_size, seed)
-    if kind == "bikc":
+    if policy.predictor is not None:
         kp_tr, kp_va = data["keypose"]
         kp_val = fixed_batches(kp_va, tc.val_batches, tc.batch_size, seed)
         r = fit(policy.predictor, lambda m, b, s, n: m.loss(b), kp_tr, kp_val, steps=tc.predictor_steps, preset=preset,
                 device=device, seed=seed, name="predictor", out=out, progress=progress)
         report["predictor"] = _summary(r)
-        report["offline"] = offline_keypose_error(policy, kp_val)
+        report["offline"] = keypose_error(policy.predictor, kp_val, norm, device)
     r = fit(policy.generator, lambda m, b, s, n: m.loss(b, s, n)[0], traj_tr, traj_val, steps=tc.generator_steps,
             preset=preset, device=device, seed=seed, name="generator", out=out, progress=progress,
-            val_metric=lambda m, batches: offline_action_error(policy, batches, m)["action_mse_normalized"])
+            val_metric=lambda m, batches: action_error(m, batches, norm, action_horizon=pc.action_horizon,
+                                                       device=device)["action_mse_normalized"])
     report["generator"] = _summary(r)
-    report.setdefault("offline", {}).update(offline_action_error(policy, traj_val))
+    report.setdefault("offline", {}).update(action_error(policy.generator, traj_val, norm,
+                                                         action_horizon=pc.action_horizon, device=device))
     report["wall_seconds"] = round(time.perf_counter() - t_all, 1)
     policy.train_info = {k: v for k, v in report.items() if k not in ("versions",)}
     policy.save(out)
@@ -285,12 +227,12 @@ def _summary(r: dict) -> dict:
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--task", required=True, help="transfer_cube | insertion")
-    p.add_argument("--policy", required=True, help="bikc | cp | dp")
+    p.add_argument("--task", required=True, help=" | ".join(TASK_NAMES))
+    p.add_argument("--policy", required=True, help=" | ".join(POLICY_KINDS))
     p.add_argument("--demos", required=True, help="folder of episode_<i>.hdf5 files")
     p.add_argument("--out", required=True, help="checkpoint folder to write")
     p.add_argument("--preset", default=None, help="smoke | lesson | paper (default: $BIKC_LITE_PRESET or lesson)")
-    p.add_argument("--obs", default="state", help="state | image")
+    p.add_argument("--obs", default="state", help=" | ".join(OBS_MODES))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=None, help="generator steps (default: the preset's)")
     p.add_argument("--predictor-steps", type=int, default=None, help="BiKC predictor steps (default: the preset's)")
@@ -303,10 +245,10 @@ def add_arguments(p) -> None:
 
 def main(args) -> int:
     preset = override(get_preset(preset_name(args.preset)), args.set, TRAINING_SECTIONS)
-    check_choice("task", args.task, ("transfer_cube", "insertion"))
+    task_spec(args.task)  # a clear error naming the valid tasks
     if not Path(args.demos).is_dir():
         raise FileNotFoundError(f"--demos {args.demos} is not a folder of episodes")
-    policy, rep = train_policy(args.task, args.policy, args.demos, args.out, preset=preset, obs=args.obs,
+    policy, rep = train_policy(args.task, args.policy, args.demos, args.out, preset=preset, obs_mode=args.obs,
                                seed=args.seed, steps=args.steps, predictor_steps=args.predictor_steps,
                                progress=not args.no_progress, overwrite=args.overwrite, overrides=args.set)
     parts = [f"{k} loss {rep[k]['final_loss']:.4f} (val {rep[k]['final_val_loss']})"

@@ -12,12 +12,13 @@ from pathlib import Path
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | os.PathLike, *, overwrite: bool = True):
+def atomic_path(path: str | os.PathLike, *, overwrite: bool = True, suffix: str = ".tmp"):
     """Yield a temporary path beside ``path``; rename it onto ``path`` only on success.
 
     A crash or an exception leaves any existing file at ``path`` untouched. The parent
     folder is created when missing. With ``overwrite=False`` an existing file is refused
-    with FileExistsError before anything is written.
+    with FileExistsError before anything is written. ``suffix`` ends the temporary name
+    (writers that pick the format from the extension need the real one).
     """
     path = Path(path)
     if path.exists() and path.is_dir():
@@ -25,7 +26,7 @@ def atomic_path(path: str | os.PathLike, *, overwrite: bool = True):
     if not overwrite and path.exists():
         raise FileExistsError(f"{path} exists; refusing to overwrite it")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
     os.close(fd)
     try:
         yield Path(tmp)
@@ -100,6 +101,24 @@ def adamw(params, lr: float, weight_decay: float):
         return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, fused=True)
     except (RuntimeError, TypeError, ValueError):
         return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
+
+
+def time_call(fn, *, repeats: int = 20, warmup: int = 2) -> dict:
+    """Wall time of ``fn()`` (no arguments): ``{"median_ms", "p90_ms"}`` over ``repeats`` calls after ``warmup`` untimed ones."""
+    import time
+
+    import numpy as np
+
+    if repeats < 1:
+        raise ValueError(f"time_call needs repeats >= 1, got {repeats}")
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t0) * 1000)
+    return {"median_ms": float(np.median(times)), "p90_ms": float(np.percentile(times, 90))}
 
 
 class _Quiet:

@@ -8,15 +8,16 @@ constant-quality setting that keeps a 400-frame 240x320 rollout at a few hundred
 
 from __future__ import annotations
 
-import contextlib
 import io
 import os
 import shutil
-import tempfile
 from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
+
+from .aloha import ARM_JOINT_NAMES, DT, task_spec
+from .utils import atomic_path
 
 DEFAULT_FPS = 50
 DEFAULT_CRF = 28
@@ -143,10 +144,7 @@ def save_video(path, frames, *, fps: float = DEFAULT_FPS, overwrite: bool = Fals
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
     f = even_frames(frames)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=suffix, dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path, suffix=suffix) as tmp:
         if suffix == ".mp4":
             import mediapy
 
@@ -158,11 +156,6 @@ def save_video(path, frames, *, fps: float = DEFAULT_FPS, overwrite: bool = Fals
             imgs = [Image.fromarray(x) for x in f]
             imgs[0].save(tmp, save_all=True, append_images=imgs[1:], duration=int(round(1000 / fps)),
                          loop=0, optimize=True)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
     return path
 
 
@@ -229,14 +222,12 @@ def image_grid(images: Mapping[str, np.ndarray], *, ncols: int = 4, width: float
     return fig
 
 
-def plot_rewards(rewards: Mapping[str, np.ndarray], *, dt: float = 0.02, ax=None):
+def plot_rewards(rewards: Mapping[str, np.ndarray], *, dt: float = DT, ax=None):
     """Staged reward over time, one line per task: ``{task: (T,)}``; reward levels labelled.
 
     Dashed lines mark the reward that reaches each sub-stage of the paper's Table 1.
     """
     import matplotlib.pyplot as plt
-
-    from .sim import REWARD_LABELS, STAGE_NAMES, STAGE_REWARDS
 
     if ax is None:
         _, axes = plt.subplots(1, len(rewards), figsize=(6 * len(rewards), 3), squeeze=False)
@@ -250,8 +241,9 @@ def plot_rewards(rewards: Mapping[str, np.ndarray], *, dt: float = 0.02, ax=None
         t = np.arange(len(r)) * dt
         a.step(t, r, where="post", lw=2)
         a.set_yticks(range(5))
-        a.set_yticklabels([f"{i}: {s}" for i, s in enumerate(REWARD_LABELS[task])], fontsize=7)
-        for name, thr in zip(STAGE_NAMES[task], STAGE_REWARDS[task]):
+        spec = task_spec(task)
+        a.set_yticklabels([f"{i}: {s}" for i, s in enumerate(spec.reward_labels)], fontsize=7)
+        for name, thr in zip(spec.stage_names, spec.stage_rewards):
             hit = np.flatnonzero(r >= thr)
             if hit.size:
                 a.axvline(t[hit[0]], ls="--", lw=1, color="gray")
@@ -263,7 +255,6 @@ def plot_rewards(rewards: Mapping[str, np.ndarray], *, dt: float = 0.02, ax=None
     return axes[0].figure
 
 
-JOINT_NAMES = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper")
 
 
 def gripper_events(g: np.ndarray, threshold: float = 0.5) -> list[tuple[int, str]]:
@@ -276,7 +267,7 @@ def gripper_events(g: np.ndarray, threshold: float = 0.5) -> list[tuple[int, str
     return ev
 
 
-def plot_joints(qpos: np.ndarray, action: np.ndarray | None = None, *, dt: float = 0.02, title: str = ""):
+def plot_joints(qpos: np.ndarray, action: np.ndarray | None = None, *, dt: float = DT, title: str = ""):
     """The 14 joint trajectories ``(T, 14)`` (and actions, dashed), left arm | right arm.
 
     Vertical lines mark where each arm's gripper command crosses 0.5 (green: opening,
@@ -303,7 +294,7 @@ def plot_joints(qpos: np.ndarray, action: np.ndarray | None = None, *, dt: float
                 ax.plot(t, a[:, k], lw=1, ls="--", label="action")
             for step, kind in events:
                 ax.axvline(t[step], color="tab:green" if kind == "open" else "tab:red", lw=0.8, alpha=0.7)
-            ax.set_ylabel(JOINT_NAMES[j], fontsize=8)
+            ax.set_ylabel(ARM_JOINT_NAMES[j], fontsize=8)
             ax.tick_params(labelsize=7)
         axes[0, side].set_title(f"{arm} arm", fontsize=10)
         axes[-1, side].set_xlabel("time (s)")

@@ -26,7 +26,7 @@ import functools
 import math
 import os
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -166,4 +166,33 @@ def run_check(name: str, user_fn: Callable, reference: Callable, cases: Sequence
         return chosen(*a, **k)
 
     wrapper.check = CheckResult(name, status, message)
+    return wrapper
+
+
+def adapted_check(name: str, fn: Callable, reference: Callable, inputs: dict, *, atol: float = 1e-6,
+                  rtol: float = 1e-5, output=None, **kw) -> Callable:
+    """Run :func:`~bikc_lite.checks.core.run_check` on named cases, keep the exercise's signature.
+
+    ``inputs``: {case label: (args, kwargs)} passed to ``fn`` and ``reference``; the label
+    is what a failure message shows (not the model's long repr). ``output`` maps a result
+    to what is compared (default: as is). The cases run under ``torch.no_grad()``; the
+    function handed back is the one given, untouched.
+    """
+    conv = output or (lambda r: r)
+
+    def adapt(f):
+        def run(label):
+            with torch.no_grad():
+                return conv(f(*inputs[label][0], **inputs[label][1]))
+        return run
+
+    res = run_check(name, adapt(fn), adapt(reference), [((label,), {}) for label in inputs],
+                    atol=atol, rtol=rtol, **kw)
+    chosen = fn if res.check.passed else reference
+
+    @functools.wraps(chosen)
+    def wrapper(*a, **k):
+        return chosen(*a, **k)
+
+    wrapper.check = res.check
     return wrapper

@@ -9,45 +9,15 @@ pass) or the reference (otherwise) with the exercise's own signature.
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import Callable
 
 import torch
 import torch.nn.functional as F
 
-from .core import run_check
+from .core import adapted_check
 
 __all__ = ["check_memory_tokens", "check_predictor_forward", "check_keypose_loss",
            "reference_memory_tokens", "reference_predictor_forward", "reference_keypose_loss"]
-
-
-def adapted_check(name: str, fn: Callable, reference: Callable, inputs: dict, *, atol: float = 1e-6,
-                  rtol: float = 1e-5, output=None, **kw) -> Callable:
-    """Run :func:`~bikc_lite.checks.core.run_check` on named cases, keep the exercise's signature.
-
-    ``inputs``: {case label: (args, kwargs)} passed to ``fn`` and ``reference``; the label
-    is what a failure message shows (not the model's long repr). ``output`` maps a result
-    to what is compared (default: as is). The cases run under ``torch.no_grad()``; the
-    function handed back is the one given, untouched.
-    """
-    conv = output or (lambda r: r)
-
-    def adapt(f):
-        def run(label):
-            with torch.no_grad():
-                return conv(f(*inputs[label][0], **inputs[label][1]))
-        return run
-
-    res = run_check(name, adapt(fn), adapt(reference), [((label,), {}) for label in inputs],
-                    atol=atol, rtol=rtol, **kw)
-    chosen = fn if res.check.passed else reference
-
-    @functools.wraps(chosen)
-    def wrapper(*a, **k):
-        return chosen(*a, **k)
-
-    wrapper.check = res.check
-    return wrapper
 
 
 # --------------------------------------------------------------------------- references
@@ -76,7 +46,7 @@ def reference_keypose_loss(model, batch: dict) -> torch.Tensor:
 def _predictors():
     """Two small seeded state predictors (Transfer: 1 layer, 2 obs tokens; Insertion: 2 layers, 3 tokens)."""
     from ..config import get_preset
-    from ..policies import KeyposePredictor
+    from ..policies import KeyposePredictor, obs_spec
 
     smoke = get_preset("smoke")
     two = smoke.replace(policy=dataclasses.replace(smoke.policy, predictor_layers=2, state_tokens=3))
@@ -84,7 +54,7 @@ def _predictors():
     with torch.random.fork_rng():
         for seed, (task, preset) in enumerate((("transfer_cube", smoke), ("insertion", two))):
             torch.manual_seed(100 + seed)
-            m = KeyposePredictor(task, "state", preset).eval()
+            m = KeyposePredictor(obs_spec(task, "state", preset.policy), preset.policy).eval()
             with torch.no_grad():  # visible type embeddings, so forgetting one shows
                 m.type_emb.weight.mul_(10)
             out[task] = m
@@ -92,14 +62,14 @@ def _predictors():
 
 
 def _inputs(models, batch_sizes=(3, 1)):
-    from ..policies import state_dim_for
+    from ..aloha import task_spec
 
     g = torch.Generator().manual_seed(5)
     cases = {}
     for task, m in models.items():
         for b in batch_sizes:
             obs = {"qpos": torch.randn(b, 14, generator=g),
-                   "object_poses": torch.randn(b, state_dim_for(task) - 14, generator=g)}
+                   "object_poses": torch.randn(b, task_spec(task).object_dim, generator=g)}
             cases[f"{task} predictor ({len(m.layers)} layer(s)), batch {b}"] = (
                 (m, obs, torch.randn(b, 14, generator=g)), {})
     return cases

@@ -12,7 +12,7 @@ from typing import Callable
 
 import torch
 
-from .nb04 import adapted_check
+from .core import adapted_check
 
 __all__ = ["check_film", "check_keypose_ct_loss", "reference_film", "reference_keypose_ct_loss"]
 
@@ -32,8 +32,7 @@ def reference_keypose_ct_loss(generator, batch: dict, step: int, total_steps: in
     from ..consistency import ct_loss
 
     cond = torch.cat([generator.encoder(batch["obs"]), generator.keypose_mlp(batch["target_keypose"])], dim=1)
-    return ct_loss(generator.unet, batch["action"], cond, step, total_steps, generator.preset.consistency,
-                   rng=rng)
+    return ct_loss(generator.unet, batch["action"], cond, step, total_steps, generator.objective.cfg, rng=rng)
 
 
 def check_film(fn: Callable, **kw) -> Callable:
@@ -59,19 +58,21 @@ def check_keypose_ct_loss(fn: Callable, **kw) -> Callable:
     Each case calls the function with a fresh ``torch.Generator`` seeded the same for the
     learner and the reference; the loss and ``info.n_points`` (N(k)) are compared.
     """
+    from ..aloha import task_spec
     from ..config import get_preset
-    from ..policies import TrajectoryGenerator, state_dim_for
+    from ..policies import ConsistencyObjective, build_generator, obs_spec
 
     preset = get_preset("smoke")
     pc = preset.policy
     with torch.random.fork_rng():
         torch.manual_seed(50)
-        gen = TrajectoryGenerator("bikc", "transfer_cube", "state", preset)
+        gen = build_generator(obs_spec("transfer_cube", "state", pc), pc, ConsistencyObjective(preset.consistency),
+                              with_keypose=True)
     g = torch.Generator().manual_seed(4)
     inputs = {}
     for b, step, total in ((4, 0, 50), (2, 25, 50), (3, 49, 50), (4, 7, 8)):
         batch = {"obs": {"qpos": torch.randn(b, pc.obs_horizon, 14, generator=g),
-                         "object_poses": torch.randn(b, pc.obs_horizon, state_dim_for("transfer_cube") - 14,
+                         "object_poses": torch.randn(b, pc.obs_horizon, task_spec("transfer_cube").object_dim,
                                                      generator=g)},
                  "target_keypose": torch.rand(b, 14, generator=g) * 2 - 1,
                  "action": torch.rand(b, pc.horizon, 14, generator=g) * 2 - 1}

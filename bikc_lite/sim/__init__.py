@@ -9,11 +9,8 @@
   on headless Linux) and the error raised when rendering is impossible.
 """
 
-from ..gl import configure_default_backend
-
-configure_default_backend()  # before mujoco is imported by .tasks
-
-from .tasks import (  # noqa: E402
+# The GL backend is chosen by bikc_lite/__init__.py (and again by .tasks) before mujoco is imported.
+from .tasks import (
     CAMERAS, DT, EPISODE_LEN, GRIPPER_POSITION_CLOSE, GRIPPER_POSITION_OPEN, MAX_REWARD, N_SUBSTEPS,
     REWARD_LABELS, STAGE_NAMES, STAGE_REWARDS, START_ARM_POSE, TABLE_HEIGHT, TASKS, AlohaTask, Physics,
     asset_dir, ee_point_in_gripper_frame, ee_positions, load_model, make_task, normalize_gripper_position, spaces_table,

@@ -146,7 +146,7 @@ def make_schedule(task: str, first_obs: dict) -> Schedule:
 
 # ----------------------------------------------------------------------------- one episode
 @dataclass
-class DemoEpisode:
+class RecordedEpisode:
     """One scripted demonstration (the joint-space replay), ``T = 400`` steps.
 
     ``qpos``/``qvel`` ``(T, 14)`` observations before each action, ``action`` ``(T, 14)``,
@@ -212,14 +212,14 @@ class Demonstrator:
             ctrl.append(obs["gripper_ctrl"])
         return first, sched, np.array(qpos), np.array(ctrl), rewards
 
-    def record(self, seed: int) -> DemoEpisode:
+    def record(self, seed: int) -> RecordedEpisode:
         """Make one demonstration with ``seed`` (steps 1-4 of the module doc)."""
         first, sched, ee_qpos, ee_ctrl, ee_rewards = self.ee_rollout(seed)
         # NOTE(bikc): ACT replays all 401 EE states as actions and keeps 400; here exactly the 400 stored actions are replayed and scored.
         actions = ee_actions_to_joint(ee_qpos, ee_ctrl)[: self.joint.episode_len]
         return self.replay(seed, actions, first["object_poses"], ee_rewards, sched)
 
-    def replay(self, seed, actions, object_poses, ee_rewards, sched) -> DemoEpisode:
+    def replay(self, seed, actions, object_poses, ee_rewards, sched) -> RecordedEpisode:
         """Step 4: replay ``actions`` ``(T, 14)`` in the joint-space task from the same start."""
         n = len(actions)
         obs = self.joint.reset(seed, object_poses=object_poses)
@@ -233,7 +233,7 @@ class Demonstrator:
                     images[c] = np.empty((n, *img.shape), dtype=np.uint8)
                 images[c][t] = img
             obs, rewards[t] = self.joint.step(actions[t], images=t < n - 1)
-        return DemoEpisode(self.task, int(seed), qpos, qvel, np.asarray(actions, dtype=np.float64), poses,
+        return RecordedEpisode(self.task, int(seed), qpos, qvel, np.asarray(actions, dtype=np.float64), poses,
                            rewards, ee_rewards, sched, self.noise, {c: v for c, v in images.items()})
 
     def close(self):
@@ -259,7 +259,7 @@ def ee_actions_to_joint(ee_qpos: np.ndarray, ee_ctrl: np.ndarray) -> np.ndarray:
 
 
 def record_episode(task: str, seed: int, *, camera: str | None = None,
-                   image_size: tuple[int, int] = (240, 320), noise: float = 0.0) -> DemoEpisode:
+                   image_size: tuple[int, int] = (240, 320), noise: float = 0.0) -> RecordedEpisode:
     """One scripted demonstration of ``task`` with ``seed`` (builds fresh simulators)."""
     demo = Demonstrator(task, camera=camera, image_size=image_size, noise=noise)
     try:
@@ -286,13 +286,13 @@ def parse_image_size(text: str) -> tuple[int, int]:
     return T._check_size((int(m.group(1)), int(m.group(2))))
 
 
-def _episode_attrs(ep: DemoEpisode) -> dict:
+def _episode_attrs(ep: RecordedEpisode) -> dict:
     return {"task": ep.task, "success": bool(ep.success), "max_reward": ep.max_reward,
             "ee_success": bool(ep.ee_success), "ee_max_reward": int(ep.ee_rewards.max()),
             "noise": ep.noise, "episode_len": len(ep.action)}
 
 
-def _write(ep: DemoEpisode, path: Path, overwrite: bool) -> None:
+def _write(ep: RecordedEpisode, path: Path, overwrite: bool) -> None:
     from ..data import write_episode
 
     write_episode(path, qpos=ep.qpos, qvel=ep.qvel, action=ep.action, images=ep.images or None,

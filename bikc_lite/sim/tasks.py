@@ -32,16 +32,15 @@ configure_default_backend()
 import mujoco  # noqa: E402  (after the GL backend is chosen)
 import numpy as np  # noqa: E402
 
-TASKS = ("transfer_cube", "insertion")
-DT = 0.02
-"""Control period in seconds (50 Hz)."""
+from ..aloha import DT, MAX_REWARD, TABLE_HEIGHT, TASK_NAMES  # noqa: E402,F401  (task facts live in aloha; re-exported)
+from ..aloha import TASKS as _SPECS  # noqa: E402
+
+TASKS = TASK_NAMES
+"""Names of the simulated tasks (:data:`bikc_lite.aloha.TASKS` holds their specs)."""
 N_SUBSTEPS = 10
 """Physics steps of 2 ms per control step."""
-EPISODE_LEN = 400
+EPISODE_LEN = _SPECS["transfer_cube"].episode_len
 """Control steps of one scripted episode (both tasks)."""
-MAX_REWARD = 4
-TABLE_HEIGHT = 0.0
-"""World z of the table top (the ``table`` mesh geom's highest vertex), metres."""
 CAMERAS = ("top", "angle", "front_close", "left_pillar", "right_pillar", "left_wrist", "right_wrist")
 
 GRIPPER_POSITION_CLOSE = 0.01844
@@ -52,20 +51,11 @@ GRIPPER_POSITION_OPEN = 0.05800
 START_ARM_POSE = np.array([0.0, -0.96, 1.16, 0.0, -0.3, 0.0, 0.02239, -0.02239] * 2)
 """(16,) start configuration: per arm 6 joint angles and the two finger slides."""
 
-STAGE_NAMES = {
-    "transfer_cube": ("To grasp", "Lifting", "Transferring"),
-    "insertion": ("To grasp", "To contact", "To insert"),
-}
-"""Sub-stage names of the paper's Table 1."""
-# NOTE(bikc): the paper (Table 1) gives no reward mapping for its 3 sub-stages; here a stage is reached when max reward >= STAGE_REWARDS[i].
-STAGE_REWARDS = {"transfer_cube": (1, 2, 4), "insertion": (2, 3, 4)}
+STAGE_NAMES = {name: spec.stage_names for name, spec in _SPECS.items()}
+"""Sub-stage names of the paper's Table 1 (from :data:`bikc_lite.aloha.TASKS`)."""
+STAGE_REWARDS = {name: spec.stage_rewards for name, spec in _SPECS.items()}
 """Minimum staged reward that marks each sub-stage of :data:`STAGE_NAMES` as reached."""
-REWARD_LABELS = {
-    "transfer_cube": ("nothing", "right finger touches cube", "cube lifted by right gripper",
-                      "left finger touches cube", "cube held by left gripper, off the table"),
-    "insertion": ("nothing", "both grippers touch their objects", "both objects lifted",
-                  "peg touches socket (both off the table)", "peg touches pin (inserted)"),
-}
+REWARD_LABELS = {name: spec.reward_labels for name, spec in _SPECS.items()}
 """What each reward level 0..4 means, per task."""
 
 _XML = {
@@ -205,11 +195,11 @@ class AlohaTask:
         self.stage_rewards = STAGE_REWARDS[name]
         self.reward_labels = REWARD_LABELS[name]
         self.max_reward = MAX_REWARD
-        self.episode_len = EPISODE_LEN
+        self.episode_len = _SPECS[name].episode_len
         self.dt = DT
         self.n_substeps = N_SUBSTEPS
         self.action_dim = 16 if self.mocap else 14
-        self.object_dim = 7 if name == "transfer_cube" else 14
+        self.object_dim = _SPECS[name].object_dim
         self.cameras = tuple(self._check_camera(c) for c in cameras)
         self.image_size = _check_size(image_size)
         if not shadows:

@@ -1,0 +1,24 @@
+"""BiKC and its baselines behind one policy interface (paper Sec. 4, Sec. 5, Appendix B).
+
+- :mod:`~bikc_lite.policies.encoders`: the observation spec (task + mode -> dimensions) and encoders;
+- :mod:`~bikc_lite.policies.predictor`: the keypose predictor g_w(o, k_j) -> k_{j+1};
+- :mod:`~bikc_lite.policies.generator`: the trajectory generator pi_theta(a | o[, k]);
+- :mod:`~bikc_lite.policies.objectives`: consistency training / DDPM, the generator's loss and sampler;
+- :mod:`~bikc_lite.policies.policy`: :class:`Policy` (closed loop, online keypose update), checkpoints;
+- :mod:`~bikc_lite.policies.registry`: the policy kinds and :func:`build_policy`.
+"""
+
+from ..aloha import check_choice
+from .encoders import OBS_MODES, ObservationEncoder, ObsSpec, obs_keys_for, obs_spec, resize_images
+from .generator import TrajectoryGenerator, build_generator
+from .objectives import ConsistencyObjective, DiffusionObjective
+from .policy import CHECKPOINT_FORMAT, KeyposeEvent, Policy, default_device, load_policy, read_checkpoint_meta
+from .predictor import DecoderLayer, KeyposePredictor
+from .registry import KINDS, POLICY_KINDS, PolicyKind, build_policy
+
+__all__ = [
+    "CHECKPOINT_FORMAT", "KINDS", "OBS_MODES", "POLICY_KINDS", "ConsistencyObjective", "DecoderLayer",
+    "DiffusionObjective", "KeyposeEvent", "KeyposePredictor", "ObsSpec", "ObservationEncoder", "Policy",
+    "PolicyKind", "TrajectoryGenerator", "build_generator", "build_policy", "check_choice", "default_device",
+    "load_policy", "obs_keys_for", "obs_spec", "read_checkpoint_meta", "resize_images",
+]

@@ -1,0 +1,238 @@
+"""The policy interface for closed-loop control, checkpoints, and BiKC's online keypose update.
+
+:class:`Policy` (LeRobot's shape): ``reset()``, ``select_action(obs)``,
+``predict_action_chunk(obs)``, ``loss(batch)``, :meth:`Policy.save` / :func:`load_policy` of
+one checkpoint folder. With a keypose predictor (BiKC) it runs the paper's online loop
+(Sec. 4, Fig. 1): at every new chunk, when ||q - target|| < epsilon, the target becomes
+the last keypose and the predictor gives the next one.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .. import __version__
+from ..config import Preset, preset_from_dict
+from ..utils import atomic_path, versions, write_json
+from .encoders import ObsSpec, resize_images
+
+CHECKPOINT_FORMAT = 1
+
+
+def default_device() -> str:
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+@dataclass
+class KeyposeEvent:
+    """One target change of online BiKC."""
+
+    step: int
+    """Environment step at which the new target was predicted."""
+    target: np.ndarray
+    """The new target keypose, raw joint positions (14,)."""
+    deviation: float
+    """||q - old target|| when it was reached (inf at reset)."""
+
+
+@dataclass
+class Policy:
+    """A trained policy for closed-loop control.
+
+    Observations are the simulator's raw dicts (``qpos (14,)``, ``object_poses``, and
+    ``images[camera] (H, W, 3) uint8`` in the image mode); actions are raw 14-D joint
+    targets. Every ``action_horizon`` steps a new chunk of ``horizon`` actions is generated
+    and its first ``action_horizon`` are executed.
+    """
+
+    kind: str
+    task: str
+    obs_mode: str
+    preset: Preset
+    generator: torch.nn.Module
+    normalizer: object
+    predictor: torch.nn.Module | None = None
+    device: str = "cpu"
+    train_info: dict = field(default_factory=dict)
+    seed: int = 0
+    keypose_threshold: float | None = None
+    """epsilon of the online keypose update (raw joints); None: the preset's ``eval.keypose_threshold``."""
+
+    def __post_init__(self):
+        if self.keypose_threshold is None:
+            self.keypose_threshold = self.preset.eval.keypose_threshold
+        if not self.keypose_threshold > 0:
+            raise ValueError(f"keypose_threshold must be > 0, got {self.keypose_threshold}")
+        self.generator.to(self.device).eval()
+        if self.predictor is not None:
+            self.predictor.to(self.device).eval()
+        self.reset()
+
+    @property
+    def spec(self) -> ObsSpec:
+        """The observation the networks were built for."""
+        return self.generator.encoder.spec
+
+    # -- state ------------------------------------------------------------------------
+    def reset(self, seed: int | None = None) -> None:
+        """Forget the observation history, the queued actions and the keypose targets."""
+        self._history: list[dict] = []
+        self._last_obs: dict | None = None
+        self._queue: list[np.ndarray] = []
+        self._step = 0
+        self.last_keypose: np.ndarray | None = None
+        self.target_keypose: np.ndarray | None = None
+        self.keypose_events: list[KeyposeEvent] = []
+        self.latencies_ms: list[float] = []
+        self._rng = torch.Generator().manual_seed(self.seed if seed is None else seed)
+
+    def _tensor_obs(self, raw: dict) -> dict:
+        """One raw observation -> normalized tensors without a batch axis."""
+        spec = self.spec
+        out = {"qpos": torch.as_tensor(self.normalizer.normalize("qpos", np.asarray(raw["qpos"])), dtype=torch.float32)}
+        if spec.mode == "state":
+            out["object_poses"] = torch.as_tensor(
+                self.normalizer.normalize("object_poses", np.asarray(raw["object_poses"]).reshape(-1)), dtype=torch.float32)
+        else:
+            images = raw.get("images") or {}
+            if spec.camera not in images:
+                raise ValueError(f"image policy needs obs['images'][{spec.camera!r}]; got cameras {sorted(images)}")
+            img = torch.from_numpy(np.ascontiguousarray(images[spec.camera])).float().div(255).permute(2, 0, 1)
+            out[spec.image_key] = resize_images(img, spec.image_size)
+        return out
+
+    def _batch(self, items: list[dict]) -> dict:
+        return {k: torch.stack([it[k] for it in items]).unsqueeze(0).to(self.device) for k in items[0]}
+
+    # -- acting -----------------------------------------------------------------------
+    def observe(self, obs: dict) -> None:
+        """Push one raw observation into the H_o-step history (called at every control step)."""
+        self._history.append(self._tensor_obs(obs))
+        self._history = self._history[-self.preset.policy.obs_horizon:]
+        self._last_obs = obs
+
+    @torch.no_grad()
+    def predict_action_chunk(self, obs: dict | None = None) -> np.ndarray:
+        """A new raw action chunk ``(H, 14)`` from the history (``obs``, if given, is pushed first).
+
+        With a predictor (BiKC) the target keypose is updated first: at the first call the
+        last keypose is the current joint state and the predictor gives the first target;
+        later, when ||q - target||_2 < ``keypose_threshold`` (raw joints), the target
+        becomes the last keypose and the predictor gives the next one.
+        """
+        t0 = time.perf_counter()
+        if obs is not None:
+            self.observe(obs)
+        if not self._history:
+            raise ValueError("predict_action_chunk needs an observation first")
+        obs, cur = self._last_obs, self._history[-1]
+        h = self.preset.policy.obs_horizon
+        hist = [self._history[0]] * (h - len(self._history)) + self._history
+        target = None
+        if self.predictor is not None:
+            q = np.asarray(obs["qpos"], dtype=np.float64)
+            if self.target_keypose is None:
+                self.last_keypose = q.copy()
+                self._predict_target(cur, np.inf)
+            else:
+                # NOTE(bikc): epsilon 0.15 instead of the official 0.25..0.35: at 0.3 lesson policies switch before the grasp closes (sweep in README).
+                dev = float(np.linalg.norm(q - self.target_keypose))
+                if dev < self.keypose_threshold:
+                    self.last_keypose = self.target_keypose
+                    self._predict_target(cur, dev)
+            target = torch.as_tensor(self.normalizer.normalize("qpos", self.target_keypose),
+                                     dtype=torch.float32).unsqueeze(0).to(self.device)
+        chunk = self.generator.sample(self._batch(hist), target, rng=self._rng)[0]
+        actions = self.normalizer.unnormalize("action", chunk.cpu().double().numpy())
+        self.latencies_ms.append((time.perf_counter() - t0) * 1000)
+        return actions
+
+    def _predict_target(self, cur: dict, deviation: float) -> None:
+        obs = {k: v.unsqueeze(0).to(self.device) for k, v in cur.items()}
+        last = torch.as_tensor(self.normalizer.normalize("qpos", self.last_keypose),
+                               dtype=torch.float32).unsqueeze(0).to(self.device)
+        pred = self.predictor(obs, last)[0].cpu().double().numpy()
+        self.target_keypose = self.normalizer.unnormalize("qpos", pred)
+        self.keypose_events.append(KeyposeEvent(self._step, self.target_keypose.copy(), deviation))
+
+    def select_action(self, obs: dict) -> np.ndarray:
+        """The next raw action ``(14,)``; generates a new chunk every ``action_horizon`` steps.
+
+        Every observation enters the history, so the generator sees o_{t-1}, o_t as in training.
+        """
+        self.observe(obs)
+        if not self._queue:
+            chunk = self.predict_action_chunk()
+            self._queue = list(chunk[: self.preset.policy.action_horizon])
+        self._step += 1
+        return self._queue.pop(0)
+
+    def loss(self, batch: dict, step: int = 0, total_steps: int = 1) -> torch.Tensor:
+        """The generator's training loss on a T_traj batch (see :meth:`TrajectoryGenerator.loss`)."""
+        return self.generator.loss(batch, step, total_steps)[0]
+
+    # -- checkpoints ------------------------------------------------------------------
+    def save(self, folder) -> Path:
+        """Write ``policy.pt`` (weights) and ``policy.json`` (everything needed to rebuild it)."""
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        with atomic_path(folder / "policy.pt") as tmp:
+            torch.save({"generator": self.generator.state_dict(),
+                        "predictor": self.predictor.state_dict() if self.predictor is not None else None}, tmp)
+        write_json(folder / "policy.json", {
+            "format": CHECKPOINT_FORMAT, "library_version": __version__, "kind": self.kind, "task": self.task,
+            "obs": self.obs_mode, "preset": self.preset.to_dict(), "normalizer": self.normalizer.state_dict(),
+            "train": self.train_info, "versions": versions()})
+        return folder
+
+
+def read_checkpoint_meta(folder) -> dict:
+    """``policy.json`` of a checkpoint folder, checked: both files present, the format this version reads."""
+    folder = Path(folder)
+    meta_path, weights = folder / "policy.json", folder / "policy.pt"
+    for p in (meta_path, weights):
+        if not p.is_file():
+            raise FileNotFoundError(f"{folder} is not a policy checkpoint: {p.name} is missing")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except ValueError as exc:
+        raise ValueError(f"{meta_path} is not valid JSON ({exc}); the checkpoint is damaged, retrain it") from None
+    if meta.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{folder}: checkpoint format {meta.get('format')!r} (bikc_lite {meta.get('library_version')}) "
+                         f"is not the format {CHECKPOINT_FORMAT} this bikc_lite {__version__} reads; retrain it")
+    return meta
+
+
+def load_policy(folder, *, task: str | None = None, obs_mode: str | None = None, kind: str | None = None,
+                device: str | None = None) -> Policy:
+    """Load a checkpoint folder written by :meth:`Policy.save`.
+
+    ``task`` / ``obs_mode`` / ``kind``, when given, must match the checkpoint's; a checkpoint of
+    another format version is refused. Errors name the folder and what differs.
+    """
+    from ..normalizer import Normalizer
+    from .registry import build_policy
+
+    folder = Path(folder)
+    meta = read_checkpoint_meta(folder)
+    for name, key, want in (("task", "task", task), ("observation mode", "obs", obs_mode), ("policy", "kind", kind)):
+        if want is not None and meta[key] != want:
+            raise ValueError(f"{folder}: checkpoint is for {name} {meta[key]!r}, but {want!r} was asked for")
+    preset = preset_from_dict(meta["preset"])
+    policy = build_policy(meta["kind"], meta["task"], meta["obs"], Normalizer.from_state_dict(meta["normalizer"]),
+                          preset, device or default_device())
+    state = torch.load(folder / "policy.pt", map_location=policy.device, weights_only=True)
+    policy.generator.load_state_dict(state["generator"])
+    if policy.predictor is not None:
+        policy.predictor.load_state_dict(state["predictor"])
+    policy.train_info = meta.get("train", {})
+    policy.generator.eval()
+    if policy.predictor is not None:
+        policy.predictor.eval()
+    return policy

@@ -1,0 +1,75 @@
+"""The policy kinds and the one place that validates names and builds a policy.
+
+Each kind is a :class:`PolicyKind` whose ``build(spec, preset)`` returns its networks
+``(generator, predictor or None)``. Adding a kind is one module with its networks and one
+entry in :data:`KINDS`.
+
+- ``bikc``: keypose predictor + keypose-conditioned consistency generator (the paper's method);
+- ``cp``: the consistency generator without keypose (the paper's CP baseline);
+- ``dp``: the same network trained and sampled as a diffusion model (DP, DDIM-10).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+
+from ..aloha import check_choice
+from ..config import Preset, get_preset
+from .encoders import ObsSpec, obs_spec
+from .generator import build_generator
+from .objectives import ConsistencyObjective, DiffusionObjective
+from .policy import Policy, default_device
+from .predictor import KeyposePredictor
+
+
+@dataclass(frozen=True)
+class PolicyKind:
+    """One policy family."""
+
+    name: str
+    """Command-line name."""
+    title: str
+    """Column name in the paper's Table 1."""
+    build: Callable[[ObsSpec, Preset], tuple[torch.nn.Module, torch.nn.Module | None]]
+    """Fresh networks ``(generator, predictor or None)`` for an observation spec and a preset."""
+
+
+def _bikc(spec: ObsSpec, preset: Preset):
+    gen = build_generator(spec, preset.policy, ConsistencyObjective(preset.consistency), with_keypose=True)
+    return gen, KeyposePredictor(spec, preset.policy)
+
+
+def _cp(spec: ObsSpec, preset: Preset):
+    return build_generator(spec, preset.policy, ConsistencyObjective(preset.consistency), with_keypose=False), None
+
+
+def _dp(spec: ObsSpec, preset: Preset):
+    objective = DiffusionObjective(preset.diffusion, preset.diffusion.eval_steps)
+    return build_generator(spec, preset.policy, objective, with_keypose=False), None
+
+
+KINDS: dict[str, PolicyKind] = {
+    "bikc": PolicyKind("bikc", "BiKC", _bikc),
+    "cp": PolicyKind("cp", "CP", _cp),
+    "dp": PolicyKind("dp", "DP", _dp),
+}
+"""The policy kinds, by name."""
+POLICY_KINDS = tuple(KINDS)
+"""Valid policy names."""
+
+
+def build_policy(kind: str, task: str, obs_mode: str, normalizer, preset: Preset | None = None,
+                 device: str | None = None, seed: int = 0) -> Policy:
+    """A freshly initialized policy of ``kind`` for ``task`` and ``obs_mode`` (weights from ``seed``).
+
+    Raises a ValueError naming the valid kinds, tasks or observation modes.
+    """
+    preset = preset or get_preset()
+    entry = KINDS[check_choice("policy", kind, POLICY_KINDS)]
+    spec = obs_spec(task, obs_mode, preset.policy)
+    torch.manual_seed(seed)
+    generator, predictor = entry.build(spec, preset)
+    return Policy(kind, task, obs_mode, preset, generator, normalizer, predictor, device or default_device(), seed=seed)

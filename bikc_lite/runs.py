@@ -1,0 +1,105 @@
+"""Trained runs on disk for the lessons: find a checkpoint of a preset or train it, and its held-out data.
+
+- :func:`run_folder`: ``data_root()/runs/<task>/<policy>``, where lesson policies live;
+- :func:`checkpoint_preset`, :func:`load_or_train`: load a checkpoint trained with exactly
+  this preset (name and every setting), task, policy and observation mode, else train one;
+- :func:`heldout_sets`: the validation episodes of the split training used, as datasets
+  normalized with the checkpoint's own normalizer.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Sequence
+
+from .config import Preset, get_preset, preset_from_dict
+from .utils import data_root
+
+
+def run_folder(task: str, kind: str) -> Path:
+    """``data_root()/runs/<task>/<kind>``, where trained lesson policies live."""
+    return data_root() / "runs" / task / kind
+
+
+def checkpoint_preset(folder) -> str | None:
+    """Preset name stored in ``folder/policy.json`` (None when there is no readable checkpoint)."""
+    meta = Path(folder) / "policy.json"
+    if not (meta.is_file() and (Path(folder) / "policy.pt").is_file()):
+        return None
+    try:
+        return json.loads(meta.read_text())["preset"]["name"]
+    except (ValueError, KeyError, TypeError):
+        return None
+
+
+def _matches(folder: Path, task: str, kind: str, obs_mode: str, preset: Preset) -> bool:
+    """True when ``folder`` holds a policy of this task/kind/obs trained with exactly this preset's settings."""
+    if checkpoint_preset(folder) != preset.name:
+        return False
+    meta = json.loads((folder / "policy.json").read_text())
+    try:  # compared after migration, so a checkpoint of an earlier version with the same settings matches
+        same_settings = preset_from_dict(meta["preset"]) == preset
+    except (KeyError, TypeError, ValueError):
+        return False
+    return same_settings and (meta.get("task"), meta.get("kind"), meta.get("obs")) == (task, kind, obs_mode)
+
+
+def load_or_train(task: str, kind: str, demos, preset: Preset | None = None, *, obs_mode: str = "state",
+                  seed: int = 0, progress: bool = False):
+    """A trained policy of ``kind`` for ``task``: loaded when a matching checkpoint exists, else trained.
+
+    Looks in ``run_folder(task, kind)`` and then in ``<that>_<preset>`` for a checkpoint with
+    the same preset (name and every setting), task, policy and observation mode. Otherwise trains one with
+    :func:`bikc_lite.train.train_policy` on ``demos`` (preset-sized) and saves it in
+    ``run_folder(task, kind)`` when that holds no policy yet, else in ``<that>_<preset>``
+    (so a checkpoint of another preset is never overwritten). Everything runs on the CPU
+    (the lessons' batches are CPU tensors).
+
+    Returns ``(policy, report, message)``: the report is ``train.json`` (or the policy's
+    stored training info) and the message says what happened.
+    """
+    from .policies import load_policy
+    from .train import train_policy
+
+    preset = preset or get_preset()
+    main = run_folder(task, kind)
+    alt = main.with_name(f"{kind}_{preset.name}")
+    for folder in (main, alt):
+        if _matches(folder, task, kind, obs_mode, preset):
+            policy = load_policy(folder, task=task, obs_mode=obs_mode, kind=kind, device="cpu")
+            report_path = folder / "train.json"
+            report = json.loads(report_path.read_text()) if report_path.is_file() else dict(policy.train_info)
+            return policy, report, f"loaded {kind} ({preset.name} preset) from {folder}"
+    # never write into a folder that holds anything (another preset's policy, or a run in progress)
+    out = main if not main.exists() or not any(main.iterdir()) else alt
+    print(f"no {preset.name} checkpoint of {kind} for {task} in {main}: training one "
+          f"({preset.train.generator_steps} generator steps) ...", flush=True)
+    t0 = time.perf_counter()
+    policy, report = train_policy(task, kind, demos, out, preset=preset, obs_mode=obs_mode, seed=seed,
+                                  progress=progress, overwrite=out == alt, device="cpu")
+    return policy, report, (f"trained {kind} ({preset.name} preset) in {time.perf_counter() - t0:.1f} s; "
+                            f"saved to {out}")
+
+
+def heldout_sets(task: str, demos, obs_keys: Sequence[str], normalizer, preset: Preset | None = None,
+                 seed: int = 0) -> dict:
+    """The validation episodes of the split :func:`bikc_lite.train.train_policy` used (by episode).
+
+    Returns ``{"files", "episodes", "keypose": KeyposeDataset, "traj": TrajectoryDataset}``,
+    both datasets normalized with ``normalizer`` (the checkpoint's own).
+    """
+    from . import datasets as ds
+    from .data import list_episodes
+
+    preset = preset or get_preset()
+    files = [Path(p) for p in list_episodes(Path(demos))]  # the order make_datasets splits
+    _, val_files = ds.split_episodes(files, preset.train.val_fraction, seed)
+    if not val_files:
+        raise ValueError(f"{demos}: the split leaves no validation episode (need at least 2 demos)")
+    eps = ds.load_demo_episodes(val_files, obs_keys, task=task)
+    pc = preset.policy
+    return {"files": val_files, "episodes": eps,
+            "keypose": ds.KeyposeDataset(eps, obs_keys, normalizer),
+            "traj": ds.TrajectoryDataset(eps, obs_keys, normalizer, pc.obs_horizon, pc.horizon)}
