@@ -404,14 +404,15 @@ def parse_value(text: str, annotation: str, where: str):
     raise ValueError(f"{where}: fields of type {annotation} cannot be set from the command line")
 
 
-def set_field(config, name: str, text: str, where: str):
+def set_field(config, name: str, text: str, where: str, label: str | None = None):
     """A copy of the frozen dataclass ``config`` with field ``name`` parsed from ``text`` by its declared type.
 
-    Unknown fields and unreadable values raise a ValueError (prefixed by ``where``) naming what is valid.
+    Unknown fields and unreadable values raise a ValueError (prefixed by ``where``) naming what is
+    valid; ``label`` names the config in it (default: its class name).
     """
     fields = {f.name: f for f in dataclasses.fields(config)}
     if name not in fields:
-        raise ValueError(f"{where}: {type(config).__name__} has no field {name!r}; valid: {', '.join(fields)}")
+        raise ValueError(f"{where}: {label or type(config).__name__} has no field {name!r}; valid: {', '.join(fields)}")
     annotation = fields[name].type if isinstance(fields[name].type, str) else fields[name].type.__name__
     return dataclasses.replace(config, **{name: parse_value(text, annotation, where)})
 
@@ -452,6 +453,6 @@ def override(preset: Preset, assignments, sections=SECTIONS) -> Preset:
         section, name, text = split_assignment(item, dotted=True)
         if section not in sections:
             raise ValueError(f"--set {item!r}: unknown section {section!r} here; valid: {', '.join(sections)}")
-        sub = set_field(getattr(preset, section), name, text, f"--set {item!r}")
+        sub = set_field(getattr(preset, section), name, text, f"--set {item!r}", section)
         preset = preset.replace(**{section: sub})
     return preset

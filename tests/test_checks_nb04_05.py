@@ -8,7 +8,7 @@ from bikc_lite import checks
 from bikc_lite import consistency as cm
 from bikc_lite.config import get_preset
 from bikc_lite.nets import FiLM
-from bikc_lite.policies import KeyposePredictor, TrajectoryGenerator
+from bikc_lite.policies import KeyposePredictor, build_networks, obs_spec
 from checker_contract import assert_checker_contract
 
 
@@ -73,7 +73,7 @@ P = get_preset("smoke")
 
 def _predictor_inputs(b=3):
     torch.manual_seed(0)
-    m = KeyposePredictor("transfer_cube", "state", P)
+    m = KeyposePredictor(obs_spec("transfer_cube", "state", P.policy), P.policy)
     return m, {"qpos": torch.randn(b, 14), "object_poses": torch.randn(b, 7)}, torch.randn(b, 14)
 
 
@@ -86,7 +86,7 @@ def test_fallbacks_keep_the_exercise_signature_and_return_reference_values():
     f = FiLM(5, 3)
     x, c = torch.randn(2, 3, 4), torch.randn(2, 5)
     assert torch.allclose(checks.check_film(_stub)(x, c, f.proj), f(x, c))
-    gen = TrajectoryGenerator("bikc", "transfer_cube", "state", P)
+    gen = build_networks("bikc", "transfer_cube", "state", P)[0]
     batch = {"obs": {"qpos": torch.randn(2, 2, 14), "object_poses": torch.randn(2, 2, 7)},
              "target_keypose": torch.randn(2, 14), "action": torch.rand(2, 16, 14) * 2 - 1}
     loss, info = checks.check_keypose_ct_loss(_stub)(gen, batch, 3, 10, torch.Generator().manual_seed(1))

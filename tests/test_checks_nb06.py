@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-import torch
 
 from bikc_lite import checks
 from bikc_lite.evaluate import stage_rates
@@ -62,7 +61,7 @@ def test_fallback_is_the_reference():
 def test_reference_rule_reproduces_the_policy():
     """Replaying a real BiKC Policy's recorded joints gives exactly the steps it switched at."""
     from bikc_lite.config import get_preset
-    from bikc_lite.datasets import Normalizer
+    from bikc_lite.normalizer import Normalizer
     from bikc_lite.policies import build_policy
 
     p = get_preset("smoke")
@@ -80,5 +79,5 @@ def test_reference_rule_reproduces_the_policy():
     events = [e.step for e in pol.keypose_events]
     taken = np.stack([e.target for e in pol.keypose_events])
     assert len(events) >= 3
-    got = checks.reference_switch_steps(np.stack(qs), taken, p.policy.keypose_threshold, p.policy.action_horizon)
+    got = checks.reference_switch_steps(np.stack(qs), taken, p.eval.keypose_threshold, p.policy.action_horizon)
     assert got == events

@@ -8,12 +8,13 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from bikc_lite import datasets as ds
+from bikc_lite.normalizer import Normalizer
 
 
 def make_episode(T, keyposes, seed=0, with_objects=True):
     rng = np.random.default_rng(seed)
     obs = {"object_poses": rng.normal(size=(T, 7))} if with_objects else {}
-    return ds.DemoEpisode(rng.normal(size=(T, 14)), rng.normal(size=(T, 14)), np.asarray(keyposes), obs,
+    return ds.StagedEpisode(rng.normal(size=(T, 14)), rng.normal(size=(T, 14)), np.asarray(keyposes), obs,
                           name=f"ep{seed}")
 
 
@@ -118,7 +119,7 @@ def test_dataloader_batches():
                   elements=st.floats(-1e3, 1e3, allow_nan=False)))
 @settings(max_examples=80, deadline=None)
 def test_normalizer_round_trip(x):
-    norm = ds.Normalizer.fit({"a": x})
+    norm = Normalizer.fit({"a": x})
     y = norm.normalize("a", x)
     assert np.all(y >= -1 - 1e-9) and np.all(y <= 1 + 1e-9)
     np.testing.assert_allclose(norm.unnormalize("a", y), x, atol=1e-9 * (1 + np.abs(x).max()))
@@ -133,14 +134,14 @@ def test_normalizer_round_trip(x):
 
 def test_normalizer_constant_dimension_and_save_load(tmp_path):
     x = np.stack([np.linspace(0, 2, 11), np.full(11, 3.0)], 1)
-    norm = ds.Normalizer.fit({"qpos": x})
+    norm = Normalizer.fit({"qpos": x})
     y = norm.normalize("qpos", x)
     np.testing.assert_allclose(y[:, 0], np.linspace(-1, 1, 11))
     np.testing.assert_allclose(y[:, 1], 0.0)
     path = norm.save(tmp_path / "norm.json")
-    back = ds.Normalizer.load(path)
+    back = Normalizer.load(path)
     np.testing.assert_allclose(back.normalize("qpos", x), y)
-    assert ds.Normalizer.from_state_dict(norm.state_dict()).keys() == ["qpos"]
+    assert Normalizer.from_state_dict(norm.state_dict()).keys() == ["qpos"]
     with pytest.raises(KeyError, match="no statistics"):
         norm.normalize("action", x)
     with pytest.raises(ValueError, match="last dimension 2"):
@@ -174,7 +175,7 @@ def test_clear_errors():
     with pytest.raises(ValueError, match="strictly increasing"):
         make_episode(20, [0, 10, 10, 19])
     with pytest.raises(ValueError, match="no gripper channel"):
-        ds.DemoEpisode(np.zeros((20, 12)), np.zeros((20, 12)), np.array([0, 19]))
+        ds.StagedEpisode(np.zeros((20, 12)), np.zeros((20, 12)), np.array([0, 19]))
     with pytest.raises(KeyError, match="no observation 'images/top'"):
         ds.KeyposeDataset([make_episode(20, [0, 19])], obs_keys=("qpos", "images/top"))
     with pytest.raises(ValueError, match="val_fraction"):

@@ -6,6 +6,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from bikc_lite import keyposes as kp
+from bikc_lite import keyposes_cli
+from bikc_lite.data import read_keyposes
 
 DT = 0.02
 
@@ -250,7 +252,7 @@ def test_drops_through_hold_brute_force(values, thr, hold):
 def _args(**kw):
     import argparse
     parser = argparse.ArgumentParser()
-    kp.add_arguments(parser)
+    keyposes_cli.add_arguments(parser)
     argv = []
     for k, v in kw.items():
         flag = "--" + k.replace("_", "-")
@@ -273,20 +275,20 @@ def test_cli_on_act_style_files_without_extras(tmp_path, capsys):
     for i in range(2):
         write_episode(folder / f"episode_{i}.hdf5", qpos=qpos, qvel=np.zeros_like(qpos), action=action)
     out = tmp_path / "kp.json"
-    assert kp.main(_args(demos=folder, json=out, set=["merge_gap=5"])) == 0
+    assert keyposes_cli.main(_args(demos=folder, json=out, set=["merge_gap=5"])) == 0
     printed = capsys.readouterr().out
     assert "count histogram (keyposes: episodes): 5: 2" in printed
     d = json.loads(out.read_text())
     assert d["task"] == "transfer_cube" and d["count_histogram"] == {"5": 2}
     assert [e["file"] for e in d["episodes"]] == ["episode_0.hdf5", "episode_1.hdf5"]
     assert set(d["episodes"][0]) >= {"file", "left", "right", "merged"}
-    stored = kp.load_keyposes(folder / "episode_0.hdf5")
+    stored = read_keyposes(folder / "episode_0.hdf5")
     assert stored["merged"].tolist() == d["episodes"][0]["merged"]
     ep = read_episode(folder / "episode_0.hdf5")  # original arrays untouched
     np.testing.assert_array_equal(ep.qpos, qpos)
     np.testing.assert_array_equal(ep.action, action)
-    with pytest.raises(ValueError, match="unknown KeyposeConfig field"):
-        kp.main(_args(demos=folder, set=["nope=1"]))
+    with pytest.raises(ValueError, match="KeyposeConfig has no field 'nope'; valid: task, dt"):
+        keyposes_cli.main(_args(demos=folder, set=["nope=1"]))
 
 
 @pytest.mark.parametrize("task,bounds", [
@@ -298,14 +300,14 @@ def test_cli_on_act_style_files_without_extras(tmp_path, capsys):
 def test_scripted_demo_gets_the_papers_four_keyposes(tmp_path, task, bounds):
     from bikc_lite.sim.scripted import ensure_demos
     paths = ensure_demos(task, 1, 7, tmp_path / task, progress=False)
-    summary = kp.keyposes_for_folder(tmp_path / task, store=True)
+    summary = keyposes_cli.keyposes_for_folder(tmp_path / task, store=True)
     assert summary["task"] == task and summary["count_histogram"] == {"4": 1}
     merged = summary["episodes"][0]["merged"]
     for t, (lo, hi) in zip(merged, bounds):
         assert lo <= t <= hi, (merged, bounds)
-    assert kp.load_keyposes(paths[0])["merged"].tolist() == merged
+    assert read_keyposes(paths[0])["merged"].tolist() == merged
     # the official settings (FACTS.md Sec. 2) find more: the first gripper opening, ...
-    official = kp.keyposes_for_folder(tmp_path / task, cfg=kp.KeyposeConfig.official(task), store=False)
+    official = keyposes_cli.keyposes_for_folder(tmp_path / task, cfg=kp.KeyposeConfig.official(task), store=False)
     assert len(official["episodes"][0]["merged"]) > 4
 
 

@@ -1,7 +1,6 @@
 """Every lesson notebook is stored without outputs and runs top to bottom in the smoke preset."""
 
 import json
-from pathlib import Path
 
 import pytest
 

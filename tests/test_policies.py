@@ -5,10 +5,11 @@ import pytest
 import torch
 
 from bikc_lite.config import get_preset
-from bikc_lite.datasets import Normalizer
+from bikc_lite.normalizer import Normalizer
 from bikc_lite.nets import ConditionalUnet1D, FiLM, sine_position_2d
-from bikc_lite.policies import (KeyposePredictor, TrajectoryGenerator, build_policy, load_policy,
-                                obs_keys_for, state_dim_for)
+from bikc_lite.policies import (KeyposePredictor, build_networks, obs_spec, build_policy, load_policy,
+                                obs_keys_for)
+from bikc_lite.aloha import task_spec
 from fakes import ScriptedPredictor
 
 P = get_preset("smoke")
@@ -19,14 +20,14 @@ def _obs(task, mode, b, history=True, size=(48, 64)):
     lead = (b, HO) if history else (b,)
     o = {"qpos": torch.randn(*lead, 14)}
     if mode == "state":
-        o["object_poses"] = torch.randn(*lead, state_dim_for(task) - 14)
+        o["object_poses"] = torch.randn(*lead, task_spec(task).state_dim - 14)
     else:
         o["images/top"] = torch.rand(*lead, 3, *size)
     return o
 
 
 def _normalizer(task):
-    d = state_dim_for(task) - 14
+    d = task_spec(task).state_dim - 14
     return Normalizer({"qpos": {"min": -np.ones(14), "max": np.ones(14)},
                        "action": {"min": -np.ones(14), "max": np.ones(14)},
                        "object_poses": {"min": -np.ones(d), "max": np.ones(d)}})
@@ -35,7 +36,7 @@ def _normalizer(task):
 @pytest.mark.parametrize("mode", ["state", "image"])
 @pytest.mark.parametrize("kind", ["bikc", "cp", "dp"])
 def test_generator_shapes_and_range(kind, mode):
-    g = TrajectoryGenerator(kind, "insertion", mode, P)
+    g = build_networks(kind, "insertion", mode, P)[0]
     b = {"obs": _obs("insertion", mode, 3, size=(60, 80)), "action": torch.rand(3, H, 14) * 2 - 1,
          "target_keypose": torch.randn(3, 14)}
     loss, _ = g.loss(b, 0, 10)
@@ -46,7 +47,7 @@ def test_generator_shapes_and_range(kind, mode):
 
 @pytest.mark.parametrize("mode", ["state", "image"])
 def test_predictor_shapes_and_attention(mode):
-    p = KeyposePredictor("transfer_cube", mode, P)
+    p = KeyposePredictor(obs_spec("transfer_cube", mode, P.policy), P.policy)
     out, w = p(_obs("transfer_cube", mode, 4, history=False), torch.randn(4, 14), return_attention=True)
     assert out.shape == (4, 14)
     assert w.shape[:2] == (4, P.policy.predictor_layers)
@@ -77,22 +78,22 @@ def test_sine_position_2d_distinguishes_cells():
 
 def test_keypose_input_changes_the_generator_output():
     torch.manual_seed(0)
-    g = TrajectoryGenerator("bikc", "transfer_cube", "state", P).eval()
+    g = build_networks("bikc", "transfer_cube", "state", P)[0].eval()
     obs = _obs("transfer_cube", "state", 1)
-    a = g.sample(obs, torch.zeros(1, 14), generator=torch.Generator().manual_seed(1))
-    b = g.sample(obs, torch.ones(1, 14), generator=torch.Generator().manual_seed(1))
-    c = g.sample(obs, torch.zeros(1, 14), generator=torch.Generator().manual_seed(1))
+    a = g.sample(obs, torch.zeros(1, 14), rng=torch.Generator().manual_seed(1))
+    b = g.sample(obs, torch.ones(1, 14), rng=torch.Generator().manual_seed(1))
+    c = g.sample(obs, torch.zeros(1, 14), rng=torch.Generator().manual_seed(1))
     assert torch.equal(a, c) and (a - b).abs().max() > 1e-4
-    cp = TrajectoryGenerator("cp", "transfer_cube", "state", P)
+    cp = build_networks("cp", "transfer_cube", "state", P)[0]
     assert not hasattr(cp, "keypose_mlp")  # CP has no keypose input at all
 
 
 @pytest.mark.parametrize("kind,steps", [("bikc", None), ("cp", None), ("dp", None), ("dp", 4)])
 def test_network_calls_per_chunk(kind, steps):
-    g = TrajectoryGenerator(kind, "transfer_cube", "state", P).eval()
+    g = build_networks(kind, "transfer_cube", "state", P)[0].eval()
     g.calls = 0
     g.sample(_obs("transfer_cube", "state", 1), torch.zeros(1, 14), steps=steps)
-    expected = 1 if kind != "dp" else (steps or P.policy.ddim_steps)
+    expected = 1 if kind != "dp" else (steps or P.diffusion.eval_steps)
     assert g.calls == expected
 
 
@@ -110,7 +111,7 @@ def _overfit(model, loss_fn, steps=150, lr=3e-3):
 
 def test_predictor_overfits_a_tiny_batch():
     torch.manual_seed(0)
-    p = KeyposePredictor("transfer_cube", "state", P)
+    p = KeyposePredictor(obs_spec("transfer_cube", "state", P.policy), P.policy)
     b = {"obs": _obs("transfer_cube", "state", 8, history=False), "last_keypose": torch.randn(8, 14),
          "target_keypose": torch.rand(8, 14) * 2 - 1}
     first, last = _overfit(p, lambda m, i, n: m.loss(b), 200)
@@ -127,7 +128,7 @@ def _tiny_traj_batch():
 def test_ct_generator_learns_a_tiny_batch():
     # One-step samples of a CT generator trained on 2 fixed chunks land near their chunk.
     torch.manual_seed(0)
-    g = TrajectoryGenerator("cp", "transfer_cube", "state", P)
+    g = build_networks("cp", "transfer_cube", "state", P)[0]
     obs, target, b = _tiny_traj_batch()
     before = (g.eval().sample(obs) - target).abs().mean().item()
     _overfit(g.train(), lambda m, i, n: m.loss(b, i, n)[0], 300, lr=3e-3)
@@ -138,7 +139,7 @@ def test_ct_generator_learns_a_tiny_batch():
 def test_dp_generator_overfits_a_tiny_batch():
     # The epsilon-prediction loss on a fixed set of chunks falls far below its start (~1).
     torch.manual_seed(0)
-    g = TrajectoryGenerator("dp", "transfer_cube", "state", P)
+    g = build_networks("dp", "transfer_cube", "state", P)[0]
     _, _, b = _tiny_traj_batch()
     first, _ = _overfit(g, lambda m, i, n: m.loss(b, i, n)[0], 300, lr=1e-2)
     torch.manual_seed(1)
@@ -157,8 +158,8 @@ def test_save_load_round_trip_and_mismatch_errors(tmp_path):
     assert np.array_equal(pol.target_keypose, again.target_keypose)
     with pytest.raises(ValueError, match="task 'transfer_cube'.*'insertion'"):
         load_policy(tmp_path / "ck", task="insertion")
-    with pytest.raises(ValueError, match="obs 'state'.*'image'"):
-        load_policy(tmp_path / "ck", obs="image")
+    with pytest.raises(ValueError, match="observation mode 'state'.*'image'"):
+        load_policy(tmp_path / "ck", obs_mode="image")
     import json
     meta = json.loads((tmp_path / "ck" / "policy.json").read_text())
     meta["format"] = 99
@@ -174,7 +175,7 @@ def test_online_keypose_update_rule():
     targets = [np.full(14, 0.5), np.full(14, -0.5), np.zeros(14)]
     pol.predictor = ScriptedPredictor(targets)
     pol.reset()
-    eps = P.policy.keypose_threshold
+    eps = P.eval.keypose_threshold
     far = {"qpos": np.zeros(14), "object_poses": np.zeros(7)}
     pol.predict_action_chunk(far)  # reset: last = q, first target predicted
     assert np.allclose(pol.last_keypose, 0) and np.allclose(pol.target_keypose, 0.5)

@@ -8,6 +8,8 @@ import pytest
 
 matplotlib.use("Agg")
 
+import matplotlib.container  # noqa: E402
+
 from bikc_lite import report  # noqa: E402
 from bikc_lite.evaluate import stage_rates  # noqa: E402
 from bikc_lite.sim import STAGE_NAMES, STAGE_REWARDS  # noqa: E402
@@ -126,9 +128,48 @@ def test_plots_run():
         targets = [(0, np.full(14, 0.5), math.inf), (24, np.ones(14), 0.2)]
     fig = report.plot_rollout_keyposes(R(), joints=(0, 13), epsilon=0.3, action_horizon=8, title="t")
     assert len(fig.axes) == 3
+    tg = np.r_[np.full(24, 0.5), np.ones(16)]           # the target in force, by hand
+    dev = np.abs(R.qpos[:, 0] - tg) * np.sqrt(14)        # all 14 joints move together
+    for ax, j in zip(fig.axes[:2], (0, 13)):
+        np.testing.assert_allclose(ax.lines[0].get_ydata(), R.qpos[:, j])
+        np.testing.assert_allclose(ax.lines[1].get_ydata(), tg)
+        assert ax.lines[1].get_drawstyle() == "steps-post"
+        assert ax.get_ylabel() == f"joint {j}"
+    last = fig.axes[2]
+    np.testing.assert_allclose(last.lines[0].get_ydata(), dev)
+    np.testing.assert_array_equal(last.lines[1].get_xdata(), [0, 8, 16, 24, 32])   # a new chunk every 8 steps
+    np.testing.assert_allclose(last.lines[1].get_ydata(), dev[[0, 8, 16, 24, 32]])
+    assert list(last.lines[2].get_ydata()) == [0.3, 0.3]                           # epsilon
+    for ax in fig.axes:                                  # one dashed switch line, at step 24
+        assert [list(ln.get_xdata()) for ln in ax.lines if ln.get_linestyle() == "--"] == [[24, 24]]
+    assert last.get_ylabel() == "deviation" and fig._suptitle.get_text() == "t"
+    assert [t.get_text() for t in last.get_legend().get_texts()] == [
+        "||q_t - target||", "checked at a new chunk", "epsilon = 0.3"]
+    assert [t.get_text() for t in fig.axes[0].get_legend().get_texts()] == [
+        "actual joint q_t", "target keypose in force"]
+
     reps = {"transfer_cube": {k: _report("transfer_cube", [0, 1, 4]) for k in ("dp", "cp", "bikc")}}
     fig = report.plot_table1(reps)
     assert len(fig.axes) == 1
+    ax = fig.axes[0]
+    # max rewards 0, 1, 4: grasp 2/3, lift 1/2, transfer 1/1, overall 1/3
+    bars = [c for c in ax.containers if isinstance(c, matplotlib.container.BarContainer)]
+    assert [b.get_label() for b in bars] == ["DP (ours)", "CP (ours)", "BiKC (ours)"]
+    for b in bars:
+        assert [p.get_height() for p in b] == pytest.approx([200 / 3, 50, 100, 100 / 3])
+    lo, hi = report.wilson_interval(1, 3)
+    errs = [c for c in ax.containers if isinstance(c, matplotlib.container.ErrorbarContainer)]
+    assert len(errs) == 3
+    for e in errs:
+        assert sorted(float(ln.get_ydata()[0]) for ln in e.lines[1]) == pytest.approx([100 * lo, 100 * hi])
+    diamonds = [ln for ln in ax.lines if ln.get_marker() == "D"]
+    want = [list(report.PAPER_TABLE1["transfer_cube"][m]) + [100 * report.paper_overall("transfer_cube", m)]
+            for m in ("DP", "CP", "BiKC")]
+    assert [list(ln.get_ydata()) for ln in diamonds] == [pytest.approx(w) for w in want]
+    assert sorted(t.get_text() for t in ax.get_legend().get_texts()) == sorted(
+        ["paper", "DP (ours)", "CP (ours)", "BiKC (ours)"])
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["To grasp", "Lifting", "Transferring", "overall"]
+    assert ax.get_title().startswith("Transfer: ") and ax.get_ylabel() == "success (%)"
     import matplotlib.pyplot as plt
     plt.close("all")
 
@@ -144,4 +185,16 @@ def test_wilson_exact_ends_and_plot_with_a_zero_rate_policy():
             "stage_success_cumulative": {"a": 0.0, "b": 0.0, "c": 0.0}, "overall_success": 0.0,
             "episodes": 50, "max_reward_per_episode": [0] * 50, "stage_rewards": [1, 2, 4]}
     fig = rp.plot_table1({"transfer_cube": {"dp": zero, "cp": zero, "bikc": zero}})
-    assert fig is not None
+    ax = fig.axes[0]
+    bars = [c for c in ax.containers if isinstance(c, matplotlib.container.BarContainer)]
+    assert len(bars) == 3
+    for b in bars:   # a stage nobody attempted is a missing (NaN) bar, not a 0% one
+        h = [p.get_height() for p in b]
+        assert h[0] == 0.0 and np.isnan(h[1]) and np.isnan(h[2]) and h[3] == 0.0
+    upper = 100 * rp.wilson_interval(0, 50)[1]
+    errs = [c for c in ax.containers if isinstance(c, matplotlib.container.ErrorbarContainer)]
+    for e in errs:   # the interval of 0/50 runs from 0 to the Wilson upper bound
+        assert sorted(float(ln.get_ydata()[0]) for ln in e.lines[1]) == pytest.approx([0.0, upper])
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["a", "b", "c", "overall"]
+    import matplotlib.pyplot as plt
+    plt.close("all")

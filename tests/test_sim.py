@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from bikc_lite import sim
-from bikc_lite.sim import scripted, tasks
+from bikc_lite.sim import scripted
 
 
 @pytest.fixture(scope="module")

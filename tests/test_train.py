@@ -29,7 +29,7 @@ def test_image_policy_trains_saves_and_acts(image_demos, tmp_path, capsys):
     rep = json.loads((out / "train.json").read_text())
     assert rep["obs"] == "image" and rep["generator"]["steps"] == get_preset("smoke").train.generator_steps
     assert "keypose_l2_raw_per_stage" in rep["offline"] and "action_mae_raw" in rep["offline"]
-    pol = load_policy(out, obs="image")
+    pol = load_policy(out, obs_mode="image")
     size = pol.preset.policy.image_size
     task = make_task("transfer_cube", cameras=("top",), image_size=size)
     obs = task.reset(2000)
@@ -60,7 +60,7 @@ def test_set_changes_the_run_and_is_stored_with_it(image_demos, tmp_path, capsys
               "--out", str(out), "--preset", "smoke", "--no-progress",
               "--set", "consistency.sigma_max=7.5", "--set", "consistency.s1=20"])
     assert rc == 0
-    pol = load_policy(out, obs="image")
+    pol = load_policy(out, obs_mode="image")
     assert pol.preset.consistency.sigma_max == 7.5 and pol.preset.consistency.s1 == 20
     assert pol.preset.consistency.s0 == get_preset("smoke").consistency.s0  # untouched fields stay
     rep = json.loads((out / "train.json").read_text())

@@ -87,16 +87,58 @@ def test_render_episode_matches_live_render():
     assert np.abs(frames[0].astype(int) - live.astype(int)).mean() < 1.0
 
 
+ARM_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper")
+
+
 def test_plots_and_slider_build():
     import matplotlib.pyplot as plt
 
     q = np.random.default_rng(0).normal(size=(50, 14))
-    fig = viz.plot_joints(q, q + 0.1, title="t")
+    a = q + 0.1
+    fig = viz.plot_joints(q, a, title="t")
     assert len(fig.axes) == 14
-    fig2 = viz.plot_rewards({"transfer_cube": np.r_[np.zeros(10), np.ones(10), 4 * np.ones(5)]})
-    assert fig2.axes[0].get_title() == "transfer_cube"
-    fig3 = viz.image_grid({"a": _video(t=1)[0], "b": _video(t=1)[0]}, ncols=2)
+    t = np.arange(50) * 0.02
+    assert fig._suptitle.get_text() == "t"
+    for side, arm in enumerate(("left", "right")):
+        events = viz.gripper_events(a[:, 7 * side + 6])   # the gripper command, from the actions
+        assert events                                    # random joints cross 0.5: lines to check
+        for j in range(7):
+            ax = fig.axes[2 * j + side]                  # rows are joints, columns arms
+            k = 7 * side + j
+            np.testing.assert_array_equal(ax.lines[0].get_xdata(), t)
+            np.testing.assert_array_equal(ax.lines[0].get_ydata(), q[:, k])
+            np.testing.assert_array_equal(ax.lines[1].get_ydata(), a[:, k])
+            assert ax.lines[1].get_linestyle() == "--"
+            assert ax.get_ylabel() == ARM_JOINTS[j]
+            vlines = ax.lines[2:]
+            assert [ln.get_xdata()[0] for ln in vlines] == pytest.approx([t[s] for s, _ in events])
+            assert [ln.get_color() for ln in vlines] == ["tab:green" if kind == "open" else "tab:red"
+                                                         for _, kind in events]
+        assert fig.axes[side].get_title() == f"{arm} arm"
+        assert fig.axes[12 + side].get_xlabel() == "time (s)"
+    assert [x.get_text() for x in fig.axes[0].get_legend().get_texts()] == ["qpos", "action"]
+
+    r = np.r_[np.zeros(10), np.ones(10), 4 * np.ones(5)]
+    fig2 = viz.plot_rewards({"transfer_cube": r})
+    ax2 = fig2.axes[0]
+    assert ax2.get_title() == "transfer_cube"
+    np.testing.assert_array_equal(ax2.lines[0].get_ydata(), r)
+    np.testing.assert_array_equal(ax2.lines[0].get_xdata(), np.arange(25) * 0.02)
+    assert ax2.lines[0].get_drawstyle() == "steps-post"
+    # stage thresholds 1, 2, 4 are first reached at steps 10, 20, 20: one dashed line and label each
+    assert [ln.get_xdata()[0] for ln in ax2.lines[1:]] == pytest.approx([0.2, 0.4, 0.4])
+    assert [x.get_text() for x in ax2.texts] == ["To grasp", "Lifting", "Transferring"]
+    assert [x.get_text() for x in ax2.get_yticklabels()][0] == "0: nothing"
+    assert ax2.get_xlabel() == "time (s)"
+
+    im_a, im_b, im_c = _video(t=1, seed=1)[0], _video(t=1, seed=2)[0], _video(t=1, seed=3)[0]
+    fig3 = viz.image_grid({"a": im_a, "b": im_b, "c": im_c}, ncols=2)
+    assert len(fig3.axes) == 4                           # 2 x 2 grid, the last cell left empty
+    assert [x.get_title() for x in fig3.axes] == ["a", "b", "c", ""]
+    assert [len(x.images) for x in fig3.axes] == [1, 1, 1, 0]
+    for x, im in zip(fig3.axes, (im_a, im_b, im_c)):
+        np.testing.assert_array_equal(np.asarray(x.images[0].get_array()), im)
+    assert not any(x.axison for x in fig3.axes)
     plt.close("all")
-    assert fig3 is not None
     w = viz.frame_slider(_video(t=5))
     assert w.children[0].children[1].max == 4

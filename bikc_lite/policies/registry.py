@@ -61,6 +61,14 @@ POLICY_KINDS = tuple(KINDS)
 """Valid policy names."""
 
 
+def build_networks(kind: str, task: str, obs_mode: str, preset: Preset | None = None):
+    """Freshly initialized networks ``(generator, predictor or None)`` of ``kind`` for ``task`` and ``obs_mode``
+    (from the current torch seed); names are validated as in :func:`build_policy`."""
+    preset = preset or get_preset()
+    entry = KINDS[check_choice("policy", kind, POLICY_KINDS)]
+    return entry.build(obs_spec(task, obs_mode, preset.policy), preset)
+
+
 def build_policy(kind: str, task: str, obs_mode: str, normalizer, preset: Preset | None = None,
                  device: str | None = None, seed: int = 0) -> Policy:
     """A freshly initialized policy of ``kind`` for ``task`` and ``obs_mode`` (weights from ``seed``).
@@ -68,8 +76,8 @@ def build_policy(kind: str, task: str, obs_mode: str, normalizer, preset: Preset
     Raises a ValueError naming the valid kinds, tasks or observation modes.
     """
     preset = preset or get_preset()
-    entry = KINDS[check_choice("policy", kind, POLICY_KINDS)]
-    spec = obs_spec(task, obs_mode, preset.policy)
+    check_choice("policy", kind, POLICY_KINDS)
+    obs_spec(task, obs_mode, preset.policy)  # validates before seeding
     torch.manual_seed(seed)
-    generator, predictor = entry.build(spec, preset)
+    generator, predictor = build_networks(kind, task, obs_mode, preset)
     return Policy(kind, task, obs_mode, preset, generator, normalizer, predictor, device or default_device(), seed=seed)
