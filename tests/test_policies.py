@@ -85,7 +85,10 @@ def test_keypose_input_changes_the_generator_output():
     c = g.sample(obs, torch.zeros(1, 14), rng=torch.Generator().manual_seed(1))
     assert torch.equal(a, c) and (a - b).abs().max() > 1e-4
     cp = build_networks("cp", "transfer_cube", "state", P)[0]
-    assert not hasattr(cp, "keypose_mlp")  # CP has no keypose input at all
+    assert cp.keypose_mlp is None and not cp.uses_keypose  # CP has no keypose input at all
+    assert not any(n.startswith("keypose_mlp") for n, _ in cp.named_parameters())
+    assert torch.equal(cp.sample(obs, torch.zeros(1, 14), rng=torch.Generator().manual_seed(1)),
+                       cp.sample(obs, torch.ones(1, 14), rng=torch.Generator().manual_seed(1)))
 
 
 @pytest.mark.parametrize("kind,steps", [("bikc", None), ("cp", None), ("dp", None), ("dp", 4)])
