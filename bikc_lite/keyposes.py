@@ -7,7 +7,7 @@ families of heuristics and merges the two arms' keypose steps:
 
 1. **contact-mode change** (:func:`contact_mode_keyposes`): from the normalized gripper
    position (smoothed by a moving average) and the gripper command; a keypose at the
-   onset of every opening and at the end of every closing (FACTS.md Sec. 2: none at the
+   onset of every opening and at the end of every closing (docs/facts.md Sec. 2: none at the
    onset of closing);
 2. **motion stall** (:func:`motion_stall_keyposes`): the end-effector speed drops
    through a threshold; end-effector positions are passed in by the caller (MuJoCo
@@ -134,7 +134,7 @@ class KeyposeConfig:
           contact (the socket arm ends its lift) ~290, end (insert) 399.
         - anything else / None: 'generic', contact-mode changes only, merge gap 5.
 
-        :meth:`official` gives the settings FACTS.md Sec. 2 reports for the official code.
+        :meth:`official` gives the settings docs/facts.md Sec. 2 reports for the official code.
         """
         name = canonical_task(task) if task else "generic"
         base = dict(task=name, table_height=TABLE_HEIGHT)
@@ -149,7 +149,7 @@ class KeyposeConfig:
 
     @classmethod
     def official(cls, task: str | None = None, **overrides) -> "KeyposeConfig":
-        """The official code's settings as FACTS.md Sec. 2 reports them (merge gap 5;
+        """The official code's settings as docs/facts.md Sec. 2 reports them (merge gap 5;
         insertion: left-arm stall at 0.05 m/s, no hold)."""
         name = canonical_task(task) if task else "generic"
         base = dict(task=name, table_height=TABLE_HEIGHT, merge_gap=5)
@@ -226,7 +226,7 @@ def contact_mode_keyposes(position: np.ndarray, command: np.ndarray | None = Non
       (the gripper finishes closing). If the command never gets there before the next
       opening or the episode's end, the closing ends where the gripper first stood still.
 
-    The onset of closing is not a keypose (FACTS.md Sec. 2).
+    The onset of closing is not a keypose (docs/facts.md Sec. 2).
     """
     position = np.asarray(position, dtype=np.float64)
     if position.ndim != 1:

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .aloha import canonical_task
-from .config import override_fields
+from .cli import override_fields
 from .data import episode_task, list_episodes, read_episode, write_keyposes
 from .keyposes import KEYPOSE_EXTRA, KeyposeConfig, KeyposeResult, count_histogram, find_keyposes
 from .utils import versions, write_json

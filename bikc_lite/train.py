@@ -21,7 +21,8 @@ import torch
 from torch.utils.data import DataLoader
 
 from .aloha import TASK_NAMES, check_choice, task_spec
-from .config import TRAINING_SECTIONS, Preset, get_preset, override, preset_name
+from .cli import override
+from .config import TRAINING_SECTIONS, Preset, get_preset, preset_name
 from .datasets import fixed_batches
 from .metrics import action_error, keypose_error
 from .policies import OBS_MODES, POLICY_KINDS, Policy, build_policy, obs_spec

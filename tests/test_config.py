@@ -7,7 +7,7 @@ import re
 
 import pytest
 
-from bikc_lite import config
+from bikc_lite import cli, config
 
 
 def test_default_env_and_argument(monkeypatch):
@@ -48,12 +48,12 @@ def test_every_config_field_has_a_docstring():
 
 def test_override_parses_to_the_field_types_and_leaves_the_rest():
     base = config.get_preset("lesson")
-    p = config.override(base, ["consistency.sigma_max=80", "consistency.s1=160", "policy.down_dims=64,128,256",
+    p = cli.override(base, ["consistency.sigma_max=80", "consistency.s1=160", "policy.down_dims=64,128,256",
                                "eval.max_steps=120", "train.ema_power=0"])
     assert p.consistency.sigma_max == 80.0 and isinstance(p.consistency.sigma_max, float)
     assert p.consistency.s1 == 160 and p.policy.down_dims == (64, 128, 256)
     assert p.eval.max_steps == 120 and p.train.ema_power == 0.0 and isinstance(p.train.ema_power, float)
-    q = config.override(config.get_preset("smoke"), ["eval.max_steps=None", "diffusion.clip_sample=false",
+    q = cli.override(config.get_preset("smoke"), ["eval.max_steps=None", "diffusion.clip_sample=false",
                                                      "policy.image_size=96x128", "diffusion.beta_schedule= linear "])
     assert q.eval.max_steps is None and q.diffusion.clip_sample is False
     assert q.policy.image_size == (96, 128) and q.diffusion.beta_schedule == "linear"
@@ -62,7 +62,7 @@ def test_override_parses_to_the_field_types_and_leaves_the_rest():
     assert p.diffusion == base.diffusion and p.train.lr == base.train.lr and base.consistency.s1 == 10
     # the stored dict round-trips
     assert config.preset_from_dict(p.to_dict()) == p
-    assert config.override(base, []) == base
+    assert cli.override(base, []) == base
 
 
 @pytest.mark.parametrize("item, needle", [
@@ -79,9 +79,46 @@ def test_override_parses_to_the_field_types_and_leaves_the_rest():
 ])
 def test_override_refuses_bad_assignments_by_name(item, needle):
     with pytest.raises(ValueError, match=re.escape(needle)):
-        config.override(config.get_preset("lesson"), [item])
+        cli.override(config.get_preset("lesson"), [item])
 
 
 def test_train_sections_exclude_what_training_ignores():
     with pytest.raises(ValueError, match="unknown section 'eval' here; valid: consistency, diffusion, policy, train"):
-        config.override(config.get_preset("lesson"), ["eval.episodes=3"], config.TRAINING_SECTIONS)
+        cli.override(config.get_preset("lesson"), ["eval.episodes=3"], config.TRAINING_SECTIONS)
+
+
+def test_presets_stored_by_earlier_versions_still_load():
+    """A checkpoint written before epsilon moved to the eval section (and DDIM steps to diffusion) loads,
+    and keeps its own values."""
+    d = config.get_preset("lesson").to_dict()
+    d["eval"].pop("keypose_threshold")
+    d["policy"].update(keypose_threshold=0.3, ddim_steps=7)
+    p = config.preset_from_dict(d)
+    assert p.eval.keypose_threshold == 0.3 and p.diffusion.eval_steps == 7
+    assert not hasattr(p.policy, "keypose_threshold") and not hasattr(p.policy, "ddim_steps")
+    with pytest.raises(TypeError, match="no field.*depth"):
+        config.preset_from_dict({**d, "policy": {**d["policy"], "depth": 3}})
+
+
+def test_toys_and_policies_own_their_consistency_settings():
+    lesson = config.get_preset("lesson")
+    # the policies' lesson grid is coarse; the toys keep the paper's curriculum 10 -> 160 up to 80
+    assert (lesson.consistency.s1, lesson.consistency.sigma_max) == (10, 10.0)
+    assert (lesson.toy.consistency.s0, lesson.toy.consistency.s1, lesson.toy.consistency.sigma_max) == (10, 160, 80.0)
+    changed = cli.override(lesson, ["consistency.sigma_max=5"])
+    assert changed.toy.consistency == lesson.toy.consistency
+    assert config.preset_from_dict(changed.to_dict()) == changed  # the nested toy section round-trips
+
+
+def test_one_parser_for_keyposes_set():
+    from bikc_lite.keyposes import KeyposeConfig
+
+    cfg = cli.override_fields(KeyposeConfig.for_task("insertion"),
+                              ["stall=off", "stall_arms=left,right", "merge_gap=10", "contact_arms=right"])
+    assert (cfg.stall, cfg.stall_arms, cfg.merge_gap, cfg.contact_arms) == (False, ("left", "right"), 10, ("right",))
+    for item, needle in (("merge_gap=ten", "cannot read 'ten' as int"), ("stall=perhaps", "as bool"),
+                         ("nope=1", "KeyposeConfig has no field 'nope'"), ("merge_gap", "expected field=value")):
+        with pytest.raises(ValueError, match=re.escape(needle)):
+            cli.override_fields(KeyposeConfig(), [item])
+    with pytest.raises(ValueError, match="unknown arm"):
+        cli.override_fields(KeyposeConfig(), ["stall_arms=middle"])

@@ -170,7 +170,7 @@ def test_merge_rejects_steps_outside_episode():
 
 
 def synthetic_transfer(T=400):
-    """A transfer-like episode: known gripper schedule (FACTS.md Sec. 1), joints static."""
+    """A transfer-like episode: known gripper schedule (docs/facts.md Sec. 1), joints static."""
     qpos = np.zeros((T, 14))
     action = np.zeros((T, 14))
     # right: open 0..90, close 130..170 on the cube (blocked at 0.1), open 220..310
@@ -292,7 +292,7 @@ def test_cli_on_act_style_files_without_extras(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("task,bounds", [
-    # FACTS.md Sec. 1 waypoints: transfer right closes 130..170, left closes 260..310;
+    # docs/facts.md Sec. 1 waypoints: transfer right closes 130..170, left closes 260..310;
     # insertion both close 170..220, socket arm ends its lift at 285.
     ("transfer_cube", [(0, 0), (160, 172), (295, 312), (399, 399)]),
     ("insertion", [(0, 0), (205, 222), (283, 300), (399, 399)]),
@@ -306,7 +306,7 @@ def test_scripted_demo_gets_the_papers_four_keyposes(tmp_path, task, bounds):
     for t, (lo, hi) in zip(merged, bounds):
         assert lo <= t <= hi, (merged, bounds)
     assert read_keyposes(paths[0])["merged"].tolist() == merged
-    # the official settings (FACTS.md Sec. 2) find more: the first gripper opening, ...
+    # the official settings (docs/facts.md Sec. 2) find more: the first gripper opening, ...
     official = keyposes_cli.keyposes_for_folder(tmp_path / task, cfg=kp.KeyposeConfig.official(task), store=False)
     assert len(official["episodes"][0]["merged"]) > 4
 

@@ -24,7 +24,7 @@ def test_wilson_hand_computed():
     assert lo == 0.0 and hi == pytest.approx(3.8416 / 53.8416, rel=1e-9)
     lo, hi = report.wilson_interval(50, 50, z=1.96)
     assert hi == 1.0 and lo == pytest.approx(50 / 53.8416, rel=1e-9)
-    # FACTS.md: about +-14 points at p = 0.5, n = 50
+    # docs/facts.md Sec. 4: about +-13.4 points at p = 0.5, n = 50
     lo, hi = report.wilson_interval(25, 50)
     assert 0.13 < (hi - lo) / 2 < 0.14
 

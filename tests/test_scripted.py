@@ -54,7 +54,7 @@ def test_quaternion_helpers_against_mujoco():
 
 
 def test_schedule_waypoints_follow_facts():
-    """Spot checks of the waypoint schedule against FACTS.md section 1 (the transfer task)."""
+    """Spot checks of the waypoint schedule against docs/facts.md Sec. 1 (the transfer task)."""
     obs = sim.make_task("transfer_cube", mocap=True).reset(0)
     s = scripted.make_schedule("transfer_cube", obs)
     cube = obs["object_poses"][:3]

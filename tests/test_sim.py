@@ -26,7 +26,7 @@ def test_gripper_normalization_closed_form():
     g = sim.normalize_gripper_position(x)
     assert g.shape == x.shape
     np.testing.assert_allclose(sim.unnormalize_gripper_position(g), x, atol=1e-12)
-    # the joint range 0.021..0.057 maps to about 0.065..0.974 (FACTS.md)
+    # the joint range 0.021..0.057 maps to about 0.065..0.974 (docs/facts.md Sec. 1)
     np.testing.assert_allclose(sim.normalize_gripper_position([0.021, 0.057]), [0.0647, 0.9747], atol=1e-3)
     # velocity: derivative of the position map
     np.testing.assert_allclose(sim.normalize_gripper_velocity(0.5), 0.5 / (0.058 - 0.01844))

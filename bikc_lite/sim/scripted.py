@@ -107,7 +107,7 @@ def make_schedule(task: str, first_obs: dict) -> Schedule:
     """ACT's waypoint schedule for ``task`` from the mocap task's first observation.
 
     Uses ``first_obs['mocap_pose']`` ``(2, 7)`` (start poses of the two mocap bodies) and
-    ``first_obs['object_poses']``. Gripper 0 = closed, 1 = open. Time steps of FACTS.md §1.
+    ``first_obs['object_poses']``. Gripper 0 = closed, 1 = open. Time steps of docs/facts.md Sec. 1.
     """
     init_l, init_r = np.asarray(first_obs["mocap_pose"], dtype=np.float64)
     obj = np.asarray(first_obs["object_poses"], dtype=np.float64)

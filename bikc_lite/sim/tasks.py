@@ -140,7 +140,7 @@ def _compiled(name: str, mocap: bool) -> mujoco.MjModel:
 def load_model(name: str, mocap: bool = False) -> mujoco.MjModel:
     """A fresh ``MjModel`` of task ``name`` (joint-space or mocap variant) with the fixes applied.
 
-    Fixes for MuJoCo 3/4 (FACTS.md §1): multi-CCD collision off on both variants, weld
+    Fixes for MuJoCo 3/4 (docs/facts.md Sec. 1): multi-CCD collision off on both variants, weld
     torquescale 5 on the mocap variant. Each call returns an independent copy.
     """
     return copy.deepcopy(_compiled(_check_task(name), bool(mocap)))
