@@ -411,13 +411,16 @@ def ensure_demos(task: str, episodes: int, seed: int, out_dir, *, camera: str | 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``python -m bikc_lite demos``."""
     parser.add_argument("--task", required=True, choices=T.TASKS, help="which ALOHA task")
-    parser.add_argument("--episodes", type=int, default=50, help="number of episodes (default 50)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of episode 0; episode i uses seed+i (default 0)")
+    parser.add_argument("--episodes", type=int, default=None,
+                        help="number of episodes (default: the preset's demos.episodes, 50 in lesson and paper)")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="seed of episode 0; episode i uses seed+i (default: the preset's demos.seed, 0)")
     parser.add_argument("--out", default=None,
                         help="output folder (default data/demos/<task>, or <task>_<camera>_<H>x<W> with images)")
     parser.add_argument("--camera", default=None, choices=T.CAMERAS,
                         help="also store images from this camera (default: state only)")
-    parser.add_argument("--image-size", default="240x320", help="HEIGHTxWIDTH of stored images (default 240x320)")
+    parser.add_argument("--image-size", default=None,
+                        help="HEIGHTxWIDTH of stored images (default: the preset's demos.image_size, 240x320 in lesson)")
     parser.add_argument("--noise", type=float, default=0.0,
                         help="uniform +-M metres of noise on the scripted EE positions (default 0: off)")
     parser.add_argument("--overwrite", action="store_true",
@@ -426,8 +429,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    """Run ``demos``: record, write, print ``successes/episodes``; 0 on success."""
-    size = parse_image_size(args.image_size)
+    """Run ``demos``: record, write, print ``successes/episodes``; 0 on success.
+
+    Unset options take the ``demos`` section of the preset named by ``$BIKC_LITE_PRESET``
+    (:class:`bikc_lite.config.DemoConfig`).
+    """
+    from ..config import get_preset
+
+    dc = get_preset().demos
+    args.episodes = dc.episodes if args.episodes is None else args.episodes
+    args.seed = dc.seed if args.seed is None else args.seed
+    size = tuple(dc.image_size) if args.image_size is None else parse_image_size(args.image_size)
     if args.episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
     if args.seed < 0:
