@@ -30,11 +30,45 @@ def atomic_path(path: str | os.PathLike, *, overwrite: bool = True, suffix: str 
     os.close(fd)
     try:
         yield Path(tmp)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the mode open() would
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def check_writable(path: str | os.PathLike, *, overwrite: bool = False, what: str = "output file",
+                   flag: str = "--overwrite") -> Path:
+    """Check before any work that ``path`` can be written as a file; return it as a Path.
+
+    Raises FileExistsError when it exists and ``overwrite`` is False (naming ``flag``),
+    IsADirectoryError when it is a folder, NotADirectoryError when a parent is a file,
+    PermissionError when its folder cannot be written (tried with a probe file, removed at
+    once). Creates no folder.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"{what} {path} is a folder; expected a file path")
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{what} {path} exists; pass {flag} to replace it, or choose another path")
+    parent = path.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise NotADirectoryError(f"{what} {path}: {parent} is a file, not a folder")
+    try:  # a real probe: os.access is always True for root and ignores immutable folders
+        with tempfile.NamedTemporaryFile(dir=parent, prefix=".bikc_lite_probe."):
+            pass
+    except OSError as exc:
+        raise PermissionError(f"{what} {path}: cannot write in the folder {parent} ({exc.strerror})") from None
+    return path
 
 
 def write_json(path: str | os.PathLike, obj, *, overwrite: bool = True) -> Path:
