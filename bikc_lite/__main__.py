@@ -45,9 +45,13 @@ def main(argv: list[str] | None = None) -> int:
         args = sub.parse_args(argv[1:])
         try:
             return int(module.main(args) or 0)
-        except (ValueError, FileExistsError, FileNotFoundError) as exc:
+        except (ValueError, OSError) as exc:  # OSError: missing, existing, unwritable paths, a full disk
             print(f"error: {exc}", file=sys.stderr)
             return 2
+        except KeyboardInterrupt:
+            print("interrupted: files already complete were kept; nothing half-written is left under its name",
+                  file=sys.stderr)
+            return 130
     parser.parse_args(argv)  # prints usage / the list of valid commands and exits
     return 2
 
