@@ -35,6 +35,10 @@ TABLE_HEIGHT = 0.0
 """World z of the table top (m), the same in both scenes."""
 MAX_REWARD = 4
 """Highest staged reward; success means reaching it at some step."""
+MAX_JOINT_ABS = 10.0
+"""Largest |angle| (rad) an arm joint may show before a state counts as exploded physics (ranges are within +-pi)."""
+ARM_JOINTS = tuple(range(0, 6)) + tuple(range(7, 13))
+"""Columns of the 12 arm joints in the 14-D joint vector (the rest are the grippers)."""
 
 
 @dataclass(frozen=True)

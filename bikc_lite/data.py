@@ -351,9 +351,9 @@ def read_keyposes(path) -> dict | None:
     return out
 
 
-def episode_task(episode: Episode, folder=None) -> str:
-    """The task of an episode: its ``task`` attribute (or ACT's ``task_name`` / ``sim_task``),
-    else the first of its folder's names that names a task, else 'generic'."""
+def recorded_task(episode: Episode) -> str | None:
+    """The task an episode file says it holds (its ``task`` attribute, or ACT's ``task_name`` /
+    ``sim_task``), or None when it says none."""
     from .aloha import canonical_task
 
     attrs = getattr(episode, "attrs", {}) or {}
@@ -363,6 +363,17 @@ def episode_task(episode: Episode, folder=None) -> str:
                 return canonical_task(attrs[key].decode() if isinstance(attrs[key], bytes) else attrs[key])
             except ValueError:
                 pass
+    return None
+
+
+def episode_task(episode: Episode, folder=None) -> str:
+    """The task of an episode: :func:`recorded_task`, else the first of its folder's names
+    that names a task, else 'generic'."""
+    from .aloha import canonical_task
+
+    task = recorded_task(episode)
+    if task is not None:
+        return task
     folder = Path(folder) if folder is not None else (Path(episode.path).parent if episode.path else None)
     for part in ((folder.name, *[p.name for p in folder.parents]) if folder is not None else ()):
         try:
@@ -370,3 +381,38 @@ def episode_task(episode: Episode, folder=None) -> str:
         except ValueError:
             continue
     return "generic"
+
+
+def check_task(episode: Episode, task: str) -> None:
+    """ValueError naming the file and both tasks when ``episode`` records a task other than ``task``."""
+    have = recorded_task(episode)
+    if have is not None and task != "generic" and have != task:
+        raise ValueError(f"{episode.path}: this episode is {have!r}, but task {task!r} was asked for; "
+                         f"pass --task {have} or use a folder of {task} episodes")
+
+
+_HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+
+
+def recognise(path) -> str | None:
+    """What the project makes of an existing file: 'an episode file', 'a demo summary', 'a policy
+    checkpoint' (or another HDF5 file), or None for anything else (or no file)."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    with open(path, "rb") as f:
+        head = f.read(8)
+    if head == _HDF5_SIGNATURE or EPISODE_RE.fullmatch(path.name):
+        return "an episode file (HDF5)"
+    if path.name == "policy.pt":
+        return "a policy checkpoint"
+    if path.suffix == ".json":
+        try:
+            obj = json.loads(path.read_text())
+        except (ValueError, UnicodeDecodeError):
+            return None
+        if isinstance(obj, dict) and "success_per_episode" in obj:
+            return "a demo summary (summary.json)"
+        if isinstance(obj, dict) and "normalizer" in obj and "preset" in obj:
+            return "a policy checkpoint (policy.json)"
+    return None

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, default_collate
 
+from .aloha import ARM_JOINTS, MAX_JOINT_ABS
 from .keyposes import KeyposeConfig, check_joint_arrays
 from .normalizer import Normalizer
 
@@ -57,9 +58,20 @@ class StagedEpisode:
     """Extra observation arrays by name, each ``(T, ...)``: 'qvel', 'object_poses', 'images/<camera>'."""
     name: str = ""
     """Where it came from (file name), for error messages."""
+    keypose_config: dict | None = None
+    """The keypose settings that found :attr:`keyposes` (None: unknown)."""
+    keypose_source: str = "given"
+    """'stored' (read from the file), 'computed' (found while loading) or 'given'."""
 
     def __post_init__(self):
-        self.qpos, self.action = check_joint_arrays(self.qpos, self.action, min_steps=1)
+        try:
+            self.qpos, self.action = check_joint_arrays(self.qpos, self.action, min_steps=1)
+        except ValueError as exc:
+            raise ValueError(f"episode {self.name!r}: {exc}") from None
+        worst = float(np.abs(self.qpos[:, list(ARM_JOINTS)]).max())
+        if worst > MAX_JOINT_ABS:
+            raise ValueError(f"episode {self.name!r}: an arm joint reaches {worst:.3g} rad (more than "
+                             f"{MAX_JOINT_ABS:g}): the physics exploded while it was recorded; remove it")
         T = len(self.qpos)
         for key, arr in self.obs.items():
             if len(arr) != T:
@@ -287,19 +299,24 @@ def load_demo_episodes(paths: Sequence, obs_keys: Sequence[str] = ("qpos",), cfg
     else of the task named by the file's attributes or folder) without writing anything.
     ``obs_keys``: 'qpos', 'qvel', 'object_poses', 'images/<camera>'.
     """
-    from .data import episode_task, read_episode, read_keyposes
+    from .data import check_task, episode_task, read_episode, read_keyposes
     from .keyposes_cli import episode_keyposes
 
     cams = [k.split("/", 1)[1] for k in obs_keys if k.startswith("images/")]
     out = []
     for path in paths:
         ep = read_episode(path, images=cams)
+        if task is not None:
+            check_task(ep, task)
         stored = read_keyposes(path)
         if stored is not None:
-            kp = stored["merged"]
+            kp, kp_cfg, source = stored["merged"], stored["config"], "stored"
         else:
             use = cfg or KeyposeConfig.for_task(task or episode_task(ep, Path(path).parent))
-            kp = episode_keyposes(ep, use).merged
+            try:
+                kp, kp_cfg, source = episode_keyposes(ep, use).merged, use.to_dict(), "computed"
+            except ValueError as exc:
+                raise ValueError(f"{path}: {exc}") from None
         obs = {}
         for key in obs_keys:
             if key == "qpos":
@@ -315,8 +332,24 @@ def load_demo_episodes(paths: Sequence, obs_keys: Sequence[str] = ("qpos",), cfg
                 if arr is None:
                     raise ValueError(f"{path}: no {key!r} array (observation {key!r} requested)")
                 obs[key] = np.asarray(arr, dtype=np.float64).reshape(len(arr), -1)
-        out.append(StagedEpisode(ep.qpos, ep.action, kp, obs, name=Path(path).name))
+        out.append(StagedEpisode(ep.qpos, ep.action, kp, obs, name=str(path), keypose_config=kp_cfg,
+                                 keypose_source=source))
     return out
+
+
+def keypose_summary(episodes: Sequence[StagedEpisode]) -> dict:
+    """What found the keyposes of ``episodes``: ``{"configs": the distinct settings, "sources":
+    {source: episodes}, "count_histogram": {keyposes per episode: episodes}}`` (recorded by ``train``)."""
+    configs = []
+    for ep in episodes:
+        if ep.keypose_config not in configs:
+            configs.append(ep.keypose_config)
+    sources: dict[str, int] = {}
+    counts: dict[int, int] = {}
+    for ep in episodes:
+        sources[ep.keypose_source] = sources.get(ep.keypose_source, 0) + 1
+        counts[len(ep.keyposes)] = counts.get(len(ep.keyposes), 0) + 1
+    return {"configs": configs, "sources": sources, "count_histogram": {str(k): counts[k] for k in sorted(counts)}}
 
 
 def make_datasets(demos: str | Path, obs_keys: Sequence[str] = ("qpos",), val_fraction: float = 0.1,
@@ -325,7 +358,9 @@ def make_datasets(demos: str | Path, obs_keys: Sequence[str] = ("qpos",), val_fr
     """Both datasets for the episodes of a folder, split by episode, normalized by training stats.
 
     Returns ``{"normalizer", "train_files", "val_files", "keypose": (train, val),
-    "traj": (train, val)}`` (a validation dataset is None when the split leaves no episode).
+    "traj": (train, val), "keyposes": keypose_summary(...)}`` (a validation dataset is None
+    when the split leaves no episode). With ``task``, an episode that records another task
+    is refused (the error names the file and both tasks).
     """
     from .data import list_episodes
 
@@ -343,7 +378,7 @@ def make_datasets(demos: str | Path, obs_keys: Sequence[str] = ("qpos",), val_fr
 
     (ktr, ttr), (kva, tva) = both(train), both(val)
     return {"normalizer": norm, "train_files": train_files, "val_files": val_files,
-            "keypose": (ktr, kva), "traj": (ttr, tva)}
+            "keypose": (ktr, kva), "traj": (ttr, tva), "keyposes": keypose_summary(train + val)}
 
 
 # --------------------------------------------------------------------------- fixed batches

@@ -18,9 +18,9 @@ import numpy as np
 
 from .aloha import canonical_task
 from .cli import override_fields
-from .data import episode_task, list_episodes, read_episode, write_keyposes
+from .data import check_task, episode_task, list_episodes, read_episode, recognise, recorded_task, write_keyposes
 from .keyposes import KEYPOSE_EXTRA, KeyposeConfig, KeyposeResult, count_histogram, find_keyposes
-from .utils import versions, write_json
+from .utils import check_writable, versions, write_json
 
 
 def episode_keyposes(episode, cfg: KeyposeConfig | None = None, ee: np.ndarray | None = None) -> KeyposeResult:
@@ -42,8 +42,20 @@ def episode_keyposes(episode, cfg: KeyposeConfig | None = None, ee: np.ndarray |
 
 
 def folder_task(folder) -> str:
-    """The task of a demo folder, read from its first episode (:func:`bikc_lite.data.episode_task`)."""
+    """The task of a demo folder: the one its episodes record (all must agree; a ValueError
+    names two files that differ), else the folder's name, else 'generic'."""
     files = list_episodes(folder)
+    seen: dict[str, Path] = {}
+    for path in files:
+        t = recorded_task(read_episode(path, images=False))
+        if t is not None:
+            seen.setdefault(t, path)
+    if len(seen) > 1:
+        (a, pa), (b, pb) = list(seen.items())[:2]
+        raise ValueError(f"{folder} mixes tasks: {pa.name} is {a!r} but {pb.name} is {b!r}; "
+                         f"keep one task per folder")
+    if seen:
+        return next(iter(seen))
     return episode_task(read_episode(files[0], images=False), Path(folder))
 
 
@@ -51,18 +63,28 @@ def keyposes_for_folder(demos: str | Path, task: str | None = None, cfg: Keypose
                         store: bool = True, verbose: bool = False) -> dict:
     """Keyposes of every episode in ``demos``; optionally stored inside each episode file.
 
-    Returns ``{"task", "config", "episodes": [{"file", "left", "right", "merged", "events",
-    "length"}], "count_histogram": {count: episodes}}``.
+    Every episode must be of ``task`` (default: the folder's, :func:`folder_task`) when it
+    records its task; a ValueError names the file and both tasks otherwise, and errors in
+    one episode name its file. All episodes are computed before any file is written, so a
+    bad episode leaves every file as it was. Returns ``{"task", "config", "episodes":
+    [{"file", "left", "right", "merged", "events", "length"}], "count_histogram": {count: episodes}}``.
     """
     folder = Path(demos)
     files = list_episodes(folder)
-    if task is None:
-        task = episode_task(read_episode(files[0], images=False), folder)
+    task = folder_task(folder) if task is None else canonical_task(task)
     cfg = cfg or KeyposeConfig.for_task(task)
-    episodes = []
+    if cfg.task not in ("generic", task):
+        raise ValueError(f"keypose settings for task {cfg.task!r} asked for {task!r} episodes in {folder}")
+    results = []
     for path in files:
         ep = read_episode(path, images=False)
-        res = episode_keyposes(ep, cfg)
+        check_task(ep, task)
+        try:
+            results.append((path, episode_keyposes(ep, cfg)))
+        except ValueError as exc:
+            raise ValueError(f"{path}: {exc}") from None
+    episodes = []
+    for path, res in results:
         if store:
             write_keyposes(path, res.left, res.right, res.merged, cfg.to_dict())
         episodes.append({"file": Path(path).name, **res.to_dict()})
@@ -72,12 +94,25 @@ def keyposes_for_folder(demos: str | Path, task: str | None = None, cfg: Keypose
             "count_histogram": count_histogram(len(e["merged"]) for e in episodes)}
 
 
+def check_json_target(path, overwrite: bool) -> Path:
+    """Check ``--json`` before any work: refuse an existing file without ``overwrite``, and always
+    refuse a file the project recognises as its own data (an episode, a demo summary, a checkpoint)."""
+    path = Path(path)
+    kind = recognise(path)
+    if kind is not None:
+        raise FileExistsError(f"--json {path} is {kind}; refusing to write over it even with --overwrite; "
+                              f"choose another path")
+    return check_writable(path, overwrite=overwrite, what="--json")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``python -m bikc_lite keyposes``."""
     parser.add_argument("--demos", required=True, help="folder of episode_*.hdf5 files")
     parser.add_argument("--task", default=None,
                         help="transfer_cube | insertion | generic (default: from the episode attributes or the folder name)")
     parser.add_argument("--json", default=None, help="write the keyposes of every episode to this JSON file")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing --json file (never an episode, a demo summary or a checkpoint)")
     parser.add_argument("--no-store", action="store_true",
                         help="do not store the keyposes inside the episode files")
     parser.add_argument("--official", action="store_true",
@@ -91,6 +126,8 @@ def main(args: argparse.Namespace) -> int:
     """Run the keyposes command; print the per-episode counts and the count histogram."""
     folder = Path(args.demos)
     task = canonical_task(args.task) if args.task else None
+    if args.json:
+        check_json_target(args.json, getattr(args, "overwrite", False))
     cfg = None
     if task is not None or args.set or args.official:
         if task is None:
@@ -115,7 +152,7 @@ def main(args: argparse.Namespace) -> int:
     if not args.no_store:
         print(f"stored in each episode file under '{KEYPOSE_EXTRA}'")
     if args.json:
-        write_json(args.json, {**{k: summary[k] for k in ("task", "config", "episodes", "count_histogram")},
-                               "versions": versions()})
+        write_json(check_json_target(args.json, getattr(args, "overwrite", False)),
+                   {**{k: summary[k] for k in ("task", "config", "episodes", "count_histogram")}, "versions": versions()})
         print(f"wrote {args.json}")
     return 0

@@ -26,7 +26,7 @@ from .config import TRAINING_SECTIONS, Preset, get_preset, preset_name
 from .datasets import fixed_batches
 from .metrics import action_error, keypose_error
 from .policies import OBS_MODES, POLICY_KINDS, Policy, build_policy, obs_spec
-from .utils import adamw, atomic_path, cosine_lr, seed_everything, versions, write_json
+from .utils import adamw, atomic_path, cosine_lr, file_digests, seed_everything, versions, write_json
 from .utils import progress as progress_bar
 
 
@@ -36,22 +36,89 @@ def _to(batch, device):
     return batch.to(device) if isinstance(batch, torch.Tensor) else batch
 
 
-def _forever(loader):
-    while True:
-        yield from loader
+class _Epochs:
+    """Batches of a shuffling DataLoader forever, with a resumable position.
+
+    The loader's torch generator draws each epoch's order when the epoch starts; its state
+    at the start of the current epoch and the batches consumed since are the position, so
+    a resumed run sees exactly the batches an uninterrupted one would.
+    """
+
+    def __init__(self, loader: DataLoader, rng: torch.Generator):
+        self.loader, self.rng = loader, rng
+        self._it, self.epoch_state, self.consumed = None, None, 0
+
+    def __next__(self):
+        if self._it is None:
+            self.epoch_state, self.consumed = self.rng.get_state(), 0
+            self._it = iter(self.loader)
+        try:
+            batch = next(self._it)
+        except StopIteration:
+            self._it = None
+            return next(self)
+        self.consumed += 1
+        return batch
+
+    def state(self) -> dict:
+        return {"epoch_rng": self.epoch_state, "consumed": self.consumed}
+
+    def restore(self, state: dict) -> None:
+        """Go back to the saved position: the epoch's order again, then skip the batches already used."""
+        if state.get("epoch_rng") is None:
+            return
+        self.rng.set_state(state["epoch_rng"])
+        self.epoch_state, self._it = state["epoch_rng"], iter(self.loader)
+        for _ in range(state["consumed"]):
+            next(self._it)
+        self.consumed = state["consumed"]
+
+
+def _read_resume(path: Path | None, steps: int, fingerprint: dict | None, name: str, device) -> dict | None:
+    """A resume state written by :func:`fit` for this very run, or None (absent, unreadable or another run's).
+
+    A state left by another run (other steps, or another fingerprint: preset, seed, policy,
+    task, observation mode, demos, keypose settings) is never used: the reason is printed
+    and the stale file removed, and training starts from step 0.
+    """
+    if path is None or not path.is_file():
+        return None
+    try:
+        state = torch.load(path, map_location=device, weights_only=False)
+    except Exception as exc:  # a truncated or foreign file: never trust it
+        print(f"not resuming {name}: {path} cannot be read ({exc}); starting from step 0")
+        path.unlink()
+        return None
+    why = []
+    if state.get("steps") != steps:
+        why.append(f"it was for {state.get('steps')} steps, this run has {steps}")
+    theirs = state.get("fingerprint") or {}
+    if fingerprint is not None and theirs != fingerprint:
+        keys = sorted(k for k in set(fingerprint) | set(theirs) if theirs.get(k) != fingerprint.get(k))
+        why.append(f"it differs in {', '.join(keys)}")
+    if why:
+        print(f"not resuming {name}: {path} was left by another run ({'; '.join(why)}); starting from step 0")
+        path.unlink()
+        return None
+    return state
 
 
 def fit(model: torch.nn.Module, loss_fn, train_set, val_batches, *, steps: int, preset: Preset,
         device: str, seed: int, name: str, out: Path | None = None, progress: bool = True,
-        val_metric=None) -> dict:
+        val_metric=None, fingerprint: dict | None = None) -> dict:
     """Train ``model`` for ``steps`` steps of ``loss_fn(model, batch, step, steps)``.
 
     Returns {"losses": per-step list (every step), "val": [(step, loss)], "val_metric":
     [(step, value)], "seconds", "steps_per_second"}. ``val_metric(model, batches)`` is an
     extra held-out measure (e.g. the action error of sampled chunks, which unlike the CT
-    loss is comparable across curriculum stages). With ``out``, a resumable checkpoint
-    ``resume_<name>.pt`` is written every ``train.checkpoint_every`` steps and picked up
-    when it exists.
+    loss is comparable across curriculum stages).
+
+    With ``out``, ``resume_<name>.pt`` is written every ``train.checkpoint_every`` steps
+    and, when training ends, once more with the final weights. A later call with the same
+    ``steps`` and ``fingerprint`` (what defines the run) continues from it exactly: the
+    same batches, noise and weights as an uninterrupted run; a finished state is reused
+    without training. The caller removes the file when the run's outputs are saved
+    (:func:`train_policy` does).
     """
     tc = preset.train
     g = torch.Generator().manual_seed(seed)
@@ -60,28 +127,34 @@ def fit(model: torch.nn.Module, loss_fn, train_set, val_batches, *, steps: int, 
     opt = adamw(model.parameters(), tc.lr, tc.weight_decay)
     start, losses, val, metric = 0, [], [], []
     resume = out / f"resume_{name}.pt" if out is not None else None
-    if resume is not None and resume.is_file():
-        state = torch.load(resume, map_location=device, weights_only=False)
-        if state.get("steps") == steps:
-            model.load_state_dict(state["model"])
-            opt.load_state_dict(state["opt"])
-            for grp in opt.param_groups:  # the saved groups carry the writer's fused/foreach flags
-                grp.update({k: opt.defaults[k] for k in ("fused", "foreach") if k in opt.defaults})
-            start, losses, val, metric = state["step"], state["losses"], state["val"], state.get("metric", [])
-            torch.set_rng_state(state["rng"])
-            print(f"resuming {name} from step {start} ({resume})")
+    state = _read_resume(resume, steps, fingerprint, name, device)
+    if state is not None and state.get("done"):
+        model.load_state_dict(state["model"])
+        model.to(device).eval()
+        torch.set_rng_state(state["rng"])  # where the finished run left the global generator
+        print(f"{name}: finished in an earlier, interrupted run; reusing its weights ({resume})")
+        return state["result"]
+    batches = _Epochs(loader, g)
+    if state is not None:
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["opt"])
+        for grp in opt.param_groups:  # the saved groups carry the writer's fused/foreach flags
+            grp.update({k: opt.defaults[k] for k in ("fused", "foreach") if k in opt.defaults})
+        start, losses, val, metric = state["step"], state["losses"], state["val"], state.get("metric", [])
+        torch.set_rng_state(state["rng"])
+        batches.restore(state.get("data", {}))
+        print(f"resuming {name} from step {start} ({resume})")
     model.to(device).train()
     # NOTE(bikc): inference uses an EMA of the weights for every model (DP's EMAModel, power 0.75); CT's target stays theta- = theta (mu = 0).
     ema = EMA(model, tc.ema_power, tc.ema_max_decay) if tc.ema_power > 0 else None
-    if ema is not None and start > 0 and "ema" in state:
+    if ema is not None and state is not None and "ema" in state:
         ema.shadow.load_state_dict(state["ema"])
-    it = _forever(loader)
     bar = progress_bar(range(start, steps), f"train {name}", progress, mininterval=1.0)
     t0 = time.perf_counter()
     for step in bar:
         for grp in opt.param_groups:
             grp["lr"] = cosine_lr(step, steps, tc.lr, min(tc.warmup_steps, max(1, steps // 10)))
-        batch = _to(next(it), device)
+        batch = _to(next(batches), device)
         loss = loss_fn(model, batch, step, steps)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -103,16 +176,20 @@ def fit(model: torch.nn.Module, loss_fn, train_set, val_batches, *, steps: int, 
             with atomic_path(resume) as tmp:
                 torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": done, "steps": steps,
                             **({"ema": ema.shadow.state_dict()} if ema is not None else {}),
-                            "losses": losses, "val": val, "metric": metric, "rng": torch.get_rng_state()}, tmp)
+                            "losses": losses, "val": val, "metric": metric, "rng": torch.get_rng_state(),
+                            "data": batches.state(), "fingerprint": fingerprint}, tmp)
     seconds = time.perf_counter() - t0
     if ema is not None:  # inference uses the averaged weights
         model.load_state_dict(ema.shadow.state_dict())
     model.eval()
-    if resume is not None and resume.is_file():
-        resume.unlink()
     ran = steps - start
-    return {"losses": losses, "val": val, "val_metric": metric, "seconds": seconds,
-            "steps_per_second": ran / seconds if seconds > 0 else float("nan")}
+    result = {"losses": losses, "val": val, "val_metric": metric, "seconds": seconds,
+              "steps_per_second": ran / seconds if seconds > 0 else float("nan")}
+    if resume is not None:
+        with atomic_path(resume) as tmp:
+            torch.save({"done": True, "model": model.state_dict(), "result": result, "steps": steps,
+                        "rng": torch.get_rng_state(), "fingerprint": fingerprint}, tmp)
+    return result
 
 
 class EMA:
@@ -182,30 +259,39 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
     out = Path(out)
     if (out / "policy.pt").exists() and not overwrite:
         raise FileExistsError(f"{out} already holds a trained policy; pass --overwrite or another --out")
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"--out {out} exists and is not a folder")
     device = device or default_device()
     seed_everything(seed)
     pc, tc = preset.policy, preset.train
     data = make_datasets(demos, spec.keys, tc.val_fraction, seed, pc.obs_horizon, pc.horizon, task=task)
+    _warn_keypose_settings(data["keyposes"], task)
+    fingerprint = {"preset": preset.to_dict(), "seed": seed, "policy": kind, "task": task, "obs_mode": obs_mode,
+                   "demos": file_digests(data["train_files"] + data["val_files"]),
+                   "keyposes": data["keyposes"]["configs"]}
+    out.mkdir(parents=True, exist_ok=True)  # only now: a run refused above leaves no folder behind
+    if overwrite:  # --overwrite discards what an earlier run left, resume states included
+        for p in out.glob("resume_*.pt"):
+            p.unlink()
     policy = build_policy(kind, task, obs_mode, data["normalizer"], preset, device, seed)
     norm = data["normalizer"]
     t_all = time.perf_counter()
     report = {"task": task, "policy": kind, "obs": obs_mode, "preset": preset.name, "overrides": list(overrides),
               "seed": seed, "device": device,
               "demos": str(demos), "train_episodes": len(data["train_files"]), "val_episodes": len(data["val_files"]),
-              "versions": versions()}
+              "keyposes": data["keyposes"], "versions": versions()}
     traj_tr, traj_va = data["traj"]
     traj_val = fixed_batches(traj_va, tc.val_batches, tc.batch_size, seed)
     if policy.predictor is not None:
         kp_tr, kp_va = data["keypose"]
         kp_val = fixed_batches(kp_va, tc.val_batches, tc.batch_size, seed)
         r = fit(policy.predictor, lambda m, b, s, n: m.loss(b), kp_tr, kp_val, steps=tc.predictor_steps, preset=preset,
-                device=device, seed=seed, name="predictor", out=out, progress=progress)
+                device=device, seed=seed, name="predictor", out=out, progress=progress, fingerprint=fingerprint)
         report["predictor"] = _summary(r)
         report["offline"] = keypose_error(policy.predictor, kp_val, norm, device)
     r = fit(policy.generator, lambda m, b, s, n: m.loss(b, s, n)[0], traj_tr, traj_val, steps=tc.generator_steps,
             preset=preset, device=device, seed=seed, name="generator", out=out, progress=progress,
-            val_metric=lambda m, batches: action_error(m, batches, norm, action_horizon=pc.action_horizon,
+            fingerprint=fingerprint, val_metric=lambda m, batches: action_error(m, batches, norm, action_horizon=pc.action_horizon,
                                                        device=device)["action_mse_normalized"])
     report["generator"] = _summary(r)
     report.setdefault("offline", {}).update(action_error(policy.generator, traj_val, norm,
@@ -214,7 +300,24 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
     policy.train_info = {k: v for k, v in report.items() if k not in ("versions",)}
     policy.save(out)
     write_json(out / "train.json", report)
+    for p in out.glob("resume_*.pt"):  # the run's outputs are saved: its resume states are done with
+        p.unlink()
     return policy, report
+
+
+def _warn_keypose_settings(info: dict, task: str) -> None:
+    """Say so when the keyposes were found with settings other than the task's defaults (recorded in train.json)."""
+    from .keyposes import KeyposeConfig
+
+    default = KeyposeConfig.for_task(task).to_dict()
+    for cfg in info["configs"]:
+        if cfg is None:
+            print("note: some stored keyposes record no settings (written by another tool?)")
+            continue
+        diff = sorted(k for k in set(cfg) | set(default) if cfg.get(k) != default.get(k))
+        if diff:
+            print(f"note: keyposes were found with settings that differ from {task}'s defaults in "
+                  f"{', '.join(diff)} (recorded in train.json under 'keyposes')")
 
 
 def _summary(r: dict) -> dict:

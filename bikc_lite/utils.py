@@ -71,6 +71,22 @@ def check_writable(path: str | os.PathLike, *, overwrite: bool = False, what: st
     return path
 
 
+def check_free_space(folder: str | os.PathLike, nbytes: int, what: str = "output") -> None:
+    """Refuse, before writing, when the disk holding ``folder`` has less than ``nbytes`` (+ 10% and 16 MB) free.
+
+    A full disk in the middle of an HDF5 write can crash the process; an up-front check
+    costs nothing. Raises OSError(ENOSPC) naming ``what``, the need and what is free.
+    """
+    import errno
+    import shutil
+
+    need = int(nbytes * 1.1) + 16 * 2**20
+    free = shutil.disk_usage(folder).free
+    if free < need:
+        raise OSError(errno.ENOSPC, f"{what}: about {need / 2**20:.0f} MB are needed but only "
+                                    f"{free / 2**20:.0f} MB are free on the disk of {folder}")
+
+
 def write_json(path: str | os.PathLike, obj, *, overwrite: bool = True) -> Path:
     """Write ``obj`` as indented JSON to ``path`` atomically; return the path."""
     with atomic_path(path, overwrite=overwrite) as tmp:
@@ -78,6 +94,20 @@ def write_json(path: str | os.PathLike, obj, *, overwrite: bool = True) -> Path:
             json.dump(obj, f, indent=2, sort_keys=False)
             f.write("\n")
     return Path(path)
+
+
+def file_digests(paths) -> dict[str, str]:
+    """{file name: sha256 hex digest of its bytes} of ``paths`` (the content that defines a run)."""
+    import hashlib
+
+    out = {}
+    for p in paths:
+        h = hashlib.sha256()
+        with open(p, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+        out[Path(p).name] = h.hexdigest()
+    return out
 
 
 def data_root() -> Path:

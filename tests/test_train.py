@@ -87,7 +87,10 @@ def test_ema_schedule_and_average():
     assert ema.shadow.weight.item() == pytest.approx(d + 3 * (1 - d))
 
 
-def test_fit_resumes_from_its_checkpoint(tmp_path, capsys):
+def test_fit_resumes_exactly_where_an_interrupted_run_stopped(tmp_path, capsys):
+    """A crash at step 12 (checkpoint at 10, 16 samples in batches of 4 = 4 batches an epoch, so
+    the resume lands mid-epoch): the resumed run sees the same batches and ends with the same
+    weights, bit for bit, as an uninterrupted run; a finished state is reused, not retrained."""
     import dataclasses
 
     import torch
@@ -96,28 +99,49 @@ def test_fit_resumes_from_its_checkpoint(tmp_path, capsys):
 
     preset = get_preset("smoke")
     preset = preset.replace(train=dataclasses.replace(preset.train, checkpoint_every=5, batch_size=4))
+    torch.manual_seed(1)
     data = [{"x": torch.randn(3), "y": torch.randn(1)} for _ in range(16)]
-    steps_seen = []
+    seen = []
 
     def loss_fn(model, batch, step, steps):
-        steps_seen.append(step)
+        seen.append((step, batch["y"].sum().item()))
         if crash_at is not None and step == crash_at:
             raise RuntimeError("simulated crash")
-        return ((model(batch["x"]) - batch["y"]) ** 2).mean()
+        noise = 0.01 * torch.randn(1)  # global torch RNG, as CT's noise draws
+        return ((model(batch["x"]) - batch["y"]) ** 2).mean() + noise.sum() * 0
 
-    torch.manual_seed(0)
-    model = torch.nn.Linear(3, 1)
+    def fresh():
+        torch.manual_seed(0)
+        return torch.nn.Linear(3, 1)
+
+    crash_at = None
+    ref = fresh()
+    fit(ref, loss_fn, data, [], steps=20, preset=preset, device="cpu", seed=0, name="m", progress=False)
+    ref_batches, seen[:] = list(seen), []
     crash_at = 12
     with pytest.raises(RuntimeError, match="simulated crash"):
-        fit(model, loss_fn, data, [], steps=20, preset=preset, device="cpu", seed=0, name="m", out=tmp_path,
-            progress=False)
+        fit(fresh(), loss_fn, data, [], steps=20, preset=preset, device="cpu", seed=0, name="m", out=tmp_path,
+            progress=False, fingerprint={"seed": 0})
     assert (tmp_path / "resume_m.pt").is_file()  # written at step 10
-    crash_at, steps_seen[:] = None, []
-    r = fit(torch.nn.Linear(3, 1), loss_fn, data, [], steps=20, preset=preset, device="cpu", seed=0, name="m",
-            out=tmp_path, progress=False)
+    crash_at, seen[:] = None, []
+    torch.manual_seed(999)  # whatever the caller's generator holds, the resumed run restores its own
+    again = fresh()
+    r = fit(again, loss_fn, data, [], steps=20, preset=preset, device="cpu", seed=0, name="m", out=tmp_path,
+            progress=False, fingerprint={"seed": 0})
     assert "resuming m from step 10" in capsys.readouterr().out
-    assert steps_seen == list(range(10, 20)) and len(r["losses"]) == 20
-    assert not (tmp_path / "resume_m.pt").exists()  # cleaned up after a finished run
+    assert seen == ref_batches[10:] and len(r["losses"]) == 20
+    assert torch.equal(again.weight, ref.weight) and torch.equal(again.bias, ref.bias)
+    # finished: the state is kept (train_policy removes it once the policy is saved) and reused as is
+    seen[:] = []
+    reused = fresh()
+    fit(reused, loss_fn, data, [], steps=20, preset=preset, device="cpu", seed=0, name="m", out=tmp_path,
+        progress=False, fingerprint={"seed": 0})
+    assert seen == [] and torch.equal(reused.weight, ref.weight)
+    # another run's state (other fingerprint) is never used: said, removed, trained from step 0
+    other = fresh()
+    fit(other, loss_fn, data, [], steps=20, preset=preset, device="cpu", seed=0, name="m", out=tmp_path,
+        progress=False, fingerprint={"seed": 1})
+    assert "not resuming m" in capsys.readouterr().out and len(seen) == 20
 
 
 def test_adamw_first_step_matches_the_closed_form():

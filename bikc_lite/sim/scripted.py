@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import time
 from dataclasses import dataclass, field
@@ -31,7 +32,7 @@ from typing import Sequence
 import numpy as np
 
 from . import tasks as T
-from ..utils import data_root
+from ..utils import check_free_space, data_root
 
 MEET_TRANSFER = np.array([0.0, 0.5, 0.25])
 """Hand-over point of Transfer Cube (world xyz, m)."""
@@ -180,13 +181,21 @@ class RecordedEpisode:
         return int(self.ee_rewards.max()) == T.MAX_REWARD
 
 
+MAX_NOISE = 0.05
+"""Largest scripted-position noise (m): ACT's option is about 0.01; beyond a few cm the grasps miss."""
+
+
+class UnstableSimulation(ValueError):
+    """The physics blew up while recording; the episode is not stored."""
+
+
 class Demonstrator:
     """Records scripted episodes of one task, reusing its two simulators between episodes."""
 
     def __init__(self, task: str, *, camera: str | None = None, image_size: tuple[int, int] = (240, 320),
                  noise: float = 0.0):
-        if noise < 0 or not np.isfinite(noise):
-            raise ValueError(f"noise must be a non-negative number of metres, got {noise!r}")
+        if not np.isfinite(noise) or not 0 <= noise <= MAX_NOISE:
+            raise ValueError(f"noise must be a number of metres in [0, {MAX_NOISE}], got {noise!r}")
         self.task = task
         self.noise = float(noise)
         self.ee = T.make_task(task, mocap=True)
@@ -210,7 +219,15 @@ class Demonstrator:
             obs, rewards[t] = self.ee.step(plan[t])
             qpos.append(obs["qpos"])
             ctrl.append(obs["gripper_ctrl"])
+        self._check_stable(self.ee, seed, "end-effector rollout")
         return first, sched, np.array(qpos), np.array(ctrl), rewards
+
+    @staticmethod
+    def _check_stable(sim, seed: int, what: str) -> None:
+        why = sim.unstable()
+        if why:
+            raise UnstableSimulation(f"{sim.name} seed {seed}: the physics became unstable in the {what} ({why}); "
+                                     f"the episode is not stored (lower --noise?)")
 
     def record(self, seed: int) -> RecordedEpisode:
         """Make one demonstration with ``seed`` (steps 1-4 of the module doc)."""
@@ -233,6 +250,7 @@ class Demonstrator:
                     images[c] = np.empty((n, *img.shape), dtype=np.uint8)
                 images[c][t] = img
             obs, rewards[t] = self.joint.step(actions[t], images=t < n - 1)
+        self._check_stable(self.joint, seed, "joint-space replay")
         return RecordedEpisode(self.task, int(seed), qpos, qvel, np.asarray(actions, dtype=np.float64), poses,
                            rewards, ee_rewards, sched, self.noise, {c: v for c, v in images.items()})
 
@@ -407,6 +425,52 @@ def ensure_demos(task: str, episodes: int, seed: int, out_dir, *, camera: str | 
     return [out / f"episode_{i}.hdf5" for i in range(episodes)]
 
 
+
+# ----------------------------------------------------------------------------- replacing a folder
+_OURS = re.compile(r"(episode_\d+\.hdf5|summary\.json|\.(episode_\d+\.hdf5|summary\.json)\..*\.tmp)")
+"""Files of a demo folder that ``demos --overwrite`` replaces (episodes, the summary, their stale temporaries)."""
+
+
+def _regenerate(task: str, episodes: int, seed: int, out: Path, **kw) -> dict:
+    """``demos --overwrite``: record into a new folder beside ``out``, then swap it in.
+
+    The old episodes and summary stay untouched until every new episode is recorded and
+    written; a failure or Ctrl-C before that leaves ``out`` exactly as it was (and removes
+    the staging folder). Files in ``out`` that are not demo files are kept.
+    """
+    import shutil
+    import tempfile
+
+    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.new-", dir=out.parent))
+    try:
+        summary = generate_demos(task, episodes, seed, stage, **kw)
+        backup = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+        old = [p for p in out.iterdir() if _OURS.fullmatch(p.name)]
+        for p in old:
+            os.replace(p, backup / p.name)
+        try:
+            for p in stage.iterdir():
+                os.replace(p, out / p.name)
+        except BaseException:  # put the old dataset back before reporting the failure
+            for p in out.iterdir():
+                if _OURS.fullmatch(p.name):
+                    p.unlink()
+            for p in backup.iterdir():
+                os.replace(p, out / p.name)
+            raise
+        shutil.rmtree(backup, ignore_errors=True)
+        return summary
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+
+
+def _episode_bytes(task: str, camera: str | None, size: tuple[int, int]) -> int:
+    """A generous estimate of one episode file's size: 4 float64 arrays of 400 x 14, and gzip'd images."""
+    n = T.EPISODE_LEN
+    low = n * 8 * (14 * 3 + 14 + 1)
+    return low + (n * size[0] * size[1] * 3 // 8 if camera else 0)  # images compress about 30x; 8x is safe
+
+
 # ----------------------------------------------------------------------------- command line
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``python -m bikc_lite demos``."""
@@ -422,7 +486,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--image-size", default=None,
                         help="HEIGHTxWIDTH of stored images (default: the preset's demos.image_size, 240x320 in lesson)")
     parser.add_argument("--noise", type=float, default=0.0,
-                        help="uniform +-M metres of noise on the scripted EE positions (default 0: off)")
+                        help=f"uniform +-M metres of noise on the scripted EE positions, at most {MAX_NOISE} (default 0: off)")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace episode files and summary.json already in --out")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -444,20 +508,25 @@ def main(args: argparse.Namespace) -> int:
         raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
     if args.seed < 0:
         raise ValueError(f"--seed must be non-negative, got {args.seed}")
-    if not np.isfinite(args.noise) or args.noise < 0:
-        raise ValueError(f"--noise must be a non-negative number of metres, got {args.noise}")
+    if not np.isfinite(args.noise) or not 0 <= args.noise <= MAX_NOISE:
+        raise ValueError(f"--noise must be a number of metres in [0, {MAX_NOISE}], got {args.noise}")
     out = Path(args.out) if args.out else default_demo_dir(args.task, args.camera, size)
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"--out {out} exists and is not a folder")
+    parent = next(p for p in (out, *out.parents) if p.exists())
+    if not parent.is_dir():
+        raise NotADirectoryError(f"--out {out}: {parent} is a file, not a folder")
+    if args.seed + args.episodes - 1 > 2**32 - 1:
+        raise ValueError(f"--seed {args.seed} + {args.episodes} episodes passes the largest seed 2**32 - 1")
+    check_free_space(parent, _episode_bytes(args.task, args.camera, size) * args.episodes, f"--out {out}")
+    kw = dict(camera=args.camera, image_size=size, noise=args.noise, progress=not args.no_progress)
     if out.is_dir() and any(out.iterdir()):
         if not args.overwrite:
             raise FileExistsError(f"{out} is not empty; pass --overwrite to replace its episodes "
                                   f"and summary.json, or choose another --out")
-        for p in list(out.glob("episode_*.hdf5")) + [out / "summary.json"]:
-            if p.is_file():
-                p.unlink()
-    s = generate_demos(args.task, args.episodes, args.seed, out, camera=args.camera, image_size=size,
-                       noise=args.noise, overwrite=args.overwrite, progress=not args.no_progress)
+        s = _regenerate(args.task, args.episodes, args.seed, out, **kw)
+    else:
+        s = generate_demos(args.task, args.episodes, args.seed, out, **kw)
     stages = ", ".join(f"{k} {v}/{s['episodes']}" for k, v in s["stage_success_counts"].items())
     print(f"{args.task}: {s['successes']}/{s['episodes']} successful replays "
           f"(EE rollouts {s['ee_successes']}/{s['episodes']}; stages: {stages}) "

@@ -69,6 +69,20 @@ _CUBE_RANGE = np.array([[0.0, 0.4, 0.05], [0.2, 0.6, 0.05]])
 _PEG_RANGE = np.array([[0.1, 0.4, 0.05], [0.2, 0.6, 0.05]])
 _SOCKET_RANGE = np.array([[-0.2, 0.4, 0.05], [-0.1, 0.6, 0.05]])
 _IDENTITY_QUAT = np.array([1.0, 0.0, 0.0, 0.0])
+_BAD_STATE_WARNINGS = ("mjWARN_BADQPOS", "mjWARN_BADQVEL", "mjWARN_BADQACC", "mjWARN_BADCTRL")
+from ..aloha import MAX_JOINT_ABS  # noqa: E402
+
+
+def _mujoco_warning(message: str) -> None:
+    """MuJoCo's warnings as Python warnings (instead of MuJoCo's default, which also writes
+    MUJOCO_LOG.TXT into the working directory)."""
+    import warnings
+
+    warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=2)
+
+
+mujoco.set_mju_user_warning(_mujoco_warning)
+
 WELD_TORQUESCALE = 5.0
 """Torque scale of the mocap welds (see the NOTE in :func:`load_model`)."""
 
@@ -294,6 +308,24 @@ class AlohaTask:
         mujoco.mj_step1(m, d)
         self.steps += 1
         return self.observation(cameras=None if images else ()), self.reward()
+
+    def unstable(self) -> str | None:
+        """Why the physics has blown up since the last reset, or None when it has not.
+
+        Unstable means MuJoCo warned about a NaN/inf/huge position, velocity, acceleration or
+        control, or the state is not finite, or an arm joint left +-``MAX_JOINT_ABS`` rad.
+        """
+        d = self.data
+        for name in _BAD_STATE_WARNINGS:
+            n = int(d.warning[int(getattr(mujoco.mjtWarning, name))].number)
+            if n:
+                return f"MuJoCo warned {n} time(s): {name[len('mjWARN_'):]} (NaN, inf or huge value)"
+        if not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))):
+            return "the state holds NaN or inf"
+        arm = np.abs(np.concatenate([d.qpos[0:6], d.qpos[8:14]]))
+        if arm.max() > MAX_JOINT_ABS:
+            return f"an arm joint reached {arm.max():.3g} rad (more than {MAX_JOINT_ABS:g})"
+        return None
 
     # -- state --------------------------------------------------------------------
     def get_state(self) -> dict:
