@@ -12,6 +12,8 @@ import argparse
 import importlib
 import sys
 
+from .gl import RenderingUnavailable
+
 # command -> (module, one-line help)
 COMMANDS = {
     "toy": ("bikc_lite.toys", "train consistency (CT) and DDPM models on a 2-D toy and compare samplers"),
@@ -38,14 +40,18 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     # First pass: find the command, then let its module add its options.
     if argv and argv[0] in COMMANDS:
-        module = importlib.import_module(COMMANDS[argv[0]][0])
+        try:
+            module = importlib.import_module(COMMANDS[argv[0]][0])
+        except RenderingUnavailable as exc:  # e.g. MUJOCO_GL names a backend that is not installed
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
         sub = argparse.ArgumentParser(prog=f"python -m bikc_lite {argv[0]}",
                                       description=COMMANDS[argv[0]][1])
         module.add_arguments(sub)
         args = sub.parse_args(argv[1:])
         try:
             return int(module.main(args) or 0)
-        except (ValueError, OSError) as exc:  # OSError: missing, existing, unwritable paths, a full disk
+        except (ValueError, OSError, RenderingUnavailable) as exc:  # OSError: paths, permissions, a full disk
             print(f"error: {exc}", file=sys.stderr)
             return 2
         except KeyboardInterrupt:

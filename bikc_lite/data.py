@@ -110,7 +110,9 @@ def write_episode(path, *, qpos, qvel, action, images: Mapping[str, np.ndarray] 
     Refuses an existing file unless ``overwrite``. The MuJoCo version is recorded.
     Images are stored one chunk per frame, gzip-compressed unless ``compression=None``.
     """
-    import mujoco
+    from .gl import import_mujoco
+
+    mujoco = import_mujoco()
 
     from . import __version__
 

@@ -40,6 +40,24 @@ class RenderingUnavailable(RuntimeError):
     """Raised when no OpenGL backend works; the message says what to install or set."""
 
 
+def import_mujoco():
+    """``import mujoco``, with a message that says what to do when the chosen GL backend is missing.
+
+    MuJoCo loads the backend named by ``$MUJOCO_GL`` at import; with ``osmesa`` (or ``egl``)
+    and no such library installed, the import itself fails deep inside PyOpenGL. Raises
+    :class:`RenderingUnavailable` naming the backend and the fix.
+    """
+    try:
+        import mujoco
+    except (ImportError, AttributeError, OSError) as exc:
+        backend = os.environ.get("MUJOCO_GL", "<unset>")
+        raise RenderingUnavailable(
+            f"`import mujoco` failed with MUJOCO_GL={backend}: that OpenGL backend is not usable here "
+            f"({type(exc).__name__}: {exc}). Unset MUJOCO_GL or set MUJOCO_GL=egl (Mesa EGL: "
+            f"`apt-get install libegl1 libgl1-mesa-dri`); for osmesa install `libosmesa6`.") from exc
+    return mujoco
+
+
 def make_renderer(model, height: int, width: int):
     """Create a ``mujoco.Renderer`` of ``height`` x ``width`` pixels for ``model``.
 

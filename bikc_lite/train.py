@@ -307,9 +307,11 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
 
 def _warn_keypose_settings(info: dict, task: str) -> None:
     """Say so when the keyposes were found with settings other than the task's defaults (recorded in train.json)."""
+    import json
+
     from .keyposes import KeyposeConfig
 
-    default = KeyposeConfig.for_task(task).to_dict()
+    default = json.loads(json.dumps(KeyposeConfig.for_task(task).to_dict()))  # tuples as stored: lists
     for cfg in info["configs"]:
         if cfg is None:
             print("note: some stored keyposes record no settings (written by another tool?)")

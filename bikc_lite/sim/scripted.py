@@ -332,7 +332,9 @@ def generate_demos(task: str, episodes: int, seed: int, out_dir, *, camera: str 
     ``previous`` is an earlier summary of the same settings whose per-episode lists cover
     episodes ``0..start-1`` (used when extending a folder).
     """
-    import mujoco
+    from ..gl import import_mujoco
+
+    mujoco = import_mujoco()
 
     from ..utils import write_json
     from .. import __version__

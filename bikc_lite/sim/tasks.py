@@ -25,11 +25,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
-from ..gl import configure_default_backend
+from ..gl import configure_default_backend, import_mujoco
 
 configure_default_backend()
-
-import mujoco  # noqa: E402  (after the GL backend is chosen)
+mujoco = import_mujoco()  # after the GL backend is chosen; a clear error when that backend is missing
 import numpy as np  # noqa: E402
 
 from ..aloha import DT, MAX_REWARD, TABLE_HEIGHT, TASK_NAMES  # noqa: E402,F401  (task facts live in aloha; re-exported)
