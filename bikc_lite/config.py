@@ -318,9 +318,9 @@ def _from_dict(cls, values: dict):
         if f.name not in values:
             continue
         v = values[f.name]
-        if dataclasses.is_dataclass(f.default_factory if f.default_factory is not dataclasses.MISSING else None) \
-                and isinstance(v, dict):
-            v = _from_dict(f.default_factory, v)
+        nested = f.default_factory if f.default_factory is not dataclasses.MISSING else None
+        if isinstance(nested, type) and dataclasses.is_dataclass(nested) and isinstance(v, dict):
+            v = _from_dict(nested, v)  # a config inside a config (toy.consistency)
         elif isinstance(v, list):
             v = tuple(v)
         kwargs[f.name] = v

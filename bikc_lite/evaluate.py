@@ -13,8 +13,11 @@ product — and cumulatively (fraction of all episodes reaching the stage).
 
 from __future__ import annotations
 
+import contextlib
 import json
+import math
 import statistics
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,8 +27,8 @@ import numpy as np
 
 from .aloha import TASK_NAMES, task_spec
 from .config import EvalConfig
+from .utils import check_writable, versions, write_json, write_json_or_print
 from .utils import progress as progress_bar
-from .utils import versions, write_json
 
 
 def rollout_steps(task: str, eval_cfg: EvalConfig | None = None, steps: int | None = None) -> int:
@@ -212,47 +215,114 @@ def add_arguments(p) -> None:
     p.add_argument("--video-dir", default=None, help="folder for the videos (default: beside --json)")
     p.add_argument("--epsilon", type=float, default=None,
                    help="BiKC keypose switching threshold (default: the checkpoint preset's eval.keypose_threshold)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing --json file and existing videos of the same seeds")
     p.add_argument("--no-progress", action="store_true")
+
+
+def _video_paths(vdir: Path, seed: int, episodes: int, videos: int) -> list[Path]:
+    """The files ``eval --videos`` writes: one ``rollout_seed<seed>.mp4`` per recorded rollout."""
+    return [vdir / f"rollout_seed{seed + i}.mp4" for i in range(max(0, min(videos, episodes)))]
+
+
+def check_video_outputs(paths: Sequence[Path], vdir: Path, *, overwrite: bool, label: str) -> None:
+    """Before any rollout: ``vdir`` is (or can become) a writable folder and no video in ``paths``
+    clashes with an existing file (replaced only with ``overwrite``). ``label`` names the folder
+    in the errors (the flag it came from)."""
+    if not paths:
+        return
+    if vdir.exists() and not vdir.is_dir():
+        raise NotADirectoryError(f"{label} {vdir} is a file, not a folder; choose a folder for the videos")
+    folders = [p for p in paths if p.is_dir()]
+    if folders:
+        raise IsADirectoryError(f"video path {folders[0]} is a folder; move it away or choose another {label}")
+    clash = [p.name for p in paths if p.exists()]
+    if clash and not overwrite:
+        raise FileExistsError(f"{label} {vdir} already holds {', '.join(clash)}; pass --overwrite to replace "
+                              f"{'it' if len(clash) == 1 else 'them'}, or choose another --video-dir")
+    check_writable(paths[0], overwrite=True, what=f"video file (in {label})")
+
+
+def summary_lines(report: dict) -> list[str]:
+    """The two lines ``eval`` prints: per-stage success and overall; latency per chunk."""
+    names = report["stage_names"]
+    rates = ", ".join(f"{n} {100 * report['stage_success'][n]:.0f}%" if report["stage_success"][n] is not None
+                      else f"{n} -" for n in names)
+    lat = report["latency_ms"]
+    ms = "-" if lat["mean"] is None else f"mean {lat['mean']:.2f} ms, p95 {lat['p95']:.2f} ms"
+    overall = f"overall {100 * report['overall_success']:.0f}% of {report['episodes']}"
+    return [f"{report['policy']} on {report['task']}: {rates}; {overall}", f"latency per chunk: {ms}"]
+
+
+def write_report(out: Path, report: dict, flag: str = "--json") -> None:
+    """Write the report; on failure print it to stdout and raise (:func:`bikc_lite.utils.write_json_or_print`)."""
+    write_json_or_print(out, report, flag)
 
 
 def main(args) -> int:
     from .policies import load_policy, read_checkpoint_meta
     from .viz import save_video
 
-    out = Path(args.json)
-    if out.exists() and not args.overwrite:
-        raise FileExistsError(f"{out} exists; pass --overwrite to replace it")
+    # Everything that can be checked is checked here, before the (minutes of) rollouts.
+    out = check_writable(args.json, overwrite=args.overwrite, what="--json", flag="--overwrite")
     task_spec(args.task)
+    if args.episodes is not None and args.episodes < 1:
+        raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
+    if args.steps is not None and args.steps < 1:
+        raise ValueError(f"--steps must be a positive number of steps per rollout, got {args.steps}")
+    if args.epsilon is not None and not (math.isfinite(args.epsilon) and args.epsilon > 0):
+        raise ValueError(f"--epsilon must be a finite number > 0, got {args.epsilon}")
     policy = load_policy(args.checkpoint, task=args.task)
     ec = policy.preset.eval
     if args.epsilon is not None:
-        if not args.epsilon > 0:
-            raise ValueError(f"--epsilon must be > 0, got {args.epsilon}")
         policy.keypose_threshold = float(args.epsilon)
     episodes = ec.episodes if args.episodes is None else args.episodes
     seed = ec.seed if args.seed is None else args.seed
     if episodes < 1:
-        raise ValueError(f"--episodes must be >= 1, got {episodes}")
+        raise ValueError(f"--episodes must be at least 1, got {episodes}")
+    if seed < 0 or seed + episodes - 1 > 2**32 - 1:
+        raise ValueError(f"--seed {seed} with {episodes} episodes uses seeds {seed}..{seed + episodes - 1}; "
+                         f"seeds must lie in 0..2**32 - 1")
     steps = rollout_steps(args.task, ec, args.steps)
     meta = read_checkpoint_meta(args.checkpoint)
     clash = demo_seeds_of(meta) & set(range(seed, seed + episodes))
     if clash:
         raise ValueError(f"evaluation seeds {min(clash)}..{max(clash)} were demonstration seeds of this checkpoint; "
                          f"choose --seed outside them (e.g. {EvalConfig.seed})")
+    vdir = Path(args.video_dir) if args.video_dir else out.parent / (out.stem + "_videos")
+    videos = _video_paths(vdir, seed, episodes, args.videos)
+    if any(v.resolve() == out.resolve() for v in videos):
+        raise ValueError(f"--json {out} is also the path of a video; choose another --json or --video-dir")
+    check_video_outputs(videos, vdir, overwrite=args.overwrite,
+                        label="--video-dir" if args.video_dir else f"video folder (beside --json {out})")
+    if videos:
+        from .viz import _ensure_ffmpeg
+
+        _ensure_ffmpeg()  # a missing encoder is said now, not after the rollouts
+
     report, rollouts = evaluate_policy(policy, args.task, episodes, seed, steps=steps,
                                        videos=args.videos, progress=not args.no_progress)
     report = {"task": report.pop("task"), "policy": policy.kind, "checkpoint": str(Path(args.checkpoint).resolve()),
               **report, "keypose_threshold": policy.keypose_threshold}
+    recorded = [(vdir / f"rollout_seed{r.seed}.mp4", r.frames) for r in rollouts if r.frames]
     if args.videos:
-        vdir = Path(args.video_dir) if args.video_dir else out.parent / (out.stem + "_videos")
-        report["videos"] = [str(save_video(vdir / f"rollout_seed{r.seed}.mp4", r.frames, fps=50))
-                            for r in rollouts if r.frames]
-    write_json(out, report)
-    names = report["stage_names"]
-    print(f"{policy.kind} on {args.task}: " + ", ".join(
-        f"{n} {100 * report['stage_success'][n]:.0f}%" if report["stage_success"][n] is not None else f"{n} -"
-        for n in names) + f"; overall {100 * report['overall_success']:.0f}% of {episodes}")
-    print(f"latency per chunk: mean {report['latency_ms']['mean']:.2f} ms, p95 {report['latency_ms']['p95']:.2f} ms; "
-          f"wrote {out}")
+        report["videos"] = [str(path) for path, _ in recorded]
+    # The numbers first (stdout, then the JSON), the videos last: a failing video loses no result.
+    for line in summary_lines(report):
+        print(line, flush=True)
+    write_report(out, report)
+    print(f"wrote {out}")
+    written = []
+    try:
+        for path, frames in recorded:
+            written.append(str(save_video(path, frames, fps=50, overwrite=args.overwrite)))
+    except BaseException:
+        report["videos"] = written  # the JSON lists only the videos that exist
+        with contextlib.suppress(OSError):
+            write_json(out, report)
+        print(f"note: the results are in {out}; only {len(written)} of {len(recorded)} videos were written",
+              file=sys.stderr)
+        raise
+    if recorded:
+        print(f"wrote {len(recorded)} video{'s' if len(recorded) > 1 else ''} in {vdir}")
     return 0

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .config import PRESET_ENV, preset_name
-from .utils import atomic_path, data_root, versions, write_json
+from .utils import atomic_path, check_writable, data_root, versions, write_json
 from .viz import HEADLESS_ENV
 
 REPO = Path(__file__).resolve().parents[1]
@@ -55,6 +55,8 @@ def execute_notebook(path: Path, preset: str, *, out_dir: Path | None = None,
     from nbclient import NotebookClient
     from nbclient.exceptions import CellExecutionError, CellTimeoutError
 
+    if out_dir is not None:
+        check_out_dir(out_dir, [path])
     nb = nbformat.read(path, as_version=4)
     old = {k: os.environ.get(k) for k in (PRESET_ENV, "MUJOCO_GL", "PYDEVD_DISABLE_FILE_VALIDATION", HEADLESS_ENV)}
     os.environ[PRESET_ENV] = preset
@@ -88,6 +90,28 @@ def execute_notebook(path: Path, preset: str, *, out_dir: Path | None = None,
     return nb
 
 
+def check_out_dir(out_dir: Path, sources: list[Path], flag: str = "--out") -> None:
+    """Refuse, before any notebook runs, an output folder that would overwrite a source notebook.
+
+    ``out_dir`` is compared with the folders of ``sources`` after resolving both (``..``,
+    symlinks), and any file already in it is compared with the sources themselves (a bind mount
+    or a hard link): the executed copies must never replace the committed notebooks. Also
+    refuses an ``out_dir`` that is a file, lies under a file, or cannot be written.
+    """
+    out_dir = Path(out_dir)
+    homes = {p.resolve().parent for p in sources}
+    target = out_dir.resolve()
+    same = [p for p in sources if (out_dir / p.name).exists() and os.path.samefile(out_dir / p.name, p)]
+    if target in homes or same:
+        src = target if target in homes else same[0].parent
+        raise ValueError(f"{flag} {out_dir} holds the source notebooks ({src}); the executed copies "
+                         f"would overwrite them. Choose another folder, e.g. the default "
+                         f"{data_root() / 'build' / 'notebooks' / '<preset>'}")
+    if out_dir.exists() and not out_dir.is_dir():
+        raise NotADirectoryError(f"{flag} {out_dir} is a file, not a folder")
+    check_writable(out_dir / "times.json", overwrite=True, what=flag)
+
+
 def _failed_cell(nb) -> tuple[int, str]:
     """Index (0-based, code and markdown cells counted) and source of the cell with an error output."""
     for i, cell in enumerate(nb.cells):
@@ -105,12 +129,16 @@ def run_all(preset: str, *, only: list[str] | None = None, out_dir: Path | None 
             html: bool = True, timeout: int = 1800) -> list[NotebookRun]:
     """Execute the notebooks in order (those whose name starts with an entry of ``only``)."""
     paths = notebook_paths()
-    if only:
+    if only is not None:
+        if not only:
+            raise ValueError("--only needs at least one name prefix, e.g. --only 01 02; leave --only out to run "
+                             f"every notebook ({', '.join(p.name for p in paths)})")
         chosen = [p for p in paths if any(p.name.startswith(o) for o in only)]
         if not chosen:
             raise ValueError(f"--only {only} matches no notebook; have: {', '.join(p.name for p in paths)}")
         paths = chosen
-    out_dir = out_dir or data_root() / "build" / "notebooks" / preset
+    out_dir = Path(out_dir) if out_dir else data_root() / "build" / "notebooks" / preset
+    check_out_dir(out_dir, notebook_paths())  # every source notebook, not only the chosen ones
     runs = []
     total0 = time.perf_counter()
     for i, path in enumerate(paths, 1):

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -27,7 +26,7 @@ from . import consistency as cm
 from .config import ConsistencyConfig, Preset, ToyConfig, get_preset, preset_name
 from .diffusion import DDPM
 from .nets import SinusoidalEmbedding
-from .utils import adamw, cosine_lr, time_call, versions, write_json
+from .utils import adamw, check_writable, cosine_lr, time_call, versions, write_json_or_print
 from .utils import progress as progress_bar
 
 # --------------------------------------------------------------------------- data
@@ -332,18 +331,15 @@ def main(args) -> int:
     preset = get_preset(preset_name(args.preset))
     if args.dataset not in TOY_DATASETS:
         raise ValueError(f"unknown toy dataset {args.dataset!r}; valid: {', '.join(TOY_DATASETS)}")
-    out = Path(args.json)
-    if out.is_dir():
-        raise ValueError(f"--json {out} is a folder; expected a file path such as {out / 'toy.json'}")
-    if out.exists() and not args.overwrite:
-        raise FileExistsError(f"{out} exists; pass --overwrite to replace it")
+    # before the (minutes of) training: a folder, a path under a file, an unwritable folder, an existing file
+    out = check_writable(args.json, overwrite=args.overwrite, what="--json", flag="--overwrite")
     if not out.parent.exists():
         print(f"creating folder {out.parent}")
     report, _ = run_toy(args.dataset, preset, seed=args.seed, progress=not args.no_progress)
+    print(format_report(report), flush=True)  # the numbers reach stdout even when the write below fails
     if out.exists():
         print(f"overwriting {out} (--overwrite)")
-    write_json(out, report)
-    print(format_report(report))
+    write_json_or_print(out, report)
     print(f"wrote {out}")
     return 0
 

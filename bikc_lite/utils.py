@@ -110,6 +110,17 @@ def file_digests(paths) -> dict[str, str]:
     return out
 
 
+def write_json_or_print(path: str | os.PathLike, obj, flag: str = "--json") -> Path:
+    """:func:`write_json`; when the write fails (a full disk, a folder gone read-only), print ``obj``
+    as JSON to stdout first, so finished work is not lost, and raise an OSError naming ``path``."""
+    try:
+        return write_json(path, obj)
+    except OSError as exc:
+        print(json.dumps(obj, indent=2))
+        msg = f"could not write {flag} {path} ({exc.strerror or exc}); the report is printed above on stdout"
+        raise (OSError(exc.errno, msg) if exc.errno is not None else OSError(msg)) from exc
+
+
 def data_root() -> Path:
     """Where generated artifacts go: ``$BIKC_LITE_DATA``, else ``<repo>/data`` in a source checkout, else ``./data``."""
     env = os.environ.get("BIKC_LITE_DATA")

@@ -31,7 +31,8 @@ def _ensure_ffmpeg() -> None:
         try:
             import imageio_ffmpeg
         except ImportError as exc:
-            raise RuntimeError("no ffmpeg found: install ffmpeg or the imageio-ffmpeg package") from exc
+            raise FileNotFoundError("no ffmpeg found to encode videos: install ffmpeg or the imageio-ffmpeg "
+                                    "package (pip install -r environment.txt)") from exc
         mediapy.set_ffmpeg(imageio_ffmpeg.get_ffmpeg_exe())
 
 
