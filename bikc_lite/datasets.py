@@ -340,10 +340,13 @@ def load_demo_episodes(paths: Sequence, obs_keys: Sequence[str] = ("qpos",), cfg
 def keypose_summary(episodes: Sequence[StagedEpisode]) -> dict:
     """What found the keyposes of ``episodes``: ``{"configs": the distinct settings, "sources":
     {source: episodes}, "count_histogram": {keyposes per episode: episodes}}`` (recorded by ``train``)."""
+    import json
+
     configs = []
     for ep in episodes:
-        if ep.keypose_config not in configs:
-            configs.append(ep.keypose_config)
+        cfg = json.loads(json.dumps(ep.keypose_config))  # stored (lists) and computed (tuples) compare alike
+        if cfg not in configs:
+            configs.append(cfg)
     sources: dict[str, int] = {}
     counts: dict[int, int] = {}
     for ep in episodes:

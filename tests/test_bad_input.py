@@ -311,6 +311,10 @@ def test_train_refuses_exploded_episodes_and_records_the_keypose_settings(pristi
                       "--out", tmp_path / "ck", "--no-progress"], capsys)
     assert rc == 2 and "episode_1.hdf5" in err and "exploded" in err and not (tmp_path / "ck").exists()
     good = copy_of(pristine, "transfer_cube", tmp_path / "good")
+    rc, printed, _ = run(["train", "--preset", "smoke", "--task", "transfer_cube", "--policy", "cp", "--demos", good,
+                          "--out", tmp_path / "ck1", "--no-progress"], capsys)
+    assert rc == 0 and "note: keyposes" not in printed  # found while loading, with the task's defaults
+    assert json.loads((tmp_path / "ck1" / "train.json").read_text())["keyposes"]["sources"] == {"computed": 2}
     assert run(["keyposes", "--demos", good, "--set", "merge_gap=5"], capsys)[0] == 0
     rc, printed, _ = run(["train", "--preset", "smoke", "--task", "transfer_cube", "--policy", "cp", "--demos", good,
                           "--out", tmp_path / "ck2", "--no-progress"], capsys)
