@@ -21,6 +21,7 @@ COMMANDS = {
     "keyposes": ("bikc_lite.keyposes_cli", "find per-arm and merged bimanual keyposes in demo episodes"),
     "train": ("bikc_lite.train", "train BiKC (keypose predictor + trajectory generator), CP or DP"),
     "eval": ("bikc_lite.evaluate", "closed-loop evaluation of a trained policy in simulation"),
+    "diagnose": ("bikc_lite.diagnose", "classify where closed-loop episodes fail (any seeds, demo seeds included)"),
     "notebooks": ("bikc_lite.run_notebooks", "execute every notebook in order (the main job)"),
 }
 

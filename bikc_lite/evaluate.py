@@ -88,6 +88,8 @@ class Rollout:
     """BiKC's keypose events: (step, target (14,), deviation)."""
     frames: list = field(default_factory=list)
     """Video frames (H, W, 3) when recorded."""
+    object_poses: np.ndarray | None = None
+    """(T, D) object poses observed at each step (xyz + quat wxyz per object)."""
 
     @property
     def max_reward(self) -> int:
@@ -106,11 +108,12 @@ def rollout(policy, task, seed: int, steps: int, *, record: bool = False, camera
 
     obs = task.reset(seed)
     policy.reset(seed)
-    rewards, qpos, frames = [], [], []
+    rewards, qpos, poses, frames = [], [], [], []
     t0 = time.perf_counter()
     needs_images = getattr(policy, "obs_mode", "state") == "image"
     for step in range(steps):
         qpos.append(np.asarray(obs["qpos"]).copy())
+        poses.append(np.asarray(obs["object_poses"]).copy())
         action = policy.select_action(obs)
         obs, reward = task.step(action, images=needs_images)
         rewards.append(int(reward))
@@ -130,7 +133,7 @@ def rollout(policy, task, seed: int, steps: int, *, record: bool = False, camera
         frames = list(label_frames(np.stack(frames), f"seed {seed}: {mark} (max reward {best})"
                                    + ("  ghost = target keypose" if ghost is not None else "")))
     return Rollout(seed, rewards, list(getattr(policy, "latencies_ms", [])), duration, np.asarray(qpos),
-                   events, frames)
+                   events, frames, np.asarray(poses))
 
 
 def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfig.seed, *,

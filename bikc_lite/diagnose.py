@@ -1,0 +1,142 @@
+"""Where closed-loop episodes fail: ``python -m bikc_lite diagnose --task T --checkpoint DIR ...``.
+
+Each rollout is classified from the simulation state it went through (rewards, object
+poses, BiKC's keypose switches), not from a video:
+
+- Insertion: ``no grasp`` (max reward < 2: not both objects lifted), ``dropped`` (both
+  lifted, later not, never touching; with which object fell first, or ``flung`` when the
+  physics threw one above 0.5 m), ``no contact`` (both lifted to the end, peg never
+  touches the socket; with the closest peg-socket offset in x/y/z), ``contact, not
+  inserted`` (max reward 3), ``success``;
+- Transfer: ``no touch`` (0), ``no lift`` (1), ``no hand-over touch`` (2), ``touch, no
+  transfer`` (3), ``success``; ``dropped`` when the cube was lifted and ends on the table.
+
+For a policy with a keypose predictor it also counts the target switches and the
+closest approach to the target that was never reached (in the raw 14-D joint norm the
+switching rule uses, checked at chunk boundaries), so "stuck on keypose k_j" is a count.
+Unlike ``eval``, any seeds may be used, demonstration seeds included (the in-distribution check).
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from .aloha import POSE_DIM, TASK_NAMES, task_spec
+
+
+def classify(rollout, task: str) -> dict:
+    """The outcome of one :class:`~bikc_lite.evaluate.Rollout`: ``{"seed", "max_reward", "category",
+    "switches", "stuck_on", "closest_to_target", "peg_socket" (Insertion)}``."""
+    r = np.asarray(rollout.rewards)
+    best = int(r.max()) if r.size else 0
+    poses = rollout.object_poses
+    out = {"seed": int(rollout.seed), "max_reward": best}
+    if task == "insertion":
+        if best == 4:
+            cat = "success"
+        elif best < 2:
+            cat = "no grasp"
+        elif best == 3:
+            cat = "contact, not inserted"
+        elif r[-1] < 2:
+            cat = "dropped"
+        else:
+            cat = "no contact"
+        if cat == "dropped" and poses is not None and len(poses):
+            out["dropped"] = _which_dropped(r, poses)
+        if poses is not None and len(poses):
+            d = poses[:, 0:3] - poses[:, POSE_DIM:POSE_DIM + 3]  # peg minus socket position (m)
+            i = int(np.argmin(np.linalg.norm(d, axis=1)))
+            out["peg_socket"] = {"step": i, "distance": float(np.linalg.norm(d[i])),
+                                 "dx": float(d[i, 0]), "dy": float(d[i, 1]), "dz": float(d[i, 2])}
+    else:
+        names = {0: "no touch", 1: "no lift", 2: "no hand-over touch", 3: "touch, no transfer", 4: "success"}
+        cat = names[best]
+        if 2 <= best < 4 and r[-1] == 0:
+            cat = "dropped"
+    out["category"] = cat
+    events = list(rollout.targets)
+    if events:  # (step, target (14,), deviation) per target; the first is set at reset
+        out["switches"] = len(events) - 1
+        out["stuck_on"] = len(events)  # the keypose index k_j the last target stands for
+        target = np.asarray(events[-1][1])
+        t0 = int(events[-1][0])
+        q = np.asarray(rollout.qpos)[t0:]
+        out["closest_to_target"] = float(np.linalg.norm(q - target, axis=1).min()) if len(q) else None
+    return out
+
+
+def _which_dropped(r: np.ndarray, poses: np.ndarray) -> str:
+    """After the last step with both objects lifted: 'flung' (an object above 0.5 m, the physics
+    threw it), else which object fell back first ('peg', 'socket', or 'both')."""
+    z = {"peg": poses[:, 2], "socket": poses[:, POSE_DIM + 2]}
+    if max(v.max() for v in z.values()) > 0.5:
+        return "flung"
+    last = int(np.flatnonzero(r >= 2)[-1])
+    after = slice(last + 1, len(r))
+    rest = {k: v[0] for k, v in z.items()}  # height on the table at the start
+    fell = {k: int(np.argmax(v[after] < rest[k] + 0.005)) if np.any(v[after] < rest[k] + 0.005) else None
+            for k, v in z.items()}
+    down = [k for k, t in fell.items() if t is not None]
+    if len(down) == 2:
+        return "both" if fell["peg"] == fell["socket"] else min(down, key=lambda k: fell[k])
+    return down[0] if down else "neither on the table"
+
+
+def taxonomy(outcomes: list[dict]) -> dict:
+    """Counts: ``{"category": {name: n}, "switches_by_max_reward": {switches: {max reward: n}}}``."""
+    table: dict[int, Counter] = {}
+    for o in outcomes:
+        if "switches" in o:
+            table.setdefault(o["switches"], Counter())[o["max_reward"]] += 1
+    return {"category": dict(Counter(o["category"] + (f" ({o['dropped']})" if "dropped" in o else "")
+                                     for o in outcomes).most_common()),
+            "switches_by_max_reward": {str(k): dict(sorted(v.items())) for k, v in sorted(table.items())}}
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--task", required=True, help=" | ".join(TASK_NAMES))
+    p.add_argument("--checkpoint", required=True, help="folder written by `train`")
+    p.add_argument("--seeds", required=True, help="first:count, e.g. 1000:50 (demonstration seeds allowed)")
+    p.add_argument("--epsilon", type=float, default=None, help="BiKC switching threshold (default: the checkpoint's)")
+    p.add_argument("--json", default=None, help="also write the outcomes and counts here")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def main(args) -> int:
+    from .evaluate import evaluate_policy
+    from .policies import load_policy
+    from .utils import check_writable, write_json_or_print
+
+    spec = task_spec(args.task)
+    first, _, count = str(args.seeds).partition(":")
+    if not (first.isdigit() and count.isdigit() and int(count) >= 1):
+        raise ValueError(f"--seeds must look like FIRST:COUNT with COUNT >= 1, e.g. 1000:50; got {args.seeds!r}")
+    out = check_writable(args.json, overwrite=args.overwrite, what="--json") if args.json else None
+    policy = load_policy(args.checkpoint, task=args.task)
+    if args.epsilon is not None:
+        if not (np.isfinite(args.epsilon) and args.epsilon > 0):
+            raise ValueError(f"--epsilon must be a finite number > 0, got {args.epsilon}")
+        policy.keypose_threshold = float(args.epsilon)
+    report, rollouts = evaluate_policy(policy, args.task, int(count), int(first), progress=not args.no_progress)
+    outcomes = [classify(r, args.task) for r in rollouts]
+    tax = taxonomy(outcomes)
+    print(f"{policy.kind} on {args.task}, seeds {first}..{int(first) + int(count) - 1}: overall "
+          f"{100 * report['overall_success']:.0f}%; " + ", ".join(
+              f"{n} {100 * v:.0f}%" if v is not None else f"{n} -" for n, v in report["stage_success"].items()))
+    print("outcomes:", ", ".join(f"{k} {v}" for k, v in tax["category"].items()))
+    if tax["switches_by_max_reward"]:
+        print("keypose switches -> {max reward: episodes}:", tax["switches_by_max_reward"])
+    if out is not None:
+        write_json_or_print(out, {"task": args.task, "checkpoint": str(Path(args.checkpoint).resolve()),
+                                  "seeds": [int(first), int(count)], "keypose_threshold": policy.keypose_threshold,
+                                  "stage_names": list(spec.stage_names), "stage_success": report["stage_success"],
+                                  "overall_success": report["overall_success"], "taxonomy": tax,
+                                  "outcomes": outcomes})
+        print(f"wrote {out}")
+    return 0
