@@ -19,7 +19,6 @@ Unlike ``eval``, any seeds may be used, demonstration seeds included (the in-dis
 
 from __future__ import annotations
 
-import argparse
 from collections import Counter
 from pathlib import Path
 
