@@ -102,6 +102,8 @@ def add_arguments(p) -> None:
     p.add_argument("--checkpoint", required=True, help="folder written by `train`")
     p.add_argument("--seeds", required=True, help="first:count, e.g. 1000:50 (demonstration seeds allowed)")
     p.add_argument("--epsilon", type=float, default=None, help="BiKC switching threshold (default: the checkpoint's)")
+    p.add_argument("--action-smoothing", type=int, default=None, metavar="W",
+                   help="moving-average window applied to each chunk before execution (default: the checkpoint's)")
     p.add_argument("--json", default=None, help="also write the outcomes and counts here")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
     p.add_argument("--no-progress", action="store_true")
@@ -109,7 +111,7 @@ def add_arguments(p) -> None:
 
 def main(args) -> int:
     from .evaluate import evaluate_policy
-    from .policies import load_policy
+    from .policies import check_smoothing, load_policy
     from .utils import check_writable, write_json_or_print
 
     spec = task_spec(args.task)
@@ -122,6 +124,8 @@ def main(args) -> int:
         if not (np.isfinite(args.epsilon) and args.epsilon > 0):
             raise ValueError(f"--epsilon must be a finite number > 0, got {args.epsilon}")
         policy.keypose_threshold = float(args.epsilon)
+    if args.action_smoothing is not None:
+        policy.action_smoothing = check_smoothing(args.action_smoothing)
     report, rollouts = evaluate_policy(policy, args.task, int(count), int(first), progress=not args.no_progress)
     outcomes = [classify(r, args.task) for r in rollouts]
     tax = taxonomy(outcomes)
@@ -134,6 +138,7 @@ def main(args) -> int:
     if out is not None:
         write_json_or_print(out, {"task": args.task, "checkpoint": str(Path(args.checkpoint).resolve()),
                                   "seeds": [int(first), int(count)], "keypose_threshold": policy.keypose_threshold,
+                                  "action_smoothing": policy.action_smoothing,
                                   "stage_names": list(spec.stage_names), "stage_success": report["stage_success"],
                                   "overall_success": report["overall_success"], "taxonomy": tax,
                                   "outcomes": outcomes})

@@ -218,6 +218,9 @@ def add_arguments(p) -> None:
     p.add_argument("--video-dir", default=None, help="folder for the videos (default: beside --json)")
     p.add_argument("--epsilon", type=float, default=None,
                    help="BiKC keypose switching threshold (default: the checkpoint preset's eval.keypose_threshold)")
+    p.add_argument("--action-smoothing", type=int, default=None, metavar="W",
+                   help="moving-average window applied to each chunk before execution, odd, 1 = off "
+                        "(default: the checkpoint preset's eval.action_smoothing)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an existing --json file and existing videos of the same seeds")
     p.add_argument("--no-progress", action="store_true")
@@ -263,7 +266,7 @@ def write_report(out: Path, report: dict, flag: str = "--json") -> None:
 
 
 def main(args) -> int:
-    from .policies import load_policy, read_checkpoint_meta
+    from .policies import check_smoothing, load_policy, read_checkpoint_meta
     from .viz import save_video
 
     # Everything that can be checked is checked here, before the (minutes of) rollouts.
@@ -275,10 +278,14 @@ def main(args) -> int:
         raise ValueError(f"--steps must be a positive number of steps per rollout, got {args.steps}")
     if args.epsilon is not None and not (math.isfinite(args.epsilon) and args.epsilon > 0):
         raise ValueError(f"--epsilon must be a finite number > 0, got {args.epsilon}")
+    if args.action_smoothing is not None:
+        check_smoothing(args.action_smoothing)
     policy = load_policy(args.checkpoint, task=args.task)
     ec = policy.preset.eval
     if args.epsilon is not None:
         policy.keypose_threshold = float(args.epsilon)
+    if args.action_smoothing is not None:
+        policy.action_smoothing = args.action_smoothing
     episodes = ec.episodes if args.episodes is None else args.episodes
     seed = ec.seed if args.seed is None else args.seed
     if episodes < 1:
@@ -306,7 +313,7 @@ def main(args) -> int:
     report, rollouts = evaluate_policy(policy, args.task, episodes, seed, steps=steps,
                                        videos=args.videos, progress=not args.no_progress)
     report = {"task": report.pop("task"), "policy": policy.kind, "checkpoint": str(Path(args.checkpoint).resolve()),
-              **report, "keypose_threshold": policy.keypose_threshold}
+              **report, "keypose_threshold": policy.keypose_threshold, "action_smoothing": policy.action_smoothing}
     recorded = [(vdir / f"rollout_seed{r.seed}.mp4", r.frames) for r in rollouts if r.frames]
     if args.videos:
         report["videos"] = [str(path) for path, _ in recorded]

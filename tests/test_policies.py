@@ -210,3 +210,35 @@ def test_obs_keys_and_bad_names():
         obs_keys_for("depth")
     with pytest.raises(ValueError, match="bikc, cp, dp"):
         build_policy("act", "transfer_cube", "state", _normalizer("transfer_cube"), P)
+
+
+def test_chunk_smoothing_is_a_centered_moving_average_with_repeated_edges():
+    from bikc_lite.policies import smooth_chunk
+
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(16, 14))
+    for w in (1, 3, 9):
+        h = w // 2
+        want = np.stack([np.mean([a[min(max(s, 0), 15)] for s in range(t - h, t + h + 1)], axis=0)
+                         for t in range(16)])
+        np.testing.assert_allclose(smooth_chunk(a, w), want, atol=1e-12)
+    line = np.outer(np.arange(16.0), np.ones(14))
+    np.testing.assert_allclose(smooth_chunk(line, 5)[2:-2], line[2:-2])  # a straight line keeps its inner points
+    for bad in (0, 2, -3, 1.5, True):
+        with pytest.raises(ValueError, match="odd number of steps"):
+            smooth_chunk(a, bad)
+
+
+def test_a_smoothing_policy_executes_the_smoothed_chunk():
+    from bikc_lite.policies import smooth_chunk
+
+    obs = {"qpos": np.linspace(-0.5, 0.5, 14), "object_poses": np.full(7, 0.2)}
+    raw = build_policy("cp", "transfer_cube", "state", _normalizer("transfer_cube"), P, "cpu", seed=4)
+    smooth = build_policy("cp", "transfer_cube", "state", _normalizer("transfer_cube"), P, "cpu", seed=4)
+    smooth.action_smoothing = 5
+    raw.reset(2)
+    smooth.reset(2)
+    chunk = raw.predict_action_chunk(obs)
+    np.testing.assert_allclose(smooth.predict_action_chunk(obs), smooth_chunk(chunk, 5))
+    assert not np.allclose(smooth_chunk(chunk, 5), chunk)
+    assert P.eval.action_smoothing == 1  # the paper's rule unless asked for

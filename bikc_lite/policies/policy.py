@@ -63,12 +63,17 @@ class Policy:
     seed: int = 0
     keypose_threshold: float | None = None
     """epsilon of the online keypose update (raw joints); None: the preset's ``eval.keypose_threshold``."""
+    action_smoothing: int | None = None
+    """Moving-average window applied to each chunk before execution (1 = off); None: ``eval.action_smoothing``."""
 
     def __post_init__(self):
         if self.keypose_threshold is None:
             self.keypose_threshold = self.preset.eval.keypose_threshold
         if not self.keypose_threshold > 0:
             raise ValueError(f"keypose_threshold must be > 0, got {self.keypose_threshold}")
+        if self.action_smoothing is None:
+            self.action_smoothing = self.preset.eval.action_smoothing
+        check_smoothing(self.action_smoothing)
         self.generator.to(self.device).eval()
         if self.predictor is not None:
             self.predictor.to(self.device).eval()
@@ -149,7 +154,8 @@ class Policy:
             target = torch.as_tensor(self.normalizer.normalize("qpos", self.target_keypose),
                                      dtype=torch.float32).unsqueeze(0).to(self.device)
         chunk = self.generator.sample(self._batch(hist), target, rng=self._rng)[0]
-        actions = self.normalizer.unnormalize("action", chunk.cpu().double().numpy())
+        actions = smooth_chunk(self.normalizer.unnormalize("action", chunk.cpu().double().numpy()),
+                               self.action_smoothing)
         self.latencies_ms.append((time.perf_counter() - t0) * 1000)
         return actions
 
@@ -190,6 +196,29 @@ class Policy:
             "obs": self.obs_mode, "preset": self.preset.to_dict(), "normalizer": self.normalizer.state_dict(),
             "train": self.train_info, "versions": versions()})
         return folder
+
+
+def check_smoothing(window) -> int:
+    """A valid moving-average window: an odd integer >= 1 (1 = no smoothing)."""
+    if isinstance(window, bool) or not isinstance(window, int) or window < 1 or window % 2 == 0:
+        raise ValueError(f"action smoothing must be an odd number of steps >= 1 (1 = off), got {window!r}")
+    return window
+
+
+def smooth_chunk(actions: np.ndarray, window: int) -> np.ndarray:
+    """Centered moving average of a chunk ``(H, D)`` along time over ``window`` steps, edges repeated.
+
+    y_t = mean(a_{t-w//2}, ..., a_{t+w//2}) with a_s = a_0 for s < 0 and a_{H-1} for s > H-1;
+    ``window`` 1 returns the chunk unchanged.
+    """
+    check_smoothing(window)
+    if window == 1:
+        return actions
+    # NOTE(bikc): each generated chunk may be smoothed along time before execution (eval.action_smoothing; the paper executes it as sampled): the CPU-sized generators' chunks jitter 2-3x the demos' from step to step (README).
+    half = window // 2
+    padded = np.concatenate([np.repeat(actions[:1], half, 0), actions, np.repeat(actions[-1:], half, 0)])
+    csum = np.concatenate([np.zeros((1, actions.shape[1])), np.cumsum(padded, axis=0)])
+    return (csum[window:] - csum[:-window]) / window
 
 
 def read_checkpoint_meta(folder) -> dict:
