@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from .config import Preset, get_preset, preset_from_dict
+from .config import TRAINING_SECTIONS, Preset, get_preset, preset_from_dict
 from .utils import data_root
 
 
@@ -35,14 +35,17 @@ def checkpoint_preset(folder) -> str | None:
 
 
 def _matches(folder: Path, task: str, kind: str, obs_mode: str, preset: Preset) -> bool:
-    """True when ``folder`` holds a policy of this task/kind/obs trained with exactly this preset's settings."""
+    """True when ``folder`` holds a policy of this task/kind/obs trained with exactly this preset's
+    training settings (the sections of :data:`~bikc_lite.config.TRAINING_SECTIONS`; evaluation
+    settings such as epsilon are applied when the policy is loaded)."""
     if checkpoint_preset(folder) != preset.name:
         return False
     meta = json.loads((folder / "policy.json").read_text())
     try:  # compared after migration, so a checkpoint of an earlier version with the same settings matches
-        same_settings = preset_from_dict(meta["preset"]) == preset
+        stored = preset_from_dict(meta["preset"])
     except (KeyError, TypeError, ValueError):
         return False
+    same_settings = all(getattr(stored, s) == getattr(preset, s) for s in TRAINING_SECTIONS)
     return same_settings and (meta.get("task"), meta.get("kind"), meta.get("obs")) == (task, kind, obs_mode)
 
 
@@ -69,6 +72,8 @@ def load_or_train(task: str, kind: str, demos, preset: Preset | None = None, *, 
     for folder in (main, alt):
         if _matches(folder, task, kind, obs_mode, preset):
             policy = load_policy(folder, task=task, obs_mode=obs_mode, kind=kind, device="cpu")
+            policy.keypose_threshold = preset.eval.keypose_threshold  # this preset's evaluation rule
+            policy.action_smoothing = preset.eval.action_smoothing
             report_path = folder / "train.json"
             report = json.loads(report_path.read_text()) if report_path.is_file() else dict(policy.train_info)
             return policy, report, f"loaded {kind} ({preset.name} preset) from {folder}"

@@ -243,3 +243,16 @@ def test_a_run_with_other_step_counts_is_not_taken_for_the_presets_own(demos, tm
     for bad in (0, -5, 2.5):
         with pytest.raises(ValueError, match="generator steps must be a positive integer"):
             train_policy(TASK, "cp", demos, tmp_path / "bad", preset=P, steps=bad, progress=False, device="cpu")
+
+
+def test_a_checkpoint_is_reused_under_other_evaluation_settings(demos, tmp_path, monkeypatch):
+    import dataclasses
+
+    monkeypatch.setenv("BIKC_LITE_DATA", str(tmp_path))
+    first, _, msg = runs.load_or_train(TASK, "cp", demos, P)
+    assert msg.startswith("trained") and first.action_smoothing == P.eval.action_smoothing
+    other = P.replace(eval=dataclasses.replace(P.eval, action_smoothing=3, keypose_threshold=0.3))
+    again, _, msg = runs.load_or_train(TASK, "cp", demos, other)
+    assert msg.startswith("loaded") and (again.action_smoothing, again.keypose_threshold) == (3, 0.3)
+    retrain = P.replace(train=dataclasses.replace(P.train, lr=P.train.lr / 2))  # a training setting: not reused
+    assert runs.load_or_train(TASK, "cp", demos, retrain)[2].startswith("trained")
