@@ -17,7 +17,7 @@ from .gl import RenderingUnavailable
 # command -> (module, one-line help)
 COMMANDS = {
     "toy": ("bikc_lite.toys", "train consistency (CT) and DDPM models on a 2-D toy and compare samplers"),
-    "demos": ("bikc_lite.sim.scripted", "record scripted ALOHA demonstrations as HDF5 episodes"),
+    "demos": ("bikc_lite.sim.demos", "record scripted ALOHA demonstrations as HDF5 episodes"),
     "keyposes": ("bikc_lite.keyposes_cli", "find per-arm and merged bimanual keyposes in demo episodes"),
     "train": ("bikc_lite.train", "train BiKC (keypose predictor + trajectory generator), CP or DP"),
     "eval": ("bikc_lite.evaluate", "closed-loop evaluation of a trained policy in simulation"),

@@ -21,7 +21,7 @@ import pytest
 import torch
 
 from bikc_lite.__main__ import main as cli
-from bikc_lite.sim.scripted import ensure_demos
+from bikc_lite.sim.demos import ensure_demos
 
 pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
 

@@ -15,7 +15,7 @@ import pytest
 from bikc_lite import evaluate, run_notebooks, toys, utils
 from bikc_lite.__main__ import main as cli
 from bikc_lite.config import get_preset
-from bikc_lite.sim.scripted import ensure_demos
+from bikc_lite.sim.demos import ensure_demos
 
 EVAL_SEED = get_preset("smoke").eval.seed  # 1000: far from the demo seeds 0 and 1
 

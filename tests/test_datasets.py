@@ -183,7 +183,7 @@ def test_clear_errors():
 
 
 def test_make_datasets_from_scripted_demos(tmp_path):
-    from bikc_lite.sim.scripted import ensure_demos
+    from bikc_lite.sim.demos import ensure_demos
     ensure_demos("transfer_cube", 2, 0, tmp_path / "demos", progress=False)
     out = ds.make_datasets(tmp_path / "demos", obs_keys=("qpos", "object_poses"), val_fraction=0.5, seed=0)
     (ktr, kva), (ttr, tva) = out["keypose"], out["traj"]

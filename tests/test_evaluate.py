@@ -10,7 +10,7 @@ from bikc_lite.config import get_preset
 from bikc_lite.data import read_episode
 from bikc_lite.evaluate import evaluate_policy, stage_rates
 from bikc_lite.sim import STAGE_NAMES
-from bikc_lite.sim.scripted import ensure_demos
+from bikc_lite.sim.demos import ensure_demos
 
 NAMES = ("a", "b", "c")
 

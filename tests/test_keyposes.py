@@ -298,7 +298,7 @@ def test_cli_on_act_style_files_without_extras(tmp_path, capsys):
     ("insertion", [(0, 0), (205, 222), (283, 300), (399, 399)]),
 ])
 def test_scripted_demo_gets_the_papers_four_keyposes(tmp_path, task, bounds):
-    from bikc_lite.sim.scripted import ensure_demos
+    from bikc_lite.sim.demos import ensure_demos
     paths = ensure_demos(task, 1, 7, tmp_path / task, progress=False)
     summary = keyposes_cli.keyposes_for_folder(tmp_path / task, store=True)
     assert summary["task"] == task and summary["count_histogram"] == {"4": 1}

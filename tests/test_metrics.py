@@ -18,7 +18,7 @@ TASK = "transfer_cube"
 
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory):
-    from bikc_lite.sim.scripted import ensure_demos
+    from bikc_lite.sim.demos import ensure_demos
 
     out = tmp_path_factory.mktemp("demos") / TASK
     ensure_demos(TASK, 2, 0, out, progress=False)

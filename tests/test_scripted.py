@@ -11,7 +11,7 @@ import pytest
 from bikc_lite import sim
 from bikc_lite.__main__ import main as cli
 from bikc_lite.data import list_episodes, read_episode
-from bikc_lite.sim import scripted
+from bikc_lite.sim import demos, scripted
 
 
 def _interp_bruteforce(times, values, t):
@@ -133,20 +133,20 @@ def test_cli_writes_episodes_and_summary(tmp_path, capsys):
 
 def test_ensure_demos_reuses_extends_and_refuses(tmp_path):
     out = tmp_path / "demos"
-    p1 = scripted.ensure_demos("transfer_cube", 1, 3, out, progress=False)
+    p1 = demos.ensure_demos("transfer_cube", 1, 3, out, progress=False)
     stamp = p1[0].stat().st_mtime_ns
-    p2 = scripted.ensure_demos("transfer_cube", 2, 3, out, progress=False)  # extends
+    p2 = demos.ensure_demos("transfer_cube", 2, 3, out, progress=False)  # extends
     assert p2[0] == p1[0] and p1[0].stat().st_mtime_ns == stamp
-    s = scripted.read_summary(out)
+    s = demos.read_summary(out)
     assert s["episodes"] == 2 and len(s["success_per_episode"]) == 2
     assert read_episode(p2[1]).seed == 4
-    p3 = scripted.ensure_demos("transfer_cube", 1, 3, out, progress=False)  # reuses a prefix
+    p3 = demos.ensure_demos("transfer_cube", 1, 3, out, progress=False)  # reuses a prefix
     assert p3 == p1 and p1[0].stat().st_mtime_ns == stamp
     with pytest.raises(FileExistsError, match="holds demos made with"):
-        scripted.ensure_demos("transfer_cube", 1, 9, out, progress=False)
+        demos.ensure_demos("transfer_cube", 1, 9, out, progress=False)
     junk = tmp_path / "junk"
     junk.mkdir()
     (junk / "notes.txt").write_text("mine")
     with pytest.raises(FileExistsError, match="no summary.json"):
-        scripted.ensure_demos("insertion", 1, 0, junk, progress=False)
+        demos.ensure_demos("insertion", 1, 0, junk, progress=False)
     assert (junk / "notes.txt").read_text() == "mine"

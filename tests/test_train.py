@@ -9,7 +9,7 @@ from bikc_lite.__main__ import main as cli
 from bikc_lite.config import get_preset
 from bikc_lite.policies import load_policy
 from bikc_lite.sim import make_task
-from bikc_lite.sim.scripted import ensure_demos
+from bikc_lite.sim.demos import ensure_demos
 from bikc_lite.train import EMA
 
 

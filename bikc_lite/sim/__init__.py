@@ -3,8 +3,9 @@
 - :mod:`bikc_lite.sim.tasks`: the two tasks on gym-aloha's MJCF assets, joint-space and
   mocap (end-effector) variants, seeded resets, staged reward, fast rendering, forward
   kinematics of the end effectors.
-- :mod:`bikc_lite.sim.scripted`: the waypoint demonstrators, episode recording, the
-  ``demos`` command line and :func:`~bikc_lite.sim.scripted.ensure_demos`.
+- :mod:`bikc_lite.sim.scripted`: the waypoint demonstrators and episode recording;
+- :mod:`bikc_lite.sim.demos`: demo folders, :func:`~bikc_lite.sim.demos.ensure_demos` and the
+  ``demos`` command line.
 - :mod:`bikc_lite.gl`: headless OpenGL backend selection (``MUJOCO_GL=egl`` by default
   on headless Linux) and the error raised when rendering is impossible.
 """
