@@ -309,6 +309,13 @@ def test_scripted_demo_gets_the_papers_four_keyposes(tmp_path, task, bounds):
     # the official settings (docs/facts.md Sec. 2) find more: the first gripper opening, ...
     official = keyposes_cli.keyposes_for_folder(tmp_path / task, cfg=kp.KeyposeConfig.official(task), store=False)
     assert len(official["episodes"][0]["merged"]) > 4
+    # episodes recorded elsewhere often carry qvel as a finite difference of qpos: the heuristics
+    # read qpos, the commands and forward kinematics only, so the keyposes are the same
+    from bikc_lite.data import read_episode
+
+    ep = read_episode(paths[0], images=False)
+    ep.qvel = np.gradient(ep.qpos, 0.02, axis=0)
+    assert keyposes_cli.episode_keyposes(ep, kp.KeyposeConfig.for_task(task)).merged.tolist() == merged
 
 
 def test_notebook_checkers_pass_fail_and_fall_back(capsys):
