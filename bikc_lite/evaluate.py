@@ -317,10 +317,15 @@ def main(args) -> int:
     recorded = [(vdir / f"rollout_seed{r.seed}.mp4", r.frames) for r in rollouts if r.frames]
     if args.videos:
         report["videos"] = [str(path) for path, _ in recorded]
-    # The numbers first (stdout, then the JSON), the videos last: a failing video loses no result.
+    # The JSON first (printed in full to stdout if it cannot be written), then the summary, the
+    # videos last: neither a failing video nor a closed stdout (`| head`) loses a result.
+    try:
+        write_report(out, report)
+    except OSError:
+        print("\n".join(summary_lines(report)), flush=True)
+        raise
     for line in summary_lines(report):
         print(line, flush=True)
-    write_report(out, report)
     print(f"wrote {out}")
     written = []
     try:

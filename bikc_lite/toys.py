@@ -336,10 +336,11 @@ def main(args) -> int:
     if not out.parent.exists():
         print(f"creating folder {out.parent}")
     report, _ = run_toy(args.dataset, preset, seed=args.seed, progress=not args.no_progress)
-    print(format_report(report), flush=True)  # the numbers reach stdout even when the write below fails
-    if out.exists():
-        print(f"overwriting {out} (--overwrite)")
-    write_json_or_print(out, report)
+    existed = out.exists()
+    write_json_or_print(out, report)  # first: if it fails the report is printed; a closed stdout loses nothing
+    print(format_report(report), flush=True)
+    if existed:
+        print(f"overwrote {out} (--overwrite)")
     print(f"wrote {out}")
     return 0
 
