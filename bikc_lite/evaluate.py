@@ -260,11 +260,6 @@ def summary_lines(report: dict) -> list[str]:
     return [f"{report['policy']} on {report['task']}: {rates}; {overall}", f"latency per chunk: {ms}"]
 
 
-def write_report(out: Path, report: dict, flag: str = "--json") -> None:
-    """Write the report; on failure print it to stdout and raise (:func:`bikc_lite.utils.write_json_or_print`)."""
-    write_json_or_print(out, report, flag)
-
-
 def main(args) -> int:
     from .policies import check_smoothing, load_policy, read_checkpoint_meta
     from .viz import save_video
@@ -320,7 +315,7 @@ def main(args) -> int:
     # The JSON first (printed in full to stdout if it cannot be written), then the summary, the
     # videos last: neither a failing video nor a closed stdout (`| head`) loses a result.
     try:
-        write_report(out, report)
+        write_json_or_print(out, report)
     except OSError:
         print("\n".join(summary_lines(report)), flush=True)
         raise

@@ -48,9 +48,6 @@ import numpy as np
 
 from .aloha import ARMS, DT, GRIPPER_INDEX, QPOS_DIM, TABLE_HEIGHT, canonical_task  # noqa: F401  (part of the API)
 
-KEYPOSE_EXTRA = "keyposes"
-"""Name of the group that stores keyposes inside an episode file (:func:`bikc_lite.data.write_keyposes`)."""
-
 
 # --------------------------------------------------------------------------- config
 

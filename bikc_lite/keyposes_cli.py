@@ -18,8 +18,8 @@ import numpy as np
 
 from .aloha import canonical_task
 from .cli import override_fields
-from .data import check_task, episode_task, list_episodes, read_episode, recognise, recorded_task, write_keyposes
-from .keyposes import KEYPOSE_EXTRA, KeyposeConfig, KeyposeResult, count_histogram, find_keyposes
+from .data import KEYPOSE_GROUP, check_task, episode_task, list_episodes, read_episode, recognise, recorded_task, write_keyposes
+from .keyposes import KeyposeConfig, KeyposeResult, count_histogram, find_keyposes
 from .utils import check_writable, versions, write_json
 
 
@@ -150,7 +150,7 @@ def main(args: argparse.Namespace) -> int:
     for j in range(mode):
         print(f"  k_{j}: {steps[:, j].min()} / {int(np.median(steps[:, j]))} / {steps[:, j].max()}")
     if not args.no_store:
-        print(f"stored in each episode file under '{KEYPOSE_EXTRA}'")
+        print(f"stored in each episode file under '{KEYPOSE_GROUP}'")
     if args.json:
         write_json(check_json_target(args.json, getattr(args, "overwrite", False)),
                    {**{k: summary[k] for k in ("task", "config", "episodes", "count_histogram")}, "versions": versions()})

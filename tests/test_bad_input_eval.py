@@ -20,6 +20,11 @@ from bikc_lite.sim.demos import ensure_demos
 EVAL_SEED = get_preset("smoke").eval.seed  # 1000: far from the demo seeds 0 and 1
 
 
+
+def disk_full(*args, **kwargs):
+    """A writer standing in for a full disk."""
+    raise OSError(28, "No space left on device")
+
 def snapshot(folder: Path) -> dict:
     """sha256 of every file under ``folder`` (by relative path)."""
     return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
@@ -160,10 +165,7 @@ def test_eval_one_chunk_rollout_still_prints_its_summary(checkpoint, tmp_path, c
 
 def test_eval_full_disk_prints_the_results_and_writes_no_video(checkpoint, tmp_path, capsys, monkeypatch):
     """E14: the JSON write fails after the rollouts; the numbers must reach stdout. The JSON goes first."""
-    def full(path, obj, **kwargs):
-        raise OSError(28, "No space left on device")
-
-    monkeypatch.setattr(utils, "write_json", full)
+    monkeypatch.setattr(utils, "write_json", disk_full)
     out = tmp_path / "e.json"
     assert cli(eval_argv(checkpoint, out, "--videos", "1")) == 2
     cap = capsys.readouterr()
@@ -176,10 +178,7 @@ def test_eval_failing_video_keeps_the_json(checkpoint, tmp_path, capsys, monkeyp
     """The results are written before the videos: a video that cannot be written loses no result."""
     from bikc_lite import viz
 
-    def full(path, frames, **kwargs):
-        raise OSError(28, "No space left on device")
-
-    monkeypatch.setattr(viz, "save_video", full)
+    monkeypatch.setattr(viz, "save_video", disk_full)
     out = tmp_path / "e.json"
     assert cli(eval_argv(checkpoint, out, "--videos", "1")) == 2
     assert "No space left on device" in capsys.readouterr().err
@@ -211,10 +210,7 @@ def test_toy_bad_json_refused_before_training(tmp_path, capsys, monkeypatch, cas
 
 
 def test_toy_full_disk_prints_the_results(tmp_path, capsys, monkeypatch):
-    def full(path, obj, **kwargs):
-        raise OSError(28, "No space left on device")
-
-    monkeypatch.setattr(utils, "write_json", full)
+    monkeypatch.setattr(utils, "write_json", disk_full)
     out = tmp_path / "toy.json"
     assert cli(["toy", "--dataset", "two_moons", "--preset", "smoke", "--json", str(out), "--no-progress"]) == 2
     cap = capsys.readouterr()
