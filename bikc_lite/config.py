@@ -1,4 +1,4 @@
-"""Dataclass configs and the three presets (``smoke``, ``lesson``, ``paper``).
+"""Dataclass configs and the four presets (``smoke``, ``lesson``, ``reference``, ``paper``).
 
 One switch picks every size in the project: the environment variable
 ``BIKC_LITE_PRESET`` or the ``preset=`` argument of :func:`get_preset`.
@@ -7,6 +7,9 @@ One switch picks every size in the project: the environment variable
   not that it learns.
 - ``lesson`` (default): CPU-sized models and step counts that still learn, with a fixed,
   coarser consistency-training noise grid (11 points up to sigma 10) that learns faster there.
+- ``reference``: the lesson's networks, noise grid and evaluation, trained 8x longer
+  (40 000 generator steps, about an hour per policy on one CPU core): the CPU recipe whose
+  results the README's Table 1 reports and whose policies ship in ``data/pretrained``.
 - ``paper``: the paper's sizes (Appendix B), meant for a GPU.
 
 Numbers live here, never as literals scattered through notebooks; :func:`bikc_lite.cli.override`
@@ -217,7 +220,7 @@ class Preset:
     """All settings of one preset."""
 
     name: str
-    """'smoke', 'lesson' or 'paper'."""
+    """'smoke', 'lesson', 'reference' or 'paper'."""
     consistency: ConsistencyConfig = field(default_factory=ConsistencyConfig)
     """Consistency-training settings of the policies (BiKC, CP); the toys have their own (``toy.consistency``)."""
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
@@ -276,6 +279,20 @@ def _lesson() -> Preset:
     )
 
 
+def _reference() -> Preset:
+    """The lesson preset with the generator trained for 40 000 steps instead of 5000.
+
+    Field by field, only ``train.generator_steps`` differs from ``lesson``: the same UNet
+    (32-64-128), predictor (2 layers, d = 128, 3000 steps), fixed CT grid (N = 11, sigma_max
+    = 10), lr 1e-3 cosine with 200 warm-up steps, batch 64, EMA, switching threshold 0.15
+    and the 9-step smoothing of executed chunks. The longer run is what Insertion needs:
+    with the same sizes its BiKC reaches 25% at 15 000 steps and 45% at 40 000 (README).
+    """
+    # NOTE(bikc): the reference recipe trains 40 000 generator steps at batch 64 (128 epochs of the 45 training demos' windows); the paper trains 500 epochs at lr 1e-4 with its larger networks.
+    lesson = _lesson()
+    return lesson.replace(name="reference", train=dataclasses.replace(lesson.train, generator_steps=40000))
+
+
 def _paper() -> Preset:
     # NOTE(bikc): the paper has no toy experiments; 'paper' only enlarges them for a GPU.
     return Preset(
@@ -287,7 +304,7 @@ def _paper() -> Preset:
     )
 
 
-PRESETS = {"smoke": _smoke, "lesson": _lesson, "paper": _paper}
+PRESETS = {"smoke": _smoke, "lesson": _lesson, "reference": _reference, "paper": _paper}
 SECTIONS = tuple(f.name for f in dataclasses.fields(Preset) if f.name != "name")
 """The sub-config fields of :class:`Preset`: consistency, diffusion, toy, demos, policy, train, eval."""
 

@@ -20,7 +20,7 @@ def test_default_env_and_argument(monkeypatch):
 
 def test_unknown_preset_lists_valid(monkeypatch):
     monkeypatch.setenv(config.PRESET_ENV, "tiny")
-    with pytest.raises(ValueError, match="smoke, lesson, paper"):
+    with pytest.raises(ValueError, match="smoke, lesson, reference, paper"):
         config.get_preset()
 
 
@@ -31,6 +31,21 @@ def test_presets_are_ordered_by_size():
     # the lesson preset changes only the grid (N = 11 throughout, sigma_max 10), nothing else of CT
     assert dataclasses.replace(l.consistency, s0=10, s1=160, sigma_max=80.0) == p.consistency
     assert (l.consistency.s0, l.consistency.s1, l.consistency.sigma_max) == (10, 10, 10.0)
+
+
+def _flat(d, prefix=""):
+    out = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
+def test_reference_is_the_lesson_trained_longer():
+    # the documented recipe: every field of the lesson preset but the generator's step count
+    lesson, ref = (_flat(config.get_preset(n).to_dict()) for n in ("lesson", "reference"))
+    differ = {k for k in lesson if lesson[k] != ref[k]}
+    assert differ == {"name", "train.generator_steps"}
+    assert ref["train.generator_steps"] == 40000 and ref["eval.action_smoothing"] == 9
 
 
 def test_every_config_field_has_a_docstring():

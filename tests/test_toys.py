@@ -81,7 +81,7 @@ def test_toy_command_writes_the_schema(tmp_path, capsys):
 
 @pytest.mark.parametrize("argv,needle", [
     (["--dataset", "spirals"], "valid: eight_gaussians"),
-    (["--dataset", "two_moons", "--preset", "huge"], "valid presets: smoke, lesson, paper"),
+    (["--dataset", "two_moons", "--preset", "huge"], "valid presets: smoke, lesson, reference, paper"),
 ])
 def test_toy_command_bad_names(tmp_path, capsys, argv, needle):
     assert cli(["toy", *argv, "--json", str(tmp_path / "x.json")]) == 2
