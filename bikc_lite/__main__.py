@@ -22,6 +22,7 @@ COMMANDS = {
     "train": ("bikc_lite.train", "train BiKC (keypose predictor + trajectory generator), CP or DP"),
     "eval": ("bikc_lite.evaluate", "closed-loop evaluation of a trained policy in simulation"),
     "diagnose": ("bikc_lite.diagnose", "classify where closed-loop episodes fail (any seeds, demo seeds included)"),
+    "pretrained": ("bikc_lite.pretrained", "the policies shipped in data/pretrained: list, verify, reproduce, add"),
     "notebooks": ("bikc_lite.run_notebooks", "execute every notebook in order (the main job)"),
 }
 

@@ -157,7 +157,7 @@ def run_all(preset: str, *, only: list[str] | None = None, out_dir: Path | None 
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--preset", default=None, help="smoke | lesson | paper (default: $BIKC_LITE_PRESET or lesson)")
+    p.add_argument("--preset", default=None, help="smoke | lesson | reference | paper (default: $BIKC_LITE_PRESET or lesson)")
     p.add_argument("--only", nargs="*", default=None, help="run only notebooks whose names start with these, e.g. 01 02")
     p.add_argument("--out", default=None, help="folder for executed copies (default data/build/notebooks/<preset>)")
     p.add_argument("--no-html", action="store_true", help="skip the HTML export")

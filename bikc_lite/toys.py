@@ -320,7 +320,7 @@ def run_toy(dataset: str, preset: Preset | None = None, *, seed: int = 0,
 
 def add_arguments(p) -> None:
     p.add_argument("--dataset", required=True, help=f"one of: {', '.join(TOY_DATASETS)}")
-    p.add_argument("--preset", default=None, help="smoke | lesson | paper (default: $BIKC_LITE_PRESET or lesson)")
+    p.add_argument("--preset", default=None, help="smoke | lesson | reference | paper (default: $BIKC_LITE_PRESET or lesson)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", required=True, help="where to write the results (JSON)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --json file")

@@ -26,7 +26,7 @@ from .config import TRAINING_SECTIONS, Preset, get_preset, preset_name
 from .datasets import fixed_batches
 from .metrics import action_error, keypose_error
 from .policies import OBS_MODES, POLICY_KINDS, Policy, build_policy, obs_spec
-from .utils import adamw, atomic_path, cosine_lr, file_digests, seed_everything, versions, write_json
+from .utils import adamw, atomic_path, cosine_lr, file_digests, git_commit, seed_everything, versions, write_json
 from .utils import progress as progress_bar
 
 
@@ -279,7 +279,7 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
     report = {"task": task, "policy": kind, "obs": obs_mode, "preset": preset.name, "overrides": list(overrides),
               "seed": seed, "device": device,
               "demos": str(demos), "train_episodes": len(data["train_files"]), "val_episodes": len(data["val_files"]),
-              "keyposes": data["keyposes"], "versions": versions()}
+              "keyposes": data["keyposes"], "versions": versions(), "commit": git_commit()}
     traj_tr, traj_va = data["traj"]
     traj_val = fixed_batches(traj_va, tc.val_batches, tc.batch_size, seed)
     if policy.predictor is not None:
@@ -337,7 +337,7 @@ def add_arguments(p) -> None:
     p.add_argument("--policy", required=True, help=" | ".join(POLICY_KINDS))
     p.add_argument("--demos", required=True, help="folder of episode_<i>.hdf5 files")
     p.add_argument("--out", required=True, help="checkpoint folder to write")
-    p.add_argument("--preset", default=None, help="smoke | lesson | paper (default: $BIKC_LITE_PRESET or lesson)")
+    p.add_argument("--preset", default=None, help="smoke | lesson | reference | paper (default: $BIKC_LITE_PRESET or lesson)")
     p.add_argument("--obs", default="state", help=" | ".join(OBS_MODES))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=None, help="generator steps (default: the preset's)")

@@ -216,3 +216,17 @@ def progress(it, desc: str, enabled: bool = True, mininterval: float = 0.5):
     from tqdm.auto import tqdm
 
     return tqdm(it, desc=desc, mininterval=mininterval)
+
+
+def git_commit(path: Path | None = None) -> str | None:
+    """The checkout's HEAD commit, with ``-dirty`` when tracked files differ; None outside git."""
+    import subprocess
+
+    cwd = Path(path or Path(__file__).resolve().parents[1])
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=cwd,
+                               capture_output=True, text=True, check=True)
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")

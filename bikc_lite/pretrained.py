@@ -1,0 +1,348 @@
+"""Policies this project trained itself and ships in ``data/pretrained``, with their manifest.
+
+Layout: ``data/pretrained/<task>/<policy>/`` holds ``policy.pt`` (weights, stored in half
+precision), ``policy.json`` (how to rebuild the policy), ``train.json`` (the training report)
+and ``eval.json`` (the closed-loop evaluation of exactly these files on seeds 1000-1049).
+``data/pretrained/MANIFEST.json`` lists, for each policy, the command that trained it, the
+commit, the demos it learned from, steps, train time and machine, the sha256 of every file
+and the headline results.
+
+The command line::
+
+    python -m bikc_lite pretrained list                  # the table
+    python -m bikc_lite pretrained verify                # every hash and every entry against its files
+    python -m bikc_lite pretrained reproduce --task T --policy P --out DIR   # retrain it from scratch
+    python -m bikc_lite pretrained add --run DIR --machine "..."            # ship a trained run (maintainers)
+
+``add`` replaces a shipped policy in place (its folder is rewritten, never copied aside) and
+evaluates the shipped, half-precision copy itself, so the results in the manifest are those of
+the files a user loads.
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from .aloha import check_choice, task_spec
+from .utils import file_digests, write_json
+
+ROOT = Path(__file__).resolve().parents[1] / "data" / "pretrained"
+"""Where the shipped policies live: the repository's ``data/pretrained`` (not ``$BIKC_LITE_DATA``)."""
+MANIFEST_NAME = "MANIFEST.json"
+FILES = ("policy.pt", "policy.json", "train.json", "eval.json")
+"""The files of one shipped policy, all hashed in the manifest."""
+FORMAT = 1
+MAX_TOTAL_BYTES = 40 * 2**20
+"""The shipped weights and reports together stay under 40 MB."""
+
+
+def manifest_path(root: Path | None = None) -> Path:
+    return Path(root or ROOT) / MANIFEST_NAME
+
+
+def read_manifest(root: Path | None = None) -> dict:
+    """The manifest as a dict ``{"format": 1, "policies": [entry, ...]}``; an empty one when there is none."""
+    path = manifest_path(root)
+    if not path.is_file():
+        return {"format": FORMAT, "policies": []}
+    try:
+        m = json.loads(path.read_text())
+    except ValueError as exc:
+        raise ValueError(f"{path} is not valid JSON ({exc})") from None
+    if not isinstance(m, dict) or m.get("format") != FORMAT or not isinstance(m.get("policies"), list):
+        raise ValueError(f"{path}: expected {{'format': {FORMAT}, 'policies': [...]}}, got keys {sorted(m) if isinstance(m, dict) else type(m).__name__}")
+    return m
+
+
+def policy_dir(task: str, kind: str, root: Path | None = None) -> Path:
+    """``data/pretrained/<task>/<kind>``."""
+    return Path(root or ROOT) / task / kind
+
+
+def entry(task: str, kind: str, root: Path | None = None) -> dict:
+    """The manifest entry of one shipped policy; a ValueError lists what is shipped when it is not."""
+    m = read_manifest(root)
+    for e in m["policies"]:
+        if (e["task"], e["policy"]) == (task, kind):
+            return e
+    have = ", ".join(f"{e['task']}/{e['policy']}" for e in m["policies"]) or "none"
+    raise ValueError(f"no shipped policy for task {task!r} and policy {kind!r} in {manifest_path(root)}; shipped: {have}")
+
+
+def available(root: Path | None = None) -> list[tuple[str, str]]:
+    """``[(task, policy), ...]`` of the manifest (possibly empty)."""
+    return [(e["task"], e["policy"]) for e in read_manifest(root)["policies"]]
+
+
+def load(task: str, kind: str, *, root: Path | None = None, device: str | None = None, check: bool = True):
+    """Load a shipped policy (its hashes checked first when ``check``); returns ``(policy, entry)``."""
+    from .policies import load_policy
+
+    e = entry(task, kind, root)
+    folder = policy_dir(task, kind, root)
+    if check:
+        bad = _hash_problems(e, folder)
+        if bad:
+            raise ValueError(f"shipped policy {task}/{kind} does not match its manifest: {'; '.join(bad)}")
+    return load_policy(folder, task=task, kind=kind, obs_mode=e["obs"], device=device), e
+
+
+# --------------------------------------------------------------------------- verify
+
+def _hash_problems(e: dict, folder: Path) -> list[str]:
+    out = []
+    for name in FILES:
+        p = folder / name
+        if not p.is_file():
+            out.append(f"{p} is missing")
+        elif name not in e.get("sha256", {}):
+            out.append(f"{p.name} has no sha256 in the manifest")
+        elif file_digests([p])[name] != e["sha256"][name]:
+            out.append(f"{p} has changed (sha256 differs from the manifest)")
+    return out
+
+
+def verify(root: Path | None = None) -> list[str]:
+    """Every problem found, as sentences; an empty list means the shipped policies match the manifest.
+
+    Checks, for each entry: the four files exist and their sha256 match; ``policy.json`` and
+    ``train.json`` name the entry's task, policy, observation mode, seed and steps; ``eval.json``
+    holds the results the manifest quotes. And for the whole tree: no policy folder outside the
+    manifest, no entry twice, at most :data:`MAX_TOTAL_BYTES`.
+    """
+    root = Path(root or ROOT)
+    m = read_manifest(root)
+    problems, seen = [], set()
+    for e in m["policies"]:
+        key = (e.get("task"), e.get("policy"))
+        name = f"{key[0]}/{key[1]}"
+        if key in seen:
+            problems.append(f"{name} is listed twice")
+        seen.add(key)
+        folder = policy_dir(*key, root)
+        problems += _hash_problems(e, folder)
+        if any(not (folder / f).is_file() for f in FILES):
+            continue
+        meta = json.loads((folder / "policy.json").read_text())
+        rep = json.loads((folder / "train.json").read_text())
+        ev = json.loads((folder / "eval.json").read_text())
+        for what, got, want in (("policy.json task", meta.get("task"), e["task"]),
+                                ("policy.json policy", meta.get("kind"), e["policy"]),
+                                ("policy.json obs", meta.get("obs"), e["obs"]),
+                                ("train.json seed", rep.get("seed"), e["seed"]),
+                                ("train.json generator steps", rep.get("generator", {}).get("steps"), e["steps"]["generator"]),
+                                ("eval.json policy", ev.get("policy"), e["policy"]),
+                                ("eval.json task", ev.get("task"), e["task"]),
+                                ("eval.json overall success", ev.get("overall_success"), e["results"]["overall_success"]),
+                                ("eval.json stage success", ev.get("stage_success"), e["results"]["stage_success"]),
+                                ("eval.json first seed", ev.get("seed"), e["results"]["seed"]),
+                                ("eval.json episodes", ev.get("episodes"), e["results"]["episodes"])):
+            if got != want:
+                problems.append(f"{name}: {what} is {got!r}, the manifest says {want!r}")
+    if root.is_dir():
+        for pt in sorted(root.glob("*/*/policy.pt")):
+            key = (pt.parent.parent.name, pt.parent.name)
+            if key not in seen:
+                problems.append(f"{pt.parent} holds a policy that the manifest does not list")
+        total = sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
+        if total > MAX_TOTAL_BYTES:
+            problems.append(f"{root} holds {total / 2**20:.1f} MB, more than {MAX_TOTAL_BYTES / 2**20:.0f} MB")
+    return problems
+
+
+# --------------------------------------------------------------------------- add
+
+def half_precision_copy(src: Path, dst: Path) -> None:
+    """Write the weights of ``src`` (a ``policy.pt``) to ``dst`` with every floating tensor as float16.
+
+    Loading copies them back into the float32 networks (``load_state_dict`` converts), so the
+    only change is the rounding of each weight to 11 significant bits.
+    """
+    import torch
+
+    from .utils import atomic_path
+
+    state = torch.load(src, map_location="cpu", weights_only=True)
+    half = {part: (None if sd is None else {k: v.half() if v.is_floating_point() else v for k, v in sd.items()})
+            for part, sd in state.items()}
+    with atomic_path(dst) as tmp:
+        torch.save(half, tmp)
+
+
+def train_command(report: dict, steps_flag: bool) -> list[str]:
+    """The ``train`` argv that reproduces a run from its ``train.json`` (demos and out as placeholders)."""
+    cmd = ["train", "--preset", report["preset"], "--task", report["task"], "--policy", report["policy"],
+           "--obs", report["obs"], "--seed", str(report["seed"])]
+    if steps_flag:
+        cmd += ["--steps", str(report["generator"]["steps"])]
+    for o in report.get("overrides", []):
+        cmd += ["--set", o]
+    return cmd + ["--demos", "{demos}", "--out", "{out}", "--no-progress"]
+
+
+def add(run: Path, *, machine: str, commit: str | None = None, note: str | None = None, root: Path | None = None,
+        episodes: int = 50, seed: int = 1000, second_seed: int | None = 5000, progress: bool = False) -> dict:
+    """Ship the trained run in ``run`` as ``data/pretrained/<task>/<policy>`` (replacing what was there).
+
+    Copies ``policy.json`` and ``train.json``, stores the weights in half precision, evaluates
+    the shipped copy on ``episodes`` seeds from ``seed`` (and from ``second_seed``) with its
+    preset's evaluation settings, and writes the entry into the manifest. Returns the entry.
+    """
+    from .config import get_preset, preset_from_dict
+    from .evaluate import evaluate_policy, rollout_steps
+    from .policies import load_policy, read_checkpoint_meta
+
+    run, root = Path(run), Path(root or ROOT)
+    meta = read_checkpoint_meta(run)
+    report_path = run / "train.json"
+    if not report_path.is_file():
+        raise FileNotFoundError(f"{run} has no train.json; ship only runs made by the train command")
+    rep = json.loads(report_path.read_text())
+    task, kind = meta["task"], meta["kind"]
+    spec = task_spec(task)
+    stored = preset_from_dict(meta["preset"])
+    base = get_preset(rep["preset"])
+    steps_flag = stored.train.generator_steps != base.train.generator_steps
+    demos = Path(rep["demos"])
+    summary = json.loads((demos / "summary.json").read_text()) if (demos / "summary.json").is_file() else {}
+    n_demos = int(summary.get("episodes", rep["train_episodes"] + rep["val_episodes"]))
+    demo_seed = int(summary.get("seed", 0))
+    folder = policy_dir(task, kind, root)
+    folder.mkdir(parents=True, exist_ok=True)
+    for p in folder.iterdir():  # in place: the folder holds exactly the new files afterwards
+        if p.name not in FILES:
+            raise FileExistsError(f"{p} is not a file of a shipped policy; move it away before replacing {folder}")
+    half_precision_copy(run / "policy.pt", folder / "policy.pt")
+    shutil.copyfile(run / "policy.json", folder / "policy.json")
+    shutil.copyfile(report_path, folder / "train.json")
+    policy = load_policy(folder, task=task, kind=kind, device="cpu")
+    steps = rollout_steps(task, policy.preset.eval)
+    results = {}
+    for s in [seed] + ([second_seed] if second_seed is not None else []):
+        r, _ = evaluate_policy(policy, task, episodes, s, steps=steps, progress=progress)
+        r = {"task": r.pop("task"), "policy": kind, "checkpoint": f"data/pretrained/{task}/{kind}", **r,
+             "keypose_threshold": policy.keypose_threshold, "action_smoothing": policy.action_smoothing}
+        results[s] = r
+    write_json(folder / "eval.json", results[seed])
+    first = results[seed]
+    e = {
+        "task": task, "policy": kind, "obs": meta["obs"], "seed": rep["seed"], "preset": rep["preset"],
+        "command": "python -m bikc_lite " + shlex.join(train_command(rep, steps_flag)),
+        "demos": {"command": f"python -m bikc_lite demos --task {task} --episodes {n_demos} --seed {demo_seed} "
+                             "--out {demos} --no-progress",
+                  "seeds": [demo_seed, demo_seed + n_demos - 1],
+                  "sha256": file_digests(sorted(demos.glob("*.hdf5"))) if demos.is_dir() else None},
+        "commit": commit or rep.get("commit"),
+        **({"note": note} if note else {}),
+        "steps": {"generator": rep["generator"]["steps"],
+                  "predictor": rep.get("predictor", {}).get("steps") if rep.get("predictor") else None},
+        "train_seconds": rep["wall_seconds"], "machine": machine, "versions": rep.get("versions"),
+        "weights": "float16 (trained in float32)",
+        "results": {"seed": seed, "episodes": episodes, "overall_success": first["overall_success"],
+                    "stage_names": list(spec.stage_names), "stage_success": first["stage_success"],
+                    "stage_success_cumulative": first["stage_success_cumulative"],
+                    "latency_ms_per_chunk": first.get("latency_ms"),
+                    **({"second_block": {"seed": second_seed, "overall_success": results[second_seed]["overall_success"],
+                                         "stage_success": results[second_seed]["stage_success"]}}
+                       if second_seed is not None else {})},
+        "sha256": file_digests([folder / f for f in FILES]),
+    }
+    m = read_manifest(root)
+    m["policies"] = [x for x in m["policies"] if (x["task"], x["policy"]) != (task, kind)] + [e]
+    m["policies"].sort(key=lambda x: (x["task"], ["bikc", "cp", "dp"].index(x["policy"])
+                                      if x["policy"] in ("bikc", "cp", "dp") else 9))
+    write_json(manifest_path(root), m)
+    return e
+
+
+# --------------------------------------------------------------------------- reproduce
+
+def reproduce(task: str, kind: str, out: Path, *, root: Path | None = None, demos: Path | None = None) -> int:
+    """Run the manifest's command for one shipped policy into ``out``, generating its demos first.
+
+    The demos are regenerated with the entry's ``demos`` command (into ``out/demos`` unless
+    ``demos`` is given) and compared with the recorded sha256. Returns the train command's exit status.
+    """
+    e = entry(task, kind, root)
+    out = Path(out)
+    if (out / "policy.pt").exists():
+        raise FileExistsError(f"{out} already holds a trained policy; choose another --out")
+    demos = Path(demos) if demos is not None else out / "demos"
+    if not any(demos.glob("*.hdf5")):
+        cmd = shlex.split(e["demos"]["command"].format(demos=demos))
+        print("$", shlex.join(cmd), flush=True)
+        rc = subprocess.call([sys.executable, "-m", "bikc_lite", *cmd[3:]])
+        if rc:
+            return rc
+    want = e["demos"].get("sha256")
+    if want:
+        got = file_digests(sorted(demos.glob("*.hdf5")))
+        if got != want:
+            diff = sorted(k for k in set(got) | set(want) if got.get(k) != want.get(k))
+            print(f"warning: {len(diff)} demo files differ from the ones the shipped policy learned from "
+                  f"(first: {diff[:3]}); the retrained weights will differ too", flush=True)
+    cmd = shlex.split(e["command"].format(demos=demos, out=out / "policy"))
+    print("$", shlex.join(cmd), flush=True)
+    return subprocess.call([sys.executable, "-m", "bikc_lite", *cmd[3:]])
+
+
+# --------------------------------------------------------------------------- command line
+
+def table_rows(root: Path | None = None) -> list[str]:
+    """The manifest as aligned text lines."""
+    rows = [("task", "policy", "preset", "steps", "train", "success 1000-1049", "per stage", "2nd block")]
+    for e in read_manifest(root)["policies"]:
+        r = e["results"]
+        second = r.get("second_block")
+        rows.append((e["task"], e["policy"], e["preset"], str(e["steps"]["generator"]),
+                     f"{e['train_seconds'] / 60:.0f} min", f"{100 * r['overall_success']:.0f}%",
+                     " / ".join("-" if x is None else f"{100 * x:.0f}" for x in r["stage_success"].values()),
+                     f"{100 * second['overall_success']:.0f}% (from {second['seed']})" if second else "-"))
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
+    return ["  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in rows]
+
+
+def add_arguments(p) -> None:
+    sub = p.add_subparsers(dest="action", metavar="action")
+    sub.required = True
+    sub.add_parser("list", help="print the shipped policies and their results")
+    sub.add_parser("verify", help="check every file against the manifest (hashes, steps, results)")
+    r = sub.add_parser("reproduce", help="retrain one shipped policy with the manifest's command")
+    r.add_argument("--task", required=True)
+    r.add_argument("--policy", required=True)
+    r.add_argument("--out", required=True, help="an empty folder for the demos and the retrained policy")
+    r.add_argument("--demos", default=None, help="use these demos instead of regenerating them")
+    a = sub.add_parser("add", help="ship a trained run folder (replaces the shipped policy of its task and kind)")
+    a.add_argument("--run", required=True, help="a folder written by the train command")
+    a.add_argument("--machine", required=True, help="what it was trained on, e.g. '2-core CPU, 1 thread, beside one other job'")
+    a.add_argument("--commit", default=None, help="the commit it was trained at (default: train.json's)")
+    a.add_argument("--note", default=None, help="one line stored with the entry (e.g. why it is an interim policy)")
+    a.add_argument("--no-progress", action="store_true")
+
+
+def main(args) -> int:
+    from .policies import POLICY_KINDS
+
+    if args.action == "list":
+        print("\n".join(table_rows()))
+        return 0
+    if args.action == "verify":
+        problems = verify()
+        n = len(read_manifest()["policies"])
+        for p in problems:
+            print(f"FAIL {p}")
+        print(f"{n} shipped policies, {len(problems)} problems")
+        return 1 if problems else 0
+    if args.action == "reproduce":
+        check_choice("policy", args.policy, POLICY_KINDS)
+        task_spec(args.task)
+        return reproduce(args.task, args.policy, Path(args.out), demos=args.demos)
+    e = add(Path(args.run), machine=args.machine, commit=args.commit, note=args.note, progress=not args.no_progress)
+    print(f"shipped {e['task']}/{e['policy']}: overall {100 * e['results']['overall_success']:.0f}% on seeds "
+          f"{e['results']['seed']}..{e['results']['seed'] + e['results']['episodes'] - 1}")
+    return 0

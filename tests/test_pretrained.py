@@ -1,0 +1,119 @@
+"""Shipped policies: the manifest against its files, the half-precision copy, add / verify / reproduce."""
+
+import argparse
+import json
+import shlex
+
+import pytest
+import torch
+
+from bikc_lite import pretrained
+from bikc_lite.__main__ import main as cli
+from bikc_lite.policies import load_policy
+from bikc_lite.sim.demos import ensure_demos
+from bikc_lite.train import add_arguments as train_arguments
+from bikc_lite.train import train_policy
+from bikc_lite.utils import file_digests
+
+
+def test_every_shipped_policy_matches_its_manifest():
+    # the files in the checkout: hashes, steps, results, no unlisted folder, under 40 MB
+    assert pretrained.verify() == []
+    m = pretrained.read_manifest()
+    for e in m["policies"]:
+        folder = pretrained.policy_dir(e["task"], e["policy"])
+        assert set(e["sha256"]) == set(pretrained.FILES)
+        assert file_digests([folder / f for f in pretrained.FILES]) == e["sha256"]
+        ev = json.loads((folder / "eval.json").read_text())
+        # the quoted result is the evaluation's own count of successful episodes
+        top = ev["stage_rewards"][-1]
+        assert e["results"]["overall_success"] == pytest.approx(
+            sum(r >= top for r in ev["max_reward_per_episode"]) / ev["episodes"])
+        assert ev["seed"] == 1000 and ev["episodes"] == 50
+
+
+def test_each_manifest_command_is_a_valid_train_invocation():
+    for e in pretrained.read_manifest()["policies"]:
+        argv = shlex.split(e["command"].format(demos="D", out="O"))
+        assert argv[:4] == ["python", "-m", "bikc_lite", "train"]
+        p = argparse.ArgumentParser()
+        train_arguments(p)
+        args = p.parse_args(argv[4:])
+        assert (args.task, args.policy, args.obs, args.seed) == (e["task"], e["policy"], e["obs"], e["seed"])
+        dargv = shlex.split(e["demos"]["command"].format(demos="D"))
+        assert dargv[3] == "demos" and dargv[dargv.index("--task") + 1] == e["task"]
+
+
+def test_half_precision_copy_rounds_each_weight_and_loads_into_float32(tmp_path):
+    src = tmp_path / "policy.pt"
+    w = torch.randn(50, 7) * 3
+    torch.save({"generator": {"w": w, "n": torch.tensor(4)}, "predictor": None}, src)
+    pretrained.half_precision_copy(src, tmp_path / "half.pt")
+    got = torch.load(tmp_path / "half.pt", weights_only=True)
+    assert got["generator"]["w"].dtype == torch.float16 and got["generator"]["n"].dtype == torch.int64
+    assert got["predictor"] is None
+    # against float16 rounding done independently: relative error below 2^-11
+    assert torch.equal(got["generator"]["w"].float(), w.to(torch.float16).float())
+    assert float(((got["generator"]["w"].float() - w).abs() / w.abs()).max()) <= 2 ** -11
+    lin = torch.nn.Linear(7, 50, bias=False)
+    lin.load_state_dict({"weight": got["generator"]["w"]})
+    assert lin.weight.dtype == torch.float32
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    base = tmp_path_factory.mktemp("ship")
+    demos = ensure_demos("transfer_cube", 2, 7, base / "demos", progress=False)[0].parent
+    train_policy("transfer_cube", "cp", demos, base / "run", progress=False)
+    return base
+
+
+def test_add_then_verify_and_each_kind_of_damage_is_found(smoke_run, tmp_path):
+    root = tmp_path / "pretrained"
+    e = pretrained.add(smoke_run / "run", machine="test", root=root, episodes=2, second_seed=None)
+    assert pretrained.verify(root) == []
+    assert e["demos"]["seeds"] == [7, 8] and e["steps"]["generator"] > 0
+    # the shipped copy acts like the run up to half-precision rounding of the weights
+    ship = load_policy(root / "transfer_cube" / "cp")
+    orig = load_policy(smoke_run / "run")
+    for a, b in zip(ship.generator.parameters(), orig.generator.parameters()):
+        assert torch.equal(a, b.detach().to(torch.float16).float())
+    # the command line reads the same manifest
+    assert "transfer_cube" in "\n".join(pretrained.table_rows(root))
+    # a changed byte, a changed result, an unlisted policy: each is named
+    pt = root / "transfer_cube" / "cp" / "policy.pt"
+    data = bytearray(pt.read_bytes())
+    data[-1] ^= 1
+    pt.write_bytes(bytes(data))
+    assert any("policy.pt has changed" in p for p in pretrained.verify(root))
+    pretrained.add(smoke_run / "run", machine="test", root=root, episodes=2, second_seed=None)  # replaced in place
+    assert pretrained.verify(root) == [] and len(pretrained.read_manifest(root)["policies"]) == 1
+    m = pretrained.read_manifest(root)
+    m["policies"][0]["results"]["overall_success"] = 0.99
+    pretrained.manifest_path(root).write_text(json.dumps(m))
+    assert any("overall success" in p for p in pretrained.verify(root))
+    m["policies"] = []
+    pretrained.manifest_path(root).write_text(json.dumps(m))
+    assert any("does not list" in p for p in pretrained.verify(root))
+
+
+def test_add_refuses_to_replace_a_folder_holding_other_files(smoke_run, tmp_path):
+    root = tmp_path / "pretrained"
+    mine = root / "transfer_cube" / "cp" / "my_notes.txt"
+    mine.parent.mkdir(parents=True)
+    mine.write_text("keep me")
+    with pytest.raises(FileExistsError, match="my_notes.txt"):
+        pretrained.add(smoke_run / "run", machine="test", root=root, episodes=1, second_seed=None)
+    assert mine.read_text() == "keep me"
+
+
+def test_unknown_shipped_policy_names_what_is_shipped(tmp_path):
+    with pytest.raises(ValueError, match="shipped: none"):
+        pretrained.entry("insertion", "bikc", root=tmp_path)
+
+
+def test_verify_command_fails_on_a_damaged_manifest(tmp_path, monkeypatch, capsys):
+    (tmp_path / "MANIFEST.json").write_text("{not json")
+    monkeypatch.setattr(pretrained, "ROOT", tmp_path)
+    assert cli(["pretrained", "verify"]) == 2
+    assert "not valid JSON" in capsys.readouterr().err
