@@ -21,6 +21,7 @@ the files a user loads.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shlex
 import shutil
@@ -218,7 +219,13 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
         if p.name not in FILES:
             raise FileExistsError(f"{p} is not a file of a shipped policy; move it away before replacing {folder}")
     half_precision_copy(run / "policy.pt", folder / "policy.pt")
-    shutil.copyfile(run / "policy.json", folder / "policy.json")
+    # The shipped copy is evaluated, and loads, with the evaluation settings of its preset as
+    # this version defines them (switching threshold, chunk smoothing): a run trained before a
+    # setting was added would otherwise fall back to the field's default. Training is unaffected.
+    eval_settings = dataclasses.asdict(base.eval)
+    if meta["preset"].get("eval") != eval_settings:
+        meta = {**meta, "preset": {**meta["preset"], "eval": eval_settings}}
+    write_json(folder / "policy.json", meta)
     shutil.copyfile(report_path, folder / "train.json")
     policy = load_policy(folder, task=task, kind=kind, device="cpu")
     steps = rollout_steps(task, policy.preset.eval)
@@ -243,6 +250,7 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
                   "predictor": rep.get("predictor", {}).get("steps") if rep.get("predictor") else None},
         "train_seconds": rep["wall_seconds"], "machine": machine, "versions": rep.get("versions"),
         "weights": "float16 (trained in float32)",
+        "eval_settings": {k: eval_settings[k] for k in ("keypose_threshold", "action_smoothing")},
         "results": {"seed": seed, "episodes": episodes, "overall_success": first["overall_success"],
                     "stage_names": list(spec.stage_names), "stage_success": first["stage_success"],
                     "stage_success_cumulative": first["stage_success_cumulative"],

@@ -74,6 +74,31 @@ def overall_with_interval(report: Mapping) -> tuple[float, float, float]:
     return k / n, lo, hi
 
 
+def results_record(reports: Mapping[str, Mapping[str, Mapping]], preset: str,
+                   sources: Mapping[tuple[str, str], str] | None = None) -> dict:
+    """Table 1 as data: ``{"preset", "tasks": {task: {kind: {...}}}}`` for ``results.json``.
+
+    Per task and policy: episodes, first seed, conditional and cumulative stage rates, overall
+    with its Wilson interval, latency per chunk, and where the policy came from (``sources``
+    maps (task, kind) to the message of :func:`bikc_lite.runs.get_policy`), plus the
+    shipped policy's manifest entry when the source was the shipped one.
+    """
+    from . import pretrained
+
+    shipped = {(e["task"], e["policy"]): e for e in pretrained.read_manifest()["policies"]}
+    out = {"preset": preset, "tasks": {}}
+    for task, by_kind in reports.items():
+        for kind, r in by_kind.items():
+            overall, lo, hi = overall_with_interval(r)
+            src = (sources or {}).get((task, kind))
+            out["tasks"].setdefault(task, {})[kind] = {
+                "episodes": r["episodes"], "seed": r["seed"], "stage_success": r["stage_success"],
+                "stage_success_cumulative": r["stage_success_cumulative"], "overall_success": overall,
+                "overall_wilson95": [lo, hi], "latency_ms_per_chunk": r["latency_ms"], "source": src,
+                "manifest": shipped.get((task, kind)) if src and "shipped" in src else None}
+    return out
+
+
 def paper_overall(task: str, method: str, paper: Mapping = PAPER_TABLE1) -> float:
     """The paper's overall success (fraction) = product of its per-stage rates, read as conditional."""
     # NOTE(bikc): Table 1 does not say whether its rates are conditional; here they are read as conditional, so the paper's overall is their product.

@@ -3,6 +3,9 @@
 - :func:`run_folder`: ``data_root()/runs/<task>/<policy>``, where lesson policies live;
 - :func:`checkpoint_preset`, :func:`load_or_train`: load a checkpoint trained with exactly
   this preset (name and every setting), task, policy and observation mode, else train one;
+- :func:`default_source`, :func:`get_policy`: where a lesson's policy comes from: the shipped
+  one (``data/pretrained``, :mod:`bikc_lite.pretrained`), one trained at the preset, or a
+  folder of the student's own runs;
 - :func:`heldout_sets`: the validation episodes of the split training used, as datasets
   normalized with the checkpoint's own normalizer.
 """
@@ -86,6 +89,67 @@ def load_or_train(task: str, kind: str, demos, preset: Preset | None = None, *, 
                                   progress=progress, overwrite=out == alt, device="cpu")
     return policy, report, (f"trained {kind} ({preset.name} preset) in {time.perf_counter() - t0:.1f} s; "
                             f"saved to {out}")
+
+
+SOURCE_ENV = "BIKC_LITE_POLICIES"
+"""Environment variable naming the lessons' policy source ('pretrained', 'train' or a folder)."""
+SHIPPED_PRESETS = ("lesson", "reference")
+"""Presets whose notebooks load the shipped policies by default (they share every network size)."""
+
+
+def default_source(preset: Preset | None = None) -> str:
+    """``$BIKC_LITE_POLICIES`` when set, else 'pretrained' for the lesson and reference presets
+    when the project ships policies, else 'train'."""
+    import os
+
+    from . import pretrained
+
+    env = os.environ.get(SOURCE_ENV, "").strip()
+    if env:
+        return env
+    preset = preset or get_preset()
+    return "pretrained" if preset.name in SHIPPED_PRESETS and pretrained.available() else "train"
+
+
+def get_policy(task: str, kind: str, demos, preset: Preset | None = None, *, source: str = "train",
+               obs_mode: str = "state", seed: int = 0, progress: bool = False):
+    """The policy a lesson uses, from ``source``; returns ``(policy, report, message)`` like :func:`load_or_train`.
+
+    - ``'pretrained'``: the shipped policy of this task and kind (hashes checked; its own
+      evaluation settings, so the notebook reproduces the manifest's numbers);
+    - ``'train'``: :func:`load_or_train` at ``preset`` (trains when no matching checkpoint exists);
+    - a folder: ``<folder>/<task>/<kind>`` (the layout of ``data/runs`` and ``data/pretrained``)
+      or, when ``folder`` itself is a checkpoint of this task and kind, that checkpoint.
+    """
+    from . import pretrained
+    from .policies import load_policy
+
+    if source == "train":
+        return load_or_train(task, kind, demos, preset, obs_mode=obs_mode, seed=seed, progress=progress)
+    if source == "pretrained":
+        e = pretrained.entry(task, kind)
+        if e["obs"] != obs_mode:
+            raise ValueError(f"the shipped {task}/{kind} policy sees {e['obs']!r} observations, not {obs_mode!r}; "
+                             f"use source='train' for {obs_mode!r}")
+        policy, e = pretrained.load(task, kind, device="cpu")  # the lessons' batches are CPU tensors
+        folder = pretrained.policy_dir(task, kind)
+        report = json.loads((folder / "train.json").read_text())
+        r = e["results"]
+        return policy, report, (f"loaded the shipped {kind} ({e['preset']} preset, {e['steps']['generator']} generator "
+                                f"steps, {100 * r['overall_success']:.0f}% on seeds {r['seed']}.."
+                                f"{r['seed'] + r['episodes'] - 1}) from {folder}")
+    root = Path(source).expanduser()
+    folder = root / task / kind
+    if not (folder / "policy.json").is_file():
+        if (root / "policy.json").is_file():
+            folder = root
+        else:
+            raise FileNotFoundError(f"policy source {source!r}: neither {folder} nor {root} holds a checkpoint "
+                                    f"(expected 'pretrained', 'train' or a folder with <task>/<policy>/policy.json)")
+    policy = load_policy(folder, task=task, kind=kind, obs_mode=obs_mode, device="cpu")
+    report_path = folder / "train.json"
+    report = json.loads(report_path.read_text()) if report_path.is_file() else dict(policy.train_info)
+    return policy, report, f"loaded {kind} ({policy.preset.name} preset) from your folder {folder}"
 
 
 def heldout_sets(task: str, demos, obs_keys: Sequence[str], normalizer, preset: Preset | None = None,

@@ -9,6 +9,7 @@ import torch
 
 from bikc_lite import pretrained
 from bikc_lite.__main__ import main as cli
+from bikc_lite.config import get_preset
 from bikc_lite.policies import load_policy
 from bikc_lite.sim.demos import ensure_demos
 from bikc_lite.train import add_arguments as train_arguments
@@ -30,6 +31,10 @@ def test_every_shipped_policy_matches_its_manifest():
         assert e["results"]["overall_success"] == pytest.approx(
             sum(r >= top for r in ev["max_reward_per_episode"]) / ev["episodes"])
         assert ev["seed"] == 1000 and ev["episodes"] == 50
+        # evaluated with its preset's current evaluation rule (threshold, smoothing), as the notebooks load it
+        want = get_preset(e["preset"]).eval
+        assert (ev["keypose_threshold"], ev["action_smoothing"]) == (want.keypose_threshold, want.action_smoothing)
+        assert json.loads((folder / "policy.json").read_text())["preset"]["eval"]["action_smoothing"] == want.action_smoothing
 
 
 def test_each_manifest_command_is_a_valid_train_invocation():
