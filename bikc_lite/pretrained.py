@@ -1,7 +1,7 @@
 """Policies this project trained itself and ships in ``data/pretrained``, with their manifest.
 
-Layout: ``data/pretrained/<task>/<policy>/`` holds ``policy.pt`` (weights, stored in half
-precision), ``policy.json`` (how to rebuild the policy), ``train.json`` (the training report)
+Layout: ``data/pretrained/<task>/<policy>/`` holds ``policy.pt`` (the weights as trained, float32;
+``add --half`` stores float16), ``policy.json`` (how to rebuild the policy), ``train.json`` (the training report)
 and ``eval.json`` (the closed-loop evaluation of exactly these files on seeds 1000-1049).
 ``data/pretrained/MANIFEST.json`` lists, for each policy, the command that trained it, the
 commit, the demos it learned from, steps, train time and machine, the sha256 of every file
@@ -15,7 +15,7 @@ The command line::
     python -m bikc_lite pretrained add --run DIR --machine "..."            # ship a trained run (maintainers)
 
 ``add`` replaces a shipped policy in place (its folder is rewritten, never copied aside) and
-evaluates the shipped, half-precision copy itself, so the results in the manifest are those of
+evaluates the shipped copy itself, so the results in the manifest are those of
 the files a user loads.
 """
 
@@ -187,10 +187,13 @@ def train_command(report: dict, steps_flag: bool) -> list[str]:
 
 
 def add(run: Path, *, machine: str, commit: str | None = None, note: str | None = None, root: Path | None = None,
-        episodes: int = 50, seed: int = 1000, second_seed: int | None = 5000, progress: bool = False) -> dict:
+        episodes: int = 50, seed: int = 1000, second_seed: int | None = 5000, half: bool = False,
+        progress: bool = False) -> dict:
     """Ship the trained run in ``run`` as ``data/pretrained/<task>/<policy>`` (replacing what was there).
 
-    Copies ``policy.json`` and ``train.json``, stores the weights in half precision, evaluates
+    Copies ``policy.json`` and ``train.json`` and the weights (in half precision with ``half``:
+    half the size, but a closed loop is chaotic enough that the rounding flips some episodes;
+    measured on the lesson's Transfer BiKC, 42 instead of 45 successes of 50), evaluates
     the shipped copy on ``episodes`` seeds from ``seed`` (and from ``second_seed``) with its
     preset's evaluation settings, and writes the entry into the manifest. Returns the entry.
     """
@@ -218,7 +221,10 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
     for p in folder.iterdir():  # in place: the folder holds exactly the new files afterwards
         if p.name not in FILES:
             raise FileExistsError(f"{p} is not a file of a shipped policy; move it away before replacing {folder}")
-    half_precision_copy(run / "policy.pt", folder / "policy.pt")
+    if half:
+        half_precision_copy(run / "policy.pt", folder / "policy.pt")
+    else:
+        shutil.copyfile(run / "policy.pt", folder / "policy.pt")
     # The shipped copy is evaluated, and loads, with the evaluation settings of its preset as
     # this version defines them (switching threshold, chunk smoothing): a run trained before a
     # setting was added would otherwise fall back to the field's default. Training is unaffected.
@@ -249,7 +255,7 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
         "steps": {"generator": rep["generator"]["steps"],
                   "predictor": rep.get("predictor", {}).get("steps") if rep.get("predictor") else None},
         "train_seconds": rep["wall_seconds"], "machine": machine, "versions": rep.get("versions"),
-        "weights": "float16 (trained in float32)",
+        "weights": "float16 (trained in float32)" if half else "float32, as trained",
         "eval_settings": {k: eval_settings[k] for k in ("keypose_threshold", "action_smoothing")},
         "results": {"seed": seed, "episodes": episodes, "overall_success": first["overall_success"],
                     "stage_names": list(spec.stage_names), "stage_success": first["stage_success"],
@@ -329,6 +335,7 @@ def add_arguments(p) -> None:
     a.add_argument("--run", required=True, help="a folder written by the train command")
     a.add_argument("--machine", required=True, help="what it was trained on, e.g. '2-core CPU, 1 thread, beside one other job'")
     a.add_argument("--commit", default=None, help="the commit it was trained at (default: train.json's)")
+    a.add_argument("--half", action="store_true", help="store the weights in float16 (half the size; the evaluation is of that copy)")
     a.add_argument("--note", default=None, help="one line stored with the entry (e.g. why it is an interim policy)")
     a.add_argument("--no-progress", action="store_true")
 
@@ -350,7 +357,8 @@ def main(args) -> int:
         check_choice("policy", args.policy, POLICY_KINDS)
         task_spec(args.task)
         return reproduce(args.task, args.policy, Path(args.out), demos=args.demos)
-    e = add(Path(args.run), machine=args.machine, commit=args.commit, note=args.note, progress=not args.no_progress)
+    e = add(Path(args.run), machine=args.machine, commit=args.commit, note=args.note, half=args.half,
+            progress=not args.no_progress)
     print(f"shipped {e['task']}/{e['policy']}: overall {100 * e['results']['overall_success']:.0f}% on seeds "
           f"{e['results']['seed']}..{e['results']['seed'] + e['results']['episodes'] - 1}")
     return 0

@@ -75,8 +75,8 @@ def smoke_run(tmp_path_factory):
 
 def test_add_then_verify_and_each_kind_of_damage_is_found(smoke_run, tmp_path):
     root = tmp_path / "pretrained"
-    e = pretrained.add(smoke_run / "run", machine="test", root=root, episodes=2, second_seed=None)
-    assert pretrained.verify(root) == []
+    e = pretrained.add(smoke_run / "run", machine="test", root=root, episodes=2, second_seed=None, half=True)
+    assert pretrained.verify(root) == [] and e["weights"].startswith("float16")
     assert e["demos"]["seeds"] == [7, 8] and e["steps"]["generator"] > 0
     # the shipped copy acts like the run up to half-precision rounding of the weights
     ship = load_policy(root / "transfer_cube" / "cp")
