@@ -168,6 +168,37 @@ class PolicyConfig:
 
 
 @dataclass(frozen=True)
+class ACTConfig:
+    """The ACT baseline (Zhao et al. 2023, "Action Chunking with Transformers"): a CVAE over action chunks.
+
+    Defaults are ACT's simulation settings; the generator steps come from ``train.generator_steps``.
+    """
+
+    chunk_size: int = 100
+    """k, actions predicted per query (ACT: 100 at 50 Hz)."""
+    hidden: int = 512
+    """d_model of every transformer."""
+    ffn: int = 3200
+    """Feed-forward width."""
+    heads: int = 8
+    """Attention heads."""
+    enc_layers: int = 4
+    """Layers of the observation encoder (and of the CVAE's style encoder)."""
+    dec_layers: int = 1
+    """Layers of the chunk decoder (ACT builds 7 but reads the output of the first; LeRobot sets 1)."""
+    latent_dim: int = 32
+    """Size of the style variable z."""
+    kl_weight: float = 10.0
+    """beta of the loss L1 + beta * KL."""
+    dropout: float = 0.1
+    """Dropout of the transformers."""
+    lr: float = 1e-5
+    """Peak AdamW learning rate of ACT (ACT: 1e-5; the other policies use ``train.lr``)."""
+    batch_size: int = 8
+    """Batch size of ACT (ACT: 8)."""
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """Optimization settings of ``python -m bikc_lite train`` (paper Sec. 4.3, Appendix B)."""
 
@@ -213,6 +244,10 @@ class EvalConfig:
     """epsilon of BiKC's online loop: switch to the next target when ||q - target||_2 (raw 14-D joints) < this (official: 0.25..0.35)."""
     action_smoothing: int = 1
     """Window (steps, odd) of a centered moving average applied along time to every generated chunk before it is executed; 1 = off (the paper)."""
+    temporal_ensemble: bool = True
+    """ACT only: query every step and average all predictions for the current step (ACT's temporal ensembling); False: execute each chunk open-loop, one query every k steps."""
+    ensemble_m: float = 0.01
+    """ACT only: m of the ensembling weights w_i = exp(-m i), i = 0 the oldest prediction."""
 
 
 @dataclass(frozen=True)
@@ -233,6 +268,8 @@ class Preset:
     """Policy network sizes."""
     train: TrainConfig = field(default_factory=TrainConfig)
     """Policy training settings."""
+    act: ACTConfig = field(default_factory=ACTConfig)
+    """Sizes and training settings of the ACT baseline."""
     eval: EvalConfig = field(default_factory=EvalConfig)
     """Closed-loop evaluation sizes."""
 
@@ -259,6 +296,8 @@ def _smoke() -> Preset:
         train=TrainConfig(batch_size=16, lr=1e-3, warmup_steps=5, generator_steps=20, predictor_steps=20,
                           val_every=10, val_batches=1, checkpoint_every=10),
         eval=EvalConfig(episodes=2, videos=2, max_steps=40),
+        act=ACTConfig(chunk_size=8, hidden=32, ffn=64, heads=2, enc_layers=1, dec_layers=1, latent_dim=8,
+                      dropout=0.0, lr=1e-3, batch_size=16),
     )
 
 
@@ -274,6 +313,9 @@ def _lesson() -> Preset:
                             predictor_ffn=256, predictor_dropout=0.0, state_tokens=4),
         train=TrainConfig(batch_size=64, lr=1e-3, warmup_steps=200, generator_steps=5000, predictor_steps=3000,
                           val_every=500, val_batches=4, checkpoint_every=1000),
+        # NOTE(bikc): lesson ACT is CPU-sized (chunk 50, d = 128, 2 encoder layers, batch 16, lr 1e-4) so that a step costs about a BiKC generator step; ACT's sim settings are the 'paper' preset's.
+        act=ACTConfig(chunk_size=50, hidden=128, ffn=512, heads=4, enc_layers=2, dec_layers=1, latent_dim=32,
+                      kl_weight=10.0, dropout=0.1, lr=1e-4, batch_size=16),
         # NOTE(bikc): lesson policies execute each chunk smoothed by a 9-step moving average (paper: as sampled): Transfer BiKC 50% -> 90% on seeds 1000-1049 with the same checkpoint (README).
         eval=EvalConfig(action_smoothing=9),
     )
@@ -329,7 +371,8 @@ def get_preset(preset: str | None = None) -> Preset:
 
 
 _SECTION_CLASSES = {"consistency": ConsistencyConfig, "diffusion": DiffusionConfig, "toy": ToyConfig,
-                    "demos": DemoConfig, "policy": PolicyConfig, "train": TrainConfig, "eval": EvalConfig}
+                    "demos": DemoConfig, "policy": PolicyConfig, "train": TrainConfig, "eval": EvalConfig,
+                    "act": ACTConfig}
 
 
 def _from_dict(cls, values: dict):
@@ -353,8 +396,12 @@ def _from_dict(cls, values: dict):
 
 def _migrate(d: dict) -> dict:
     """Presets stored by earlier versions: policy.keypose_threshold -> eval.keypose_threshold,
-    policy.ddim_steps -> diffusion.eval_steps (the value each consumer now reads)."""
+    policy.ddim_steps -> diffusion.eval_steps (the value each consumer now reads); a section
+    added since (``act``) is taken from the named preset as this version defines it, so an
+    older checkpoint of a preset still matches that preset."""
     d = {k: dict(v) if isinstance(v, dict) else v for k, v in d.items()}
+    if "act" not in d and d.get("name") in PRESETS:
+        d["act"] = dataclasses.asdict(PRESETS[d["name"]]().act)
     pol = d.get("policy", {})
     if "keypose_threshold" in pol:
         d.setdefault("eval", {})["keypose_threshold"] = pol.pop("keypose_threshold")
@@ -374,5 +421,5 @@ def preset_from_dict(d: dict) -> Preset:
     return Preset(name=d["name"], **kwargs)
 
 
-TRAINING_SECTIONS = ("consistency", "diffusion", "policy", "train")
+TRAINING_SECTIONS = ("consistency", "diffusion", "policy", "train", "act")
 """The sections that change what ``train`` produces (``train --set`` accepts only these)."""

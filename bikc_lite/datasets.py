@@ -128,22 +128,29 @@ def stage_table(keyposes: np.ndarray, length: int) -> dict[str, np.ndarray]:
     return {"stage": stage, "last": k[stage], "target": k[stage + 1], "end": end}
 
 
+PADDINGS = ("stage", "episode")
+"""Where a window's actions stop: at the end of the keypose stage (BiKC's T_traj) or of the episode (ACT)."""
+
+
 def trajectory_indices(keyposes: np.ndarray, length: int, obs_horizon: int = 2,
-                       horizon: int = 16) -> dict[str, np.ndarray]:
+                       horizon: int = 16, pad: str = "stage") -> dict[str, np.ndarray]:
     """Index arrays of every T_traj sample of one episode (sample t = step t).
 
     Returns ``obs`` ``(T, H_o)``: max(t - H_o + 1 + i, 0), the history padded with o_0;
-    ``action`` ``(T, H)``: min(t + i, e_j - 1), actions past the stage end e_j padded with
-    a_{e_j - 1} = a_{t_{j+1}-1}; ``is_pad`` ``(T, H)``: t + i >= e_j; ``target`` ``(T,)``:
-    the step of k_{j+1}.
+    ``action`` ``(T, H)``: min(t + i, e - 1), actions past the end e padded with a_{e - 1};
+    ``is_pad`` ``(T, H)``: t + i >= e; ``target`` ``(T,)``: the step of k_{j+1}. The end e is
+    the stage end e_j (a_{e_j - 1} = a_{t_{j+1}-1}, ``pad='stage'``) or the episode's length
+    T (``pad='episode'``, ACT's windows, whose padded steps its loss masks out).
     """
     if obs_horizon < 1 or horizon < 1:
         raise ValueError(f"obs_horizon and horizon must be >= 1, got {obs_horizon}, {horizon}")
+    if pad not in PADDINGS:
+        raise ValueError(f"pad must be one of {', '.join(PADDINGS)}; got {pad!r}")
     st = stage_table(keyposes, length)
     t = np.arange(length)[:, None]
     obs = np.maximum(t - obs_horizon + 1 + np.arange(obs_horizon)[None], 0)
     raw = t + np.arange(horizon)[None]
-    end = st["end"][:, None]
+    end = st["end"][:, None] if pad == "stage" else np.full((length, 1), length)
     # NOTE(bikc): padding with a_{t_{j+1}-1} as the paper states; the official code pads with the keypose frame.
     return {"obs": obs, "action": np.minimum(raw, end - 1), "is_pad": raw >= end, "target": st["target"]}
 
@@ -263,15 +270,16 @@ class TrajectoryDataset(_StepDataset):
     Sample: ``{"obs": {key: (H_o, ...)}, "target_keypose": (14,), "action": (H, 14),
     "action_is_pad": (H,) bool, "episode", "t", "stage"}``: observations o_{t-H_o+1..t}
     (o_0 repeated before the start), k_{j+1} and a_{t..t+H-1} with the steps past the
-    stage end replaced by a_{t_{j+1}-1} (see :func:`trajectory_indices`). An episode needs
+    stage end (or, with ``pad='episode'``, the episode end) replaced by the last action before
+    it (see :func:`trajectory_indices`). An episode needs
     at least H steps.
     """
 
     def __init__(self, episodes: Sequence[StagedEpisode], obs_keys: Sequence[str] = ("qpos",),
-                 normalizer: Normalizer | None = None, obs_horizon: int = 2, horizon: int = 16):
+                 normalizer: Normalizer | None = None, obs_horizon: int = 2, horizon: int = 16, pad: str = "stage"):
         super().__init__(episodes, obs_keys, normalizer, min_length=max(horizon, obs_horizon, 2))
-        self.obs_horizon, self.horizon = int(obs_horizon), int(horizon)
-        self._index = [trajectory_indices(ep.keyposes, ep.length, obs_horizon, horizon) for ep in self.episodes]
+        self.obs_horizon, self.horizon, self.pad = int(obs_horizon), int(horizon), pad
+        self._index = [trajectory_indices(ep.keyposes, ep.length, obs_horizon, horizon, pad) for ep in self.episodes]
         self._stage = [stage_table(ep.keyposes, ep.length)["stage"] for ep in self.episodes]
 
     def __getitem__(self, index: int) -> dict:
@@ -357,7 +365,7 @@ def keypose_summary(episodes: Sequence[StagedEpisode]) -> dict:
 
 def make_datasets(demos: str | Path, obs_keys: Sequence[str] = ("qpos",), val_fraction: float = 0.1,
                   seed: int = 0, obs_horizon: int = 2, horizon: int = 16, task: str | None = None,
-                  cfg: KeyposeConfig | None = None) -> dict:
+                  cfg: KeyposeConfig | None = None, pad: str = "stage") -> dict:
     """Both datasets for the episodes of a folder, split by episode, normalized by training stats.
 
     Returns ``{"normalizer", "train_files", "val_files", "keypose": (train, val),
@@ -377,7 +385,7 @@ def make_datasets(demos: str | Path, obs_keys: Sequence[str] = ("qpos",), val_fr
         if not eps:
             return None, None
         return (KeyposeDataset(eps, obs_keys, norm),
-                TrajectoryDataset(eps, obs_keys, norm, obs_horizon, horizon))
+                TrajectoryDataset(eps, obs_keys, norm, obs_horizon, horizon, pad))
 
     (ktr, ttr), (kva, tva) = both(train), both(val)
     return {"normalizer": norm, "train_files": train_files, "val_files": val_files,

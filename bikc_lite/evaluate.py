@@ -180,6 +180,7 @@ def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfi
         "max_reward_per_episode": max_rewards,
         "latency_ms": _stats(lat),
         "chunks_per_episode": float(np.mean([len(r.latencies_ms) for r in rollouts])),
+        "latency_ms_per_step": float(np.mean([sum(r.latencies_ms) / max(1, len(r.rewards)) for r in rollouts])),
         "duration_s": {"mean": float(np.mean([r.duration_s for r in rollouts]))},
         "mujoco_version": versions()["mujoco"], "torch_version": versions()["torch"],
         "device": getattr(policy, "device", "cpu"),
@@ -221,6 +222,9 @@ def add_arguments(p) -> None:
     p.add_argument("--action-smoothing", type=int, default=None, metavar="W",
                    help="moving-average window applied to each chunk before execution, odd, 1 = off "
                         "(default: the checkpoint preset's eval.action_smoothing)")
+    p.add_argument("--no-ensemble", action="store_true",
+                   help="ACT: execute each chunk open-loop, one query every k steps (default: the checkpoint "
+                        "preset's eval.temporal_ensemble, a query every step)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an existing --json file and existing videos of the same seeds")
     p.add_argument("--no-progress", action="store_true")
@@ -281,6 +285,8 @@ def main(args) -> int:
         policy.keypose_threshold = float(args.epsilon)
     if args.action_smoothing is not None:
         policy.action_smoothing = args.action_smoothing
+    if args.no_ensemble:
+        policy.temporal_ensemble = False
     episodes = ec.episodes if args.episodes is None else args.episodes
     seed = ec.seed if args.seed is None else args.seed
     if episodes < 1:
@@ -308,7 +314,8 @@ def main(args) -> int:
     report, rollouts = evaluate_policy(policy, args.task, episodes, seed, steps=steps,
                                        videos=args.videos, progress=not args.no_progress)
     report = {"task": report.pop("task"), "policy": policy.kind, "checkpoint": str(Path(args.checkpoint).resolve()),
-              **report, "keypose_threshold": policy.keypose_threshold, "action_smoothing": policy.action_smoothing}
+              **report, "keypose_threshold": policy.keypose_threshold, "action_smoothing": policy.action_smoothing,
+              "temporal_ensemble": policy.ensembling}
     recorded = [(vdir / f"rollout_seed{r.seed}.mp4", r.frames) for r in rollouts if r.frames]
     if args.videos:
         report["videos"] = [str(path) for path, _ in recorded]

@@ -239,7 +239,8 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
     for s in [seed] + ([second_seed] if second_seed is not None else []):
         r, _ = evaluate_policy(policy, task, episodes, s, steps=steps, progress=progress)
         r = {"task": r.pop("task"), "policy": kind, "checkpoint": f"data/pretrained/{task}/{kind}", **r,
-             "keypose_threshold": policy.keypose_threshold, "action_smoothing": policy.action_smoothing}
+             "keypose_threshold": policy.keypose_threshold, "action_smoothing": policy.action_smoothing,
+             "temporal_ensemble": policy.ensembling}
         results[s] = r
     write_json(folder / "eval.json", results[seed])
     first = results[seed]

@@ -25,7 +25,7 @@ from .cli import override
 from .config import TRAINING_SECTIONS, Preset, get_preset, preset_name
 from .datasets import fixed_batches
 from .metrics import action_error, keypose_error
-from .policies import OBS_MODES, POLICY_KINDS, Policy, build_policy, obs_spec
+from .policies import KINDS, OBS_MODES, POLICY_KINDS, Policy, build_policy, obs_spec
 from .utils import adamw, atomic_path, cosine_lr, file_digests, git_commit, seed_everything, versions, write_json
 from .utils import progress as progress_bar
 
@@ -264,7 +264,9 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
     device = device or default_device()
     seed_everything(seed)
     pc, tc = preset.policy, preset.train
-    data = make_datasets(demos, spec.keys, tc.val_fraction, seed, pc.obs_horizon, pc.horizon, task=task)
+    kind_spec = KINDS[kind]
+    data = make_datasets(demos, spec.keys, tc.val_fraction, seed, pc.obs_horizon, kind_spec.horizon(preset),
+                         task=task, pad=kind_spec.pad)
     _warn_keypose_settings(data["keyposes"], task)
     fingerprint = {"preset": preset.to_dict(), "seed": seed, "policy": kind, "task": task, "obs_mode": obs_mode,
                    "demos": file_digests(data["train_files"] + data["val_files"]),
@@ -289,8 +291,12 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
                 device=device, seed=seed, name="predictor", out=out, progress=progress, fingerprint=fingerprint)
         report["predictor"] = _summary(r)
         report["offline"] = keypose_error(policy.predictor, kp_val, norm, device)
+    own = kind_spec.train_overrides(preset)  # e.g. ACT's learning rate and batch size
+    gen_preset = preset.replace(train=dataclasses.replace(tc, **own)) if own else preset
+    if own:
+        traj_val = fixed_batches(traj_va, tc.val_batches, gen_preset.train.batch_size, seed)
     r = fit(policy.generator, lambda m, b, s, n: m.loss(b, s, n)[0], traj_tr, traj_val, steps=tc.generator_steps,
-            preset=preset, device=device, seed=seed, name="generator", out=out, progress=progress,
+            preset=gen_preset, device=device, seed=seed, name="generator", out=out, progress=progress,
             fingerprint=fingerprint, val_metric=lambda m, batches: action_error(m, batches, norm, action_horizon=pc.action_horizon,
                                                        device=device)["action_mse_normalized"])
     report["generator"] = _summary(r)

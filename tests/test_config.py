@@ -137,3 +137,13 @@ def test_one_parser_for_keyposes_set():
             cli.override_fields(KeyposeConfig(), [item])
     with pytest.raises(ValueError, match="unknown arm"):
         cli.override_fields(KeyposeConfig(), ["stall_arms=middle"])
+
+
+def test_a_checkpoint_from_before_the_act_section_still_matches_its_preset():
+    # presets stored before ACT existed have no "act": they take their preset's, so the lesson
+    # checkpoints of earlier versions are still recognised as lesson checkpoints
+    d = config.get_preset("lesson").to_dict()
+    del d["act"]
+    old = config.preset_from_dict(d)
+    assert old == config.get_preset("lesson")
+    assert old.act != config.ACTConfig()  # the lesson's CPU sizes, not the class defaults

@@ -208,8 +208,8 @@ def test_obs_keys_and_bad_names():
     assert obs_keys_for("image", "angle") == ("qpos", "images/angle")
     with pytest.raises(ValueError, match="state, image"):
         obs_keys_for("depth")
-    with pytest.raises(ValueError, match="bikc, cp, dp"):
-        build_policy("act", "transfer_cube", "state", _normalizer("transfer_cube"), P)
+    with pytest.raises(ValueError, match="bikc, cp, dp, act"):
+        build_policy("vla", "transfer_cube", "state", _normalizer("transfer_cube"), P)
 
 
 def test_chunk_smoothing_is_a_centered_moving_average_with_repeated_edges():

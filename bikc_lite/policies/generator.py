@@ -48,6 +48,11 @@ class TrajectoryGenerator(nn.Module):
         """Network calls made by :meth:`sample` (counted, for the latency comparison)."""
 
     @property
+    def spec(self):
+        """The observation spec the encoder was built for."""
+        return self.encoder.spec
+
+    @property
     def uses_keypose(self) -> bool:
         """Whether the chunk is conditioned on a target keypose (BiKC) or not (CP, DP)."""
         return self.keypose_mlp is not None

@@ -20,6 +20,7 @@ import torch
 from .. import __version__
 from ..config import Preset, preset_from_dict
 from ..utils import atomic_path, versions, write_json
+from .act import ensemble_actions
 from .encoders import ObsSpec, resize_images
 
 CHECKPOINT_FORMAT = 1
@@ -65,6 +66,8 @@ class Policy:
     """epsilon of the online keypose update (raw joints); None: the preset's ``eval.keypose_threshold``."""
     action_smoothing: int | None = None
     """Moving-average window applied to each chunk before execution (1 = off); None: ``eval.action_smoothing``."""
+    temporal_ensemble: bool | None = None
+    """For a generator with ``open_loop_steps`` (ACT): query every step and ensemble (True) or run each chunk open-loop; None: ``eval.temporal_ensemble``."""
 
     def __post_init__(self):
         if self.keypose_threshold is None:
@@ -74,6 +77,8 @@ class Policy:
         if self.action_smoothing is None:
             self.action_smoothing = self.preset.eval.action_smoothing
         check_smoothing(self.action_smoothing)
+        if self.temporal_ensemble is None:
+            self.temporal_ensemble = self.preset.eval.temporal_ensemble
         self.generator.to(self.device).eval()
         if self.predictor is not None:
             self.predictor.to(self.device).eval()
@@ -82,7 +87,7 @@ class Policy:
     @property
     def spec(self) -> ObsSpec:
         """The observation the networks were built for."""
-        return self.generator.encoder.spec
+        return self.generator.spec
 
     # -- state ------------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> None:
@@ -90,6 +95,7 @@ class Policy:
         self._history: list[dict] = []
         self._last_obs: dict | None = None
         self._queue: list[np.ndarray] = []
+        self._chunks: list[tuple[int, np.ndarray]] = []
         self._step = 0
         self.last_keypose: np.ndarray | None = None
         self.target_keypose: np.ndarray | None = None
@@ -173,11 +179,29 @@ class Policy:
         Every observation enters the history, so the generator sees o_{t-1}, o_t as in training.
         """
         self.observe(obs)
+        if self.ensembling:
+            # ACT: a new chunk at every step; the action is the weighted mean of what every chunk
+            # still covering this step predicts for it, oldest first
+            self._chunks.append((self._step, self.predict_action_chunk()))
+            self._chunks = [(s, c) for s, c in self._chunks if s + len(c) > self._step]
+            preds = np.stack([c[self._step - s] for s, c in self._chunks])
+            self._step += 1
+            return ensemble_actions(preds, self.preset.eval.ensemble_m)
         if not self._queue:
             chunk = self.predict_action_chunk()
-            self._queue = list(chunk[: self.preset.policy.action_horizon])
+            self._queue = list(chunk[: self.steps_per_chunk])
         self._step += 1
         return self._queue.pop(0)
+
+    @property
+    def ensembling(self) -> bool:
+        """Whether actions come from temporal ensembling (ACT with ``temporal_ensemble``)."""
+        return bool(self.temporal_ensemble) and hasattr(self.generator, "open_loop_steps")
+
+    @property
+    def steps_per_chunk(self) -> int:
+        """Actions executed from each chunk without ensembling: H_a, or ACT's whole chunk."""
+        return getattr(self.generator, "open_loop_steps", None) or self.preset.policy.action_horizon
 
     def loss(self, batch: dict, step: int = 0, total_steps: int = 1) -> torch.Tensor:
         """The generator's training loss on a T_traj batch (see :meth:`TrajectoryGenerator.loss`)."""

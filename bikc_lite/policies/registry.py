@@ -6,12 +6,13 @@ entry in :data:`KINDS`.
 
 - ``bikc``: keypose predictor + keypose-conditioned consistency generator (the paper's method);
 - ``cp``: the consistency generator without keypose (the paper's CP baseline);
-- ``dp``: the same network trained and sampled as a diffusion model (DP, DDIM-10).
+- ``dp``: the same network trained and sampled as a diffusion model (DP, DDIM-10);
+- ``act``: ACT's CVAE transformer over long chunks, with temporal ensembling (:mod:`.act`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable
 
 import torch
@@ -35,6 +36,12 @@ class PolicyKind:
     """Column name in the paper's Table 1."""
     build: Callable[[ObsSpec, Preset], tuple[torch.nn.Module, torch.nn.Module | None]]
     """Fresh networks ``(generator, predictor or None)`` for an observation spec and a preset."""
+    horizon: Callable[[Preset], int] = field(default=lambda p: p.policy.horizon)
+    """Actions per training window (the chunk the generator predicts)."""
+    pad: str = "stage"
+    """Where a training window's actions stop (:data:`bikc_lite.datasets.PADDINGS`)."""
+    train_overrides: Callable[[Preset], dict] = field(default=lambda p: {})
+    """``train`` fields this kind sets itself (ACT: its own learning rate and batch size)."""
 
 
 def _bikc(spec: ObsSpec, preset: Preset):
@@ -51,10 +58,18 @@ def _dp(spec: ObsSpec, preset: Preset):
     return build_generator(spec, preset.policy, objective, with_keypose=False), None
 
 
+def _act(spec: ObsSpec, preset: Preset):
+    from .act import build_act
+
+    return build_act(spec, preset), None
+
+
 KINDS: dict[str, PolicyKind] = {
     "bikc": PolicyKind("bikc", "BiKC", _bikc),
     "cp": PolicyKind("cp", "CP", _cp),
     "dp": PolicyKind("dp", "DP", _dp),
+    "act": PolicyKind("act", "ACT", _act, horizon=lambda p: p.act.chunk_size, pad="episode",
+                      train_overrides=lambda p: {"lr": p.act.lr, "batch_size": p.act.batch_size}),
 }
 """The policy kinds, by name."""
 POLICY_KINDS = tuple(KINDS)
