@@ -330,7 +330,7 @@ def _reference() -> Preset:
     and the 9-step smoothing of executed chunks. The longer run is what Insertion needs:
     with the same sizes its BiKC reaches 25% at 15 000 steps and 45% at 40 000 (README).
     """
-    # NOTE(bikc): the reference recipe trains 40 000 generator steps at batch 64 (128 epochs of the 45 training demos' windows); the paper trains 500 epochs at lr 1e-4 with its larger networks.
+    # NOTE(bikc): the reference recipe trains 40 000 generator steps at batch 64 (142 epochs of the 45 training demos' windows); the paper trains 500 epochs at lr 1e-4 with its larger networks.
     lesson = _lesson()
     return lesson.replace(name="reference", train=dataclasses.replace(lesson.train, generator_steps=40000))
 

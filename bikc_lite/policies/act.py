@@ -104,6 +104,7 @@ class ACTModel(nn.Module):
         self.token_pos = nn.Parameter(torch.zeros(1, 2 + n_state, d))
         """Learned positions of the z and joints tokens (and of the state tokens; image cells carry 2-D sine positions)."""
         self.encoder = encoder(cfg.enc_layers)
+        # NOTE(bikc): ACT's queries are the decoder's input and positions are added once at the input (torch's layers); ACT/DETR add them at every layer.
         dec = nn.TransformerDecoderLayer(d, cfg.heads, cfg.ffn, cfg.dropout, batch_first=True)
         self.decoder = nn.TransformerDecoder(dec, cfg.dec_layers)
         self.queries = nn.Parameter(torch.randn(1, k, d) * 0.02)
