@@ -36,7 +36,7 @@ PAPER_TABLE1 = {
 """Paper Table 1, success (%) of each sub-stage (Transfer: To grasp, Lifting, Transferring;
 Insertion: To grasp, To contact, To insert), averaged over 3 training seeds x 50 rollouts."""
 
-PAPER_NAMES = {"bikc": "BiKC", "cp": "CP", "dp": "DP"}
+PAPER_NAMES = {"bikc": "BiKC", "cp": "CP", "dp": "DP", "act": "ACT"}
 """Our policy kinds -> the column names of the paper's Table 1."""
 
 TASK_TITLES = {name: spec.title for name, spec in TASKS.items()}
@@ -134,7 +134,7 @@ def table1_rows(reports: Mapping[str, Mapping[str, Mapping]], kinds: Sequence[st
     rows = []
     for task, by_kind in reports.items():
         names = next(iter(by_kind.values()))["stage_names"]
-        methods = ["ACT"] + [PAPER_NAMES.get(k, k) for k in kinds]
+        methods = _paper_only(kinds) + [PAPER_NAMES.get(k, k) for k in kinds]
         for i, name in enumerate(names):
             rows.append({"task": task, "row": name,
                          "ours": {k: (by_kind[k]["stage_success"][name], by_kind[k]["stage_success_cumulative"][name])
@@ -157,8 +157,9 @@ def table1_markdown(reports: Mapping[str, Mapping[str, Mapping]], kinds: Sequenc
     its 95% Wilson interval; the last row the mean latency per chunk in ms.
     """
     rows = table1_rows(reports, kinds, paper)
-    cols = ["ACT"] + [PAPER_NAMES.get(k, k) for k in kinds]
-    head = ["Task", "Sub-stage", "ACT (paper)"]
+    only = _paper_only(kinds)  # ACT's paper column alone when ACT was not measured here
+    cols = only + [PAPER_NAMES.get(k, k) for k in kinds]
+    head = ["Task", "Sub-stage"] + [f"{m} (paper)" for m in only]
     for k in kinds:
         head += [f"{PAPER_NAMES.get(k, k)} (paper)", f"{PAPER_NAMES.get(k, k)} (ours)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -168,22 +169,28 @@ def table1_markdown(reports: Mapping[str, Mapping[str, Mapping]], kinds: Sequenc
         last_task = r["task"]
         if r["row"] == "latency":
             label = "latency / chunk (ms)"
-            cells = ["–"] + sum([["–", "–" if r["ours"].get(k) is None else f"{r['ours'][k]:.2f}"] for k in kinds], [])
+            cells = ["–"] * len(only) + sum([["–", "–" if r["ours"].get(k) is None else f"{r['ours'][k]:.2f}"]
+                                               for k in kinds], [])
         elif r["row"] == "overall":
             label = "**overall** (product)"
-            cells = [_pct(r["paper"].get("ACT"))]
-            for k, m in zip(kinds, cols[1:]):
+            cells = [_pct(r["paper"].get(m)) for m in only]
+            for k, m in zip(kinds, cols[len(only):]):
                 o = r["ours"].get(k)
                 ours = "–" if o is None else f"**{_pct(o[0])}** [{_pct(o[1])}, {_pct(o[2])}]"
                 cells += [_pct(r["paper"].get(m)), ours]
         else:
             label = r["row"]
-            cells = [_pct(r["paper"].get("ACT"))]
-            for k, m in zip(kinds, cols[1:]):
+            cells = [_pct(r["paper"].get(m)) for m in only]
+            for k, m in zip(kinds, cols[len(only):]):
                 o = r["ours"].get(k)
                 cells += [_pct(r["paper"].get(m)), "–" if o is None else f"{_pct(o[0])} ({_pct(o[1])})"]
         lines.append("| " + " | ".join([title, label] + cells) + " |")
     return "\n".join(lines)
+
+
+def _paper_only(kinds: Sequence[str]) -> list[str]:
+    """The paper's methods shown without a measured column of ours: ACT, unless 'act' is among ``kinds``."""
+    return [] if "act" in kinds else ["ACT"]
 
 
 def _join(items: Sequence[str]) -> str:

@@ -34,7 +34,34 @@ def _less_or_equal(qpos, targets, epsilon, action_horizon):
     return steps
 
 
+def _newest_first(chunks, t, m):   # the weights reversed: w_0 on the newest prediction
+    preds = [np.asarray(c)[t - s] for s, c in chunks if s <= t < s + len(c)][::-1]
+    w = np.exp(-m * np.arange(len(preds)))
+    return (w[:, None] * np.stack(preds)).sum(0) / w.sum()
+
+
+def _keeps_ended_chunks(chunks, t, m):   # a chunk that has run out still votes with its last action
+    preds = [np.asarray(c)[min(t - s, len(c) - 1)] for s, c in chunks if s <= t]
+    w = np.exp(-m * np.arange(len(preds)))
+    return (w[:, None] * np.stack(preds)).sum(0) / w.sum()
+
+
+def _ensemble_by_hand():
+    # two chunks of 3 steps, from steps 0 and 1; at step 2 both cover it: (c0[2] + e^-m c1[1]) / (1 + e^-m)
+    c0, c1 = np.array([[0.0], [1.0], [2.0]]), np.array([[10.0], [11.0], [12.0]])
+    m = 0.5
+    want = (2.0 + np.exp(-m) * 11.0) / (1 + np.exp(-m))
+    assert checks.reference_ensemble_step([(0, c0), (1, c1)], 2, m)[0] == pytest.approx(want)
+    assert checks.reference_ensemble_step([(0, c0), (1, c1)], 3, m)[0] == pytest.approx(12.0)  # c0 has ended
+
+
+def test_reference_ensemble_step_by_hand():
+    _ensemble_by_hand()
+
+
 CASES = [
+    (checks.check_ensemble_step, checks.reference_ensemble_step, _newest_first),
+    (checks.check_ensemble_step, checks.reference_ensemble_step, _keeps_ended_chunks),
     (checks.check_stage_rates, stage_rates, _zero_not_none),
     (checks.check_stage_rates, stage_rates, _cumulative_as_conditional),
     (checks.check_switch_steps, checks.reference_switch_steps, _every_step),

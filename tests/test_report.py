@@ -198,3 +198,20 @@ def test_wilson_exact_ends_and_plot_with_a_zero_rate_policy():
     assert [t.get_text() for t in ax.get_xticklabels()] == ["a", "b", "c", "overall"]
     import matplotlib.pyplot as plt
     plt.close("all")
+
+
+def test_table1_with_act_measured_has_one_act_paper_column():
+    from bikc_lite import report
+    from bikc_lite.aloha import task_spec
+
+    spec = task_spec("transfer_cube")
+    r = {"stage_names": list(spec.stage_names), "stage_rewards": list(spec.stage_rewards), "episodes": 4,
+         "max_reward_per_episode": [4, 4, 0, 2], "latency_ms": {"mean": 1.0},
+         "stage_success": {n: 0.5 for n in spec.stage_names}, "stage_success_cumulative": {n: 0.5 for n in spec.stage_names},
+         "overall_success": 0.5}
+    md = report.table1_markdown({"transfer_cube": {"act": r, "bikc": r}}, kinds=("act", "bikc"))
+    head = md.splitlines()[0]
+    assert head.count("ACT (paper)") == 1 and "ACT (ours)" in head
+    overall = next(line for line in md.splitlines() if "overall" in line)
+    assert "| 75 |" in overall  # the paper's ACT: 0.97 * 0.90 * 0.86 = 75%
+    assert report.table1_markdown({"transfer_cube": {"bikc": r}}, kinds=("bikc",)).splitlines()[0].count("ACT") == 1

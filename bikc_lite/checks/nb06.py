@@ -6,6 +6,8 @@
 - :func:`check_switch_steps`: BiKC's online keypose rule replayed on a recorded joint
   trajectory (reference: :func:`reference_switch_steps`, the rule of
   :meth:`bikc_lite.policies.Policy.predict_action_chunk`).
+- :func:`check_ensemble_step`: ACT's temporal ensembling of the chunks that cover one step
+  (reference: :func:`reference_ensemble_step`, the rule of :meth:`bikc_lite.policies.Policy.select_action`).
 """
 
 from __future__ import annotations
@@ -16,7 +18,8 @@ import numpy as np
 
 from .core import run_check
 
-__all__ = ["check_stage_rates", "check_switch_steps", "reference_switch_steps"]
+__all__ = ["check_ensemble_step", "check_stage_rates", "check_switch_steps", "reference_ensemble_step",
+           "reference_switch_steps"]
 
 
 def check_stage_rates(fn: Callable, **kw) -> Callable:
@@ -85,3 +88,35 @@ def check_switch_steps(fn: Callable, **kw) -> Callable:
         ((exact, k[1:3], 0.25, 8), {}),
     ]
     return run_check("switch_steps", fn, reference_switch_steps, cases, **kw)
+
+
+def reference_ensemble_step(chunks: Sequence[tuple[int, np.ndarray]], t: int, m: float) -> np.ndarray:
+    """ACT's action at step ``t`` from ``chunks`` = [(start step s, chunk (k, D)), ...], oldest first.
+
+    Every chunk with s <= t < s + k predicts ``chunk[t - s]`` for step t; those predictions,
+    oldest first, are averaged with weights w_i = exp(-m i) (i = 0 the oldest), normalized.
+    """
+    from ..policies.act import ensemble_actions
+
+    preds = [np.asarray(c)[t - s] for s, c in chunks if s <= t < s + len(c)]
+    if not preds:
+        raise ValueError(f"no chunk covers step {t}")
+    return ensemble_actions(np.stack(preds), m)
+
+
+def check_ensemble_step(fn: Callable, **kw) -> Callable:
+    """Exercise: ``ensemble_step(chunks, t, m) -> (D,)`` (see :func:`reference_ensemble_step`)."""
+    rng = np.random.default_rng(14)
+    k = 5
+    every = [(s, rng.normal(size=(k, 3))) for s in range(8)]       # a chunk every step, as ACT queries
+    sparse = [(0, rng.normal(size=(k, 2))), (3, rng.normal(size=(k, 2))), (6, rng.normal(size=(k, 2)))]
+    cases = [
+        ((every[:1], 0, 0.01), {}),            # one chunk: its own prediction
+        ((every[:4], 3, 0.01), {}),            # four chunks cover step 3
+        ((every, 7, 0.01), {}),                # only the last k chunks still cover step 7
+        ((every, 7, 0.0), {}),                 # m = 0: the plain mean
+        ((every, 7, 2.0), {}),                 # large m: the oldest dominates
+        ((sparse, 4, 0.01), {}),               # chunk 0 covers steps 0..4 and chunk 3 steps 3..7
+        ((sparse, 6, 0.5), {}),                # chunk 0 has ended: chunks 3 and 6
+    ]
+    return run_check("ensemble_step", fn, reference_ensemble_step, cases, atol=1e-9, rtol=1e-7, **kw)
