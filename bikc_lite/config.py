@@ -307,6 +307,8 @@ def _lesson() -> Preset:
     return Preset(
         name="lesson",
         consistency=ConsistencyConfig(s0=10, s1=10, sigma_max=10.0),
+        # the toys at a classroom budget: width 128, batch 256, 4000 steps each (one-step CT still covers 8/8 modes)
+        toy=ToyConfig(hidden=128, batch_size=256, ct_steps=4000, ddpm_steps=4000, timing_repeats=5),
         policy=PolicyConfig(down_dims=(32, 64, 128), noise_emb_dim=64, keypose_hidden=128, keypose_emb_dim=64,
                             state_feat_dim=64, image_feat_dim=64, resnet_widths=(16, 32, 64, 128),
                             image_size=(96, 128), predictor_dim=128, predictor_heads=4, predictor_layers=2,
