@@ -90,6 +90,8 @@ class Rollout:
     """Video frames (H, W, 3) when recorded."""
     object_poses: np.ndarray | None = None
     """(T, D) object poses observed at each step (xyz + quat wxyz per object)."""
+    realtime: dict | None = None
+    """Real-time execution only (:class:`bikc_lite.realtime.RealTimePolicy`): delays per request, idle steps, dropped actions."""
 
     @property
     def max_reward(self) -> int:
@@ -132,8 +134,9 @@ def rollout(policy, task, seed: int, steps: int, *, record: bool = False, camera
         mark = "SUCCESS" if best >= task.stage_rewards[-1] else "fail"
         frames = list(label_frames(np.stack(frames), f"seed {seed}: {mark} (max reward {best})"
                                    + ("  ghost = target keypose" if ghost is not None else "")))
+    stats = policy.episode_stats() if hasattr(policy, "episode_stats") else None
     return Rollout(seed, rewards, list(getattr(policy, "latencies_ms", [])), duration, np.asarray(qpos),
-                   events, frames, np.asarray(poses))
+                   events, frames, np.asarray(poses), stats)
 
 
 def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfig.seed, *,
@@ -185,6 +188,14 @@ def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfi
         "mujoco_version": versions()["mujoco"], "torch_version": versions()["torch"],
         "device": getattr(policy, "device", "cpu"),
     }
+    if rollouts[0].realtime is not None:
+        delays = [d for r in rollouts for d in r.realtime["delays"]]
+        report["realtime"] = {
+            "latency_ms": "measured" if policy.latency_ms is None else policy.latency_ms, "lead": policy.lead,
+            "delay_steps": {"mean": float(np.mean(delays)) if delays else None, "max": max(delays, default=None)},
+            "idle_steps_per_episode": float(np.mean([r.realtime["idle_steps"] for r in rollouts])),
+            "dropped_actions_per_episode": float(np.mean([r.realtime["dropped_actions"] for r in rollouts])),
+            "delays_per_episode": [r.realtime["delays"] for r in rollouts]}
     return report, rollouts
 
 
@@ -225,6 +236,12 @@ def add_arguments(p) -> None:
     p.add_argument("--no-ensemble", action="store_true",
                    help="ACT: execute each chunk open-loop, one query every k steps (default: the checkpoint "
                         "preset's eval.temporal_ensemble, a query every step)")
+    p.add_argument("--realtime", action="store_true",
+                   help="the world does not wait: inference time costs control steps (bikc_lite/realtime.py)")
+    p.add_argument("--latency", default="measured", metavar="measured|paper|MS",
+                   help="with --realtime: each call's measured time, the paper's GPU latency of this policy "
+                        "(BiKC 26, CP 23, DP 114, ACT 26 ms), or a fixed number of ms")
+    p.add_argument("--lead", type=int, default=0, help="with --realtime: request each chunk this many steps early")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an existing --json file and existing videos of the same seeds")
     p.add_argument("--no-progress", action="store_true")
@@ -287,6 +304,22 @@ def main(args) -> int:
         policy.action_smoothing = args.action_smoothing
     if args.no_ensemble:
         policy.temporal_ensemble = False
+    if args.realtime:
+        from .realtime import PAPER_LATENCY_MS, RealTimePolicy
+
+        lat = args.latency
+        if lat == "measured":
+            ms = None
+        elif lat == "paper":
+            ms = PAPER_LATENCY_MS[policy.kind]
+        else:
+            try:
+                ms = float(lat)
+            except ValueError:
+                raise ValueError(f"--latency must be 'measured', 'paper' or a number of ms, got {lat!r}") from None
+        policy = RealTimePolicy(policy, latency_ms=ms, lead=args.lead)
+    elif args.latency != "measured" or args.lead:
+        raise ValueError("--latency and --lead only apply with --realtime")
     episodes = ec.episodes if args.episodes is None else args.episodes
     seed = ec.seed if args.seed is None else args.seed
     if episodes < 1:

@@ -1,0 +1,104 @@
+"""Real-time execution: the delay bookkeeping by hand on a known sequence of chunks, and eval --realtime."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from bikc_lite.__main__ import main as cli
+from bikc_lite.config import get_preset
+from bikc_lite.normalizer import Normalizer
+from bikc_lite.policies import Policy
+from bikc_lite.policies.encoders import obs_spec
+from bikc_lite.realtime import RealTimePolicy, delay_steps
+from bikc_lite.sim import make_task
+from bikc_lite.sim.demos import ensure_demos
+from bikc_lite.train import train_policy
+
+
+class _Numbered(torch.nn.Module):
+    """A stand-in generator: the n-th chunk (n = 0, 1, ...) holds 100 n + i at index i (every joint)."""
+
+    uses_keypose = False
+
+    def __init__(self, spec, horizon):
+        super().__init__()
+        self.spec, self.horizon, self.calls = spec, horizon, 0
+        self.w = torch.nn.Parameter(torch.zeros(1))
+
+    def sample(self, obs, target_keypose=None, *, rng=None, steps=None):
+        n = self.calls
+        self.calls += 1
+        return (100.0 * n + torch.arange(self.horizon, dtype=torch.float32))[None, :, None].expand(1, -1, 14) / 1000
+
+
+def _policy():
+    preset = get_preset("smoke")
+    spec = obs_spec("transfer_cube", "state", preset.policy)
+    ident = {"min": -np.ones(14), "max": np.ones(14)}
+    norm = Normalizer({"action": ident, "qpos": ident,
+                       "object_poses": {"min": -np.ones(spec.state_dim - 14), "max": np.ones(spec.state_dim - 14)}})
+    return Policy("cp", "transfer_cube", "state", preset, _Numbered(spec, preset.policy.horizon), norm, action_smoothing=1)
+
+
+HOLD = "hold"
+
+
+def _run(latency_ms, lead, steps):
+    rt = RealTimePolicy(_policy(), latency_ms=latency_ms, lead=lead)
+    obs = make_task("transfer_cube").reset(5)
+    q0 = np.asarray(obs["qpos"])
+    out = []
+    for _ in range(steps):
+        a = rt.select_action(obs)
+        out.append(HOLD if np.allclose(a, q0) else int(round(a[0] * 1000)))
+    return out, rt
+
+
+def test_zero_latency_is_the_paused_schedule():
+    out, rt = _run(0.0, 0, 20)  # H = 16, H_a = 8: chunks 0, 1, 2 each run their first 8 actions
+    assert out == list(range(8)) + list(range(100, 108)) + [200, 201, 202, 203]
+    assert rt.idle_steps == 0 and rt.delays == [0, 0, 0]
+
+
+def test_a_delay_drops_the_past_and_holds_until_the_first_chunk():
+    # 50 ms at 50 Hz: d = 2. Requests at 0, 8, 16; chunk n arrives at 8 n + 2 and starts at its index 2.
+    out, rt = _run(50.0, 0, 20)
+    by_hand = [HOLD, HOLD] + list(range(2, 10)) + list(range(102, 110)) + [202, 203]
+    assert out == by_hand
+    assert rt.delays == [2, 2, 2] and rt.idle_steps == 2 and rt.dropped == 6
+
+
+def test_lead_requests_earlier_so_a_slow_chunk_still_overlaps():
+    # d = 5 (100 ms), lead 3: requests every 8 - 3 = 5 steps, at 0, 5, 10, 15; chunk n arrives at 5 n + 5
+    out, rt = _run(100.0, 3, 20)
+    by_hand = [HOLD] * 5 + [5, 6, 7, 8, 9] + [105, 106, 107, 108, 109] + [205, 206, 207, 208, 209]
+    assert out == by_hand and rt.delays == [5, 5, 5, 5]
+
+
+def test_a_chunk_that_runs_out_holds_its_last_action():
+    # d = 20 (400 ms): chunk 0 arrives at 20, past the 16 actions it holds -> hold until chunk 1 (requested at 20)
+    out, rt = _run(400.0, 0, 24)
+    assert out[:20] == [HOLD] * 20 and rt.idle_steps >= 20
+
+
+def test_delay_steps_and_bad_settings():
+    assert [delay_steps(x) for x in (0, 19.9, 20, 26, 114)] == [0, 0, 1, 1, 5]
+    with pytest.raises(ValueError, match="latency"):
+        delay_steps(-1)
+    with pytest.raises(ValueError, match="lead"):
+        RealTimePolicy(_policy(), latency_ms=10, lead=8)
+
+
+def test_eval_realtime_reports_delays(tmp_path, capsys):
+    demos = ensure_demos("transfer_cube", 2, 31, tmp_path / "demos", progress=False)[0].parent
+    train_policy("transfer_cube", "cp", demos, tmp_path / "cp", progress=False)
+    js = tmp_path / "rt.json"
+    assert cli(["eval", "--task", "transfer_cube", "--checkpoint", str(tmp_path / "cp"), "--episodes", "1",
+                "--steps", "20", "--json", str(js), "--no-progress", "--realtime", "--latency", "paper"]) == 0
+    rt = json.loads(js.read_text())["realtime"]
+    assert rt["latency_ms"] == 23.0 and rt["delay_steps"]["max"] == 1 and rt["delays_per_episode"] == [[1, 1, 1]]
+    assert cli(["eval", "--task", "transfer_cube", "--checkpoint", str(tmp_path / "cp"), "--episodes", "1",
+                "--json", str(js), "--overwrite", "--lead", "2"]) == 2
+    assert "--realtime" in capsys.readouterr().err
