@@ -104,6 +104,8 @@ def add_arguments(p) -> None:
     p.add_argument("--epsilon", type=float, default=None, help="BiKC switching threshold (default: the checkpoint's)")
     p.add_argument("--action-smoothing", type=int, default=None, metavar="W",
                    help="moving-average window applied to each chunk before execution (default: the checkpoint's)")
+    p.add_argument("--keypose-joints", default=None, choices=("all", "arms"),
+                   help="BiKC's arrival test on all 14 joints or the 12 arm joints (default: the checkpoint's)")
     p.add_argument("--json", default=None, help="also write the outcomes and counts here")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
     p.add_argument("--no-progress", action="store_true")
@@ -126,6 +128,8 @@ def main(args) -> int:
         policy.keypose_threshold = float(args.epsilon)
     if args.action_smoothing is not None:
         policy.action_smoothing = check_smoothing(args.action_smoothing)
+    if args.keypose_joints is not None:
+        policy.keypose_joints = args.keypose_joints
     report, rollouts = evaluate_policy(policy, args.task, int(count), int(first), progress=not args.no_progress)
     outcomes = [classify(r, args.task) for r in rollouts]
     tax = taxonomy(outcomes)
@@ -139,6 +143,7 @@ def main(args) -> int:
         write_json_or_print(out, {"task": args.task, "checkpoint": str(Path(args.checkpoint).resolve()),
                                   "seeds": [int(first), int(count)], "keypose_threshold": policy.keypose_threshold,
                                   "action_smoothing": policy.action_smoothing,
+                                  "keypose_joints": policy.keypose_joints,
                                   "stage_names": list(spec.stage_names), "stage_success": report["stage_success"],
                                   "overall_success": report["overall_success"], "taxonomy": tax,
                                   "outcomes": outcomes})

@@ -233,6 +233,9 @@ def add_arguments(p) -> None:
     p.add_argument("--action-smoothing", type=int, default=None, metavar="W",
                    help="moving-average window applied to each chunk before execution, odd, 1 = off "
                         "(default: the checkpoint preset's eval.action_smoothing)")
+    p.add_argument("--keypose-joints", default=None, choices=("all", "arms"),
+                   help="BiKC's arrival test on all 14 joints (the paper) or the 12 arm joints "
+                        "(default: the checkpoint preset's eval.keypose_joints)")
     p.add_argument("--no-ensemble", action="store_true",
                    help="ACT: execute each chunk open-loop, one query every k steps (default: the checkpoint "
                         "preset's eval.temporal_ensemble, a query every step)")
@@ -304,6 +307,8 @@ def main(args) -> int:
         policy.action_smoothing = args.action_smoothing
     if args.no_ensemble:
         policy.temporal_ensemble = False
+    if args.keypose_joints is not None:
+        policy.keypose_joints = args.keypose_joints
     if args.realtime:
         from .realtime import PAPER_LATENCY_MS, RealTimePolicy
 
@@ -348,7 +353,7 @@ def main(args) -> int:
                                        videos=args.videos, progress=not args.no_progress)
     report = {"task": report.pop("task"), "policy": policy.kind, "checkpoint": str(Path(args.checkpoint).resolve()),
               **report, "keypose_threshold": policy.keypose_threshold, "action_smoothing": policy.action_smoothing,
-              "temporal_ensemble": policy.ensembling}
+              "temporal_ensemble": policy.ensembling, "keypose_joints": policy.keypose_joints}
     recorded = [(vdir / f"rollout_seed{r.seed}.mp4", r.frames) for r in rollouts if r.frames]
     if args.videos:
         report["videos"] = [str(path) for path, _ in recorded]

@@ -242,3 +242,29 @@ def test_a_smoothing_policy_executes_the_smoothed_chunk():
     np.testing.assert_allclose(smooth.predict_action_chunk(obs), smooth_chunk(chunk, 5))
     assert not np.allclose(smooth_chunk(chunk, 5), chunk)
     assert P.eval.action_smoothing == 1  # the paper's rule unless asked for
+
+
+def test_arrival_test_on_the_arms_ignores_the_grippers():
+    # a target that differs from q only in the two grippers: 'all' never arrives, 'arms' arrives at once
+    import torch
+
+    from bikc_lite.policies import check_keypose_joints
+
+    pol = build_policy("bikc", "transfer_cube", "state", _normalizer("transfer_cube"), P, "cpu")
+    q = np.zeros(14)
+    far_grippers = q.copy()
+    far_grippers[[6, 13]] = 1.0   # ||q - k|| = sqrt(2) over all joints, 0 over the arms
+    obs = {"qpos": q, "object_poses": np.zeros(7)}
+
+    class Fixed(torch.nn.Module):
+        def forward(self, o, last):
+            return torch.as_tensor(pol.normalizer.normalize("qpos", far_grippers), dtype=torch.float32)[None]
+
+    for joints, switches in (("all", 1), ("arms", 3)):
+        pol.predictor, pol.keypose_joints = Fixed(), joints
+        pol.reset()
+        for _ in range(3):
+            pol.predict_action_chunk(obs)
+        assert len(pol.keypose_events) == switches, joints
+    with pytest.raises(ValueError, match="all, arms"):
+        check_keypose_joints("wrists")

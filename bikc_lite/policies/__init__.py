@@ -12,7 +12,8 @@ from ..aloha import check_choice
 from .encoders import OBS_MODES, ObservationEncoder, ObsSpec, obs_keys_for, obs_spec, resize_images
 from .generator import TrajectoryGenerator, build_generator
 from .objectives import ConsistencyObjective, DiffusionObjective
-from .policy import (CHECKPOINT_FORMAT, KeyposeEvent, Policy, check_smoothing, default_device, load_policy,
+from .policy import (CHECKPOINT_FORMAT, KEYPOSE_JOINTS, KeyposeEvent, Policy, check_keypose_joints, check_smoothing,
+                     default_device, load_policy,
                      read_checkpoint_meta, smooth_chunk)
 from .predictor import DecoderLayer, KeyposePredictor
 from .registry import KINDS, POLICY_KINDS, PolicyKind, build_networks, build_policy
@@ -20,6 +21,7 @@ from .registry import KINDS, POLICY_KINDS, PolicyKind, build_networks, build_pol
 __all__ = [
     "CHECKPOINT_FORMAT", "KINDS", "OBS_MODES", "POLICY_KINDS", "ConsistencyObjective", "DecoderLayer",
     "DiffusionObjective", "KeyposeEvent", "KeyposePredictor", "ObsSpec", "ObservationEncoder", "Policy",
-    "PolicyKind", "TrajectoryGenerator", "build_generator", "build_networks", "build_policy", "check_choice", "check_smoothing", "default_device",
+    "PolicyKind", "TrajectoryGenerator", "build_generator", "build_networks", "build_policy", "check_choice",
+    "check_keypose_joints", "check_smoothing", "default_device", "KEYPOSE_JOINTS",
     "load_policy", "obs_keys_for", "obs_spec", "read_checkpoint_meta", "resize_images", "smooth_chunk",
 ]

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from .. import __version__
+from ..aloha import ARM_JOINTS
 from ..config import Preset, preset_from_dict
 from ..utils import atomic_path, versions, write_json
 from .act import ensemble_actions
@@ -66,6 +67,8 @@ class Policy:
     """epsilon of the online keypose update (raw joints); None: the preset's ``eval.keypose_threshold``."""
     action_smoothing: int | None = None
     """Moving-average window applied to each chunk before execution (1 = off); None: ``eval.action_smoothing``."""
+    keypose_joints: str | None = None
+    """Joints of the arrival test, 'all' or 'arms' (no grippers); None: ``eval.keypose_joints``."""
     temporal_ensemble: bool | None = None
     """For a generator with ``open_loop_steps`` (ACT): query every step and ensemble (True) or run each chunk open-loop; None: ``eval.temporal_ensemble``."""
 
@@ -77,6 +80,9 @@ class Policy:
         if self.action_smoothing is None:
             self.action_smoothing = self.preset.eval.action_smoothing
         check_smoothing(self.action_smoothing)
+        if self.keypose_joints is None:
+            self.keypose_joints = self.preset.eval.keypose_joints
+        check_keypose_joints(self.keypose_joints)
         if self.temporal_ensemble is None:
             self.temporal_ensemble = self.preset.eval.temporal_ensemble
         self.generator.to(self.device).eval()
@@ -153,7 +159,11 @@ class Policy:
                 self._predict_target(cur, np.inf)
             else:
                 # NOTE(bikc): epsilon 0.15 instead of the official 0.25..0.35: at 0.3 lesson policies switch before the grasp closes (sweep in README).
-                dev = float(np.linalg.norm(q - self.target_keypose))
+                diff = q - self.target_keypose
+                if self.keypose_joints == "arms":
+                    # NOTE(bikc): eval.keypose_joints = 'arms' tests arrival on the 12 arm joints only (the paper: all 14, grippers included).
+                    diff = diff[list(ARM_JOINTS)]
+                dev = float(np.linalg.norm(diff))
                 if dev < self.keypose_threshold:
                     self.last_keypose = self.target_keypose
                     self._predict_target(cur, dev)
@@ -220,6 +230,17 @@ class Policy:
             "obs": self.obs_mode, "preset": self.preset.to_dict(), "normalizer": self.normalizer.state_dict(),
             "train": self.train_info, "versions": versions()})
         return folder
+
+
+KEYPOSE_JOINTS = ("all", "arms")
+"""Joint sets of BiKC's arrival test (:attr:`Policy.keypose_joints`)."""
+
+
+def check_keypose_joints(value) -> str:
+    """A valid arrival-test joint set: 'all' (the paper) or 'arms' (grippers left out)."""
+    if value not in KEYPOSE_JOINTS:
+        raise ValueError(f"keypose joints must be one of {', '.join(KEYPOSE_JOINTS)}; got {value!r}")
+    return value
 
 
 def check_smoothing(window) -> int:
