@@ -201,7 +201,7 @@ def _join(items: Sequence[str]) -> str:
 
 
 def comparison_sentences(reports: Mapping[str, Mapping[str, Mapping]], kinds: Sequence[str] = ("dp", "cp", "bikc"),
-                         paper: Mapping = PAPER_TABLE1, latency_target: float = 5.0,
+                         paper: Mapping = PAPER_TABLE1, latency_reference: float = 114.0 / 26.0,
                          dp_label: str = "DP") -> list[str]:
     """Sentences on what matches the paper and what does not, generated from the measured numbers.
 
@@ -209,7 +209,8 @@ def comparison_sentences(reports: Mapping[str, Mapping[str, Mapping]], kinds: Se
     value inside our 95% Wilson interval) and which is above or below; the best method here
     and in the paper, and whether the intervals separate them; BiKC's weakest sub-stage here
     and in the paper; BiKC minus CP (the keypose's contribution) here and in the paper; and
-    the latency ratio DP / BiKC against ``latency_target`` (DP named ``dp_label``, e.g. 'DP-10').
+    the latency ratio DP / BiKC beside ``latency_reference``, the paper's ratio on its real robot's
+    computer (Table 2: DP 114 ms, BiKC 26 ms; DP named ``dp_label``, e.g. 'DP-10').
     """
     out = []
     for task, by_kind in reports.items():
@@ -275,10 +276,11 @@ def comparison_sentences(reports: Mapping[str, Mapping[str, Mapping]], kinds: Se
                        + ("; our two 95% intervals overlap." if overlap else "; our two 95% intervals do not overlap."))
         ratio = latency_ratio(by_kind)
         if ratio is not None:
-            met = "meets" if ratio >= latency_target else "misses"
+            side = "above" if ratio > latency_reference else "below"
             out.append(f"{title}: {dp_label}'s mean latency per chunk is {ratio:.1f}x BiKC's in the same run "
                        f"({by_kind['dp']['latency_ms']['mean']:.2f} vs {by_kind['bikc']['latency_ms']['mean']:.2f} ms), "
-                       f"which {met} the target of {latency_target:g}x; the paper does not measure latency in simulation.")
+                       f"{side} the {latency_reference:.1f}x of the paper's real-robot computer (its Table 2); "
+                       f"the paper does not measure latency in simulation.")
     return out
 
 

@@ -94,13 +94,13 @@ def test_sentences_follow_the_numbers():
                 (("bikc", 2.0), ("cp", 2.0), ("dp", 20.0))} for t in ("transfer_cube", "insertion")}
     text = "\n".join(report.comparison_sentences(same))
     assert "inside our 95% interval for DP, CP and BiKC" in text
-    assert "10.0x BiKC's" in text and "meets the target of 5x" in text
+    assert "10.0x BiKC's" in text and "above the 4.4x of the paper's real-robot computer" in text
     assert "'To insert'" in text and "the same stage" in text
     worse = {t: dict(v) for t, v in same.items()}
     worse["insertion"]["bikc"] = _report("insertion", [0] * n, 5.0)
     text = "\n".join(report.comparison_sentences(worse, dp_label="DP-10"))
     assert "below it for BiKC (0% vs 40%)" in text
-    assert "DP-10's mean latency per chunk is 4.0x BiKC's" in text and "misses" in text
+    assert "DP-10's mean latency per chunk is 4.0x BiKC's" in text and "below the 4.4x" in text
     assert "'To grasp' here (conditional 0%)" in text and "opposite sign" in text
     # a tie at the top is called a tie
     tie = {"transfer_cube": {k: _report("transfer_cube", [4, 0]) for k in ("dp", "cp", "bikc")}}
