@@ -154,7 +154,9 @@ def table1_markdown(reports: Mapping[str, Mapping[str, Mapping]], kinds: Sequenc
     """Table 1's layout as a Markdown table: per task and sub-stage, the paper's % and ours.
 
     Our sub-stage cells read ``conditional (cumulative)``; the overall row gives the rate and
-    its 95% Wilson interval; the last row the mean latency per chunk in ms.
+    its 95% Wilson interval, and the paper's overall under both readings of its table: the
+    product of the stage rates (conditional) and, in brackets, the last stage's rate
+    (cumulative); the last row the mean latency per chunk in ms.
     """
     rows = table1_rows(reports, kinds, paper)
     only = _paper_only(kinds)  # ACT's paper column alone when ACT was not measured here
@@ -172,12 +174,19 @@ def table1_markdown(reports: Mapping[str, Mapping[str, Mapping]], kinds: Sequenc
             cells = ["–"] * len(only) + sum([["–", "–" if r["ours"].get(k) is None else f"{r['ours'][k]:.2f}"]
                                                for k in kinds], [])
         elif r["row"] == "overall":
-            label = "**overall** (product)"
-            cells = [_pct(r["paper"].get(m)) for m in only]
+            # the paper does not say whether its stage rates are conditional: its overall is the
+            # product under that reading, and its last stage's rate if they are cumulative
+            label = "**overall**: paper as product (as cumulative)"
+            last = {m: v[-1] / 100 for m, v in paper.get(r["task"], {}).items()}
+
+            def both(m):
+                return f"{_pct(r['paper'].get(m))} ({_pct(last.get(m))})" if m in last else "–"
+
+            cells = [both(m) for m in only]
             for k, m in zip(kinds, cols[len(only):]):
                 o = r["ours"].get(k)
                 ours = "–" if o is None else f"**{_pct(o[0])}** [{_pct(o[1])}, {_pct(o[2])}]"
-                cells += [_pct(r["paper"].get(m)), ours]
+                cells += [both(m), ours]
         else:
             label = r["row"]
             cells = [_pct(r["paper"].get(m)) for m in only]

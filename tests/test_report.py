@@ -213,5 +213,5 @@ def test_table1_with_act_measured_has_one_act_paper_column():
     head = md.splitlines()[0]
     assert head.count("ACT (paper)") == 1 and "ACT (ours)" in head
     overall = next(line for line in md.splitlines() if "overall" in line)
-    assert "| 75 |" in overall  # the paper's ACT: 0.97 * 0.90 * 0.86 = 75%
+    assert "| 75 (86) |" in overall  # the paper's ACT: 0.97 * 0.90 * 0.86 = 75%, or 86% read as cumulative
     assert report.table1_markdown({"transfer_cube": {"bikc": r}}, kinds=("bikc",)).splitlines()[0].count("ACT") == 1
