@@ -386,3 +386,45 @@ def plot_table1(reports: Mapping[str, Mapping[str, Mapping]], kinds: Sequence[st
         ax.legend(fontsize=7, loc="lower left")
     fig.tight_layout()
     return fig
+
+
+# --------------------------------------------------------------------------- where episodes end
+
+def max_reward_histogram(report: Mapping, levels: int = 5) -> np.ndarray:
+    """Episodes per maximum staged reward 0..levels-1, ``(levels,)`` ints, from one evaluation report."""
+    return np.bincount(np.asarray(report["max_reward_per_episode"], dtype=int), minlength=levels)[:levels]
+
+
+def stuck_counts(rollouts: Sequence, success_reward: int) -> dict[int, dict[str, int]]:
+    """BiKC's episodes by the target in force when they ended: ``{j: {"success": n, "fail": m}}``.
+
+    ``j`` is the number of targets taken (``len(rollout.targets)``): an episode that ends on
+    target j never reached it (or, on the last keypose, kept predicting it); j = 1 means it never
+    left the first target.
+    """
+    out: dict[int, dict[str, int]] = {}
+    for r in rollouts:
+        j = len(r.targets)
+        key = "success" if r.max_reward >= success_reward else "fail"
+        out.setdefault(j, {"success": 0, "fail": 0})[key] += 1
+    return dict(sorted(out.items()))
+
+
+def plot_max_rewards(reports: Mapping[str, Mapping[str, Mapping]], kinds: Sequence[str] = ("dp", "cp", "bikc")):
+    """Per task, the episodes of each policy at each maximum reward 0..4 (grouped bars); returns the figure."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(reports), figsize=(6.2 * len(reports), 3.0), squeeze=False)
+    width = 0.8 / len(kinds)
+    for ax, (task, by_kind) in zip(axes[0], reports.items()):
+        x = np.arange(5)
+        for i, k in enumerate(kinds):
+            if k in by_kind:
+                ax.bar(x + (i - (len(kinds) - 1) / 2) * width, max_reward_histogram(by_kind[k]), width,
+                       label=PAPER_NAMES.get(k, k))
+        ax.set_xticks(x, [str(v) for v in x])
+        ax.set(xlabel="maximum staged reward of the episode", ylabel="episodes",
+               title=f"{TASK_TITLES.get(task, task)}: where episodes end")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig

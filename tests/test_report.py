@@ -215,3 +215,15 @@ def test_table1_with_act_measured_has_one_act_paper_column():
     overall = next(line for line in md.splitlines() if "overall" in line)
     assert "| 75 (86) |" in overall  # the paper's ACT: 0.97 * 0.90 * 0.86 = 75%, or 86% read as cumulative
     assert report.table1_markdown({"transfer_cube": {"bikc": r}}, kinds=("bikc",)).splitlines()[0].count("ACT") == 1
+
+
+def test_where_episodes_end_by_hand():
+    from types import SimpleNamespace
+
+    from bikc_lite import report
+
+    assert report.max_reward_histogram({"max_reward_per_episode": [0, 4, 4, 2, 0, 0]}).tolist() == [3, 0, 1, 0, 2]
+    rolls = [SimpleNamespace(targets=[1], max_reward=2), SimpleNamespace(targets=[1], max_reward=0),
+             SimpleNamespace(targets=[1, 2, 3], max_reward=4), SimpleNamespace(targets=[1, 2], max_reward=4)]
+    assert report.stuck_counts(rolls, 4) == {1: {"success": 0, "fail": 2}, 2: {"success": 1, "fail": 0},
+                                             3: {"success": 1, "fail": 0}}
