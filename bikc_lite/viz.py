@@ -69,12 +69,19 @@ def _font(size: int):
 
 
 def label_frames(frames, text: str, *, height: int = 18) -> np.ndarray:
-    """Put a dark strip with ``text`` above every frame: ``(T, H, W, 3)`` -> ``(T, H + height, W, 3)``."""
+    """Put a dark strip with ``text`` above every frame: ``(T, H, W, 3)`` -> ``(T, H + height, W, 3)``.
+
+    The font shrinks (down to 6 px) until the text fits the frame's width.
+    """
     from PIL import Image, ImageDraw
 
     f = _check_frames(frames)
     strip = Image.new("RGB", (f.shape[2], height), (30, 30, 30))
-    ImageDraw.Draw(strip).text((4, 2), str(text), fill=(240, 240, 240), font=_font(max(8, height - 6)))
+    draw = ImageDraw.Draw(strip)
+    size = max(8, height - 6)
+    while size > 6 and draw.textlength(str(text), font=_font(size)) > f.shape[2] - 8:
+        size -= 1
+    draw.text((4, 2), str(text), fill=(240, 240, 240), font=_font(size))
     s = np.broadcast_to(np.asarray(strip)[None], (len(f), height, f.shape[2], 3))
     return np.concatenate([s, f], axis=1)
 

@@ -142,3 +142,15 @@ def test_plots_and_slider_build():
     plt.close("all")
     w = viz.frame_slider(_video(t=5))
     assert w.children[0].children[1].max == 4
+
+
+def test_a_long_label_shrinks_to_fit_the_tile():
+    import numpy as np
+
+    from bikc_lite.viz import label_frames
+
+    frames = np.zeros((1, 10, 320, 3), np.uint8)
+    text = "seed 1000: SUCCESS (max reward 4)  ghost = target keypose"
+    strip = label_frames(frames, text)[0, :18]
+    lit = np.where((strip > 128).any(axis=(0, 2)))[0]   # columns with text pixels
+    assert lit.size and lit.max() < 320 - 2               # the text ends inside the tile
