@@ -38,7 +38,7 @@ MANIFEST_NAME = "MANIFEST.json"
 FILES = ("policy.pt", "policy.json", "train.json", "eval.json")
 """The files of one shipped policy, all hashed in the manifest."""
 FORMAT = 1
-MAX_TOTAL_BYTES = 40 * 2**20
+MAX_TOTAL_BYTES = 40_000_000
 """The shipped weights and reports together stay under 40 MB."""
 
 
@@ -152,7 +152,7 @@ def verify(root: Path | None = None) -> list[str]:
                 problems.append(f"{pt.parent} holds a policy that the manifest does not list")
         total = sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
         if total > MAX_TOTAL_BYTES:
-            problems.append(f"{root} holds {total / 2**20:.1f} MB, more than {MAX_TOTAL_BYTES / 2**20:.0f} MB")
+            problems.append(f"{root} holds {total / 1e6:.1f} MB, more than {MAX_TOTAL_BYTES / 1e6:.0f} MB")
     return problems
 
 
