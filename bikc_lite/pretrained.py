@@ -281,12 +281,13 @@ def reproduce(task: str, kind: str, out: Path, *, root: Path | None = None, demo
     """Run the manifest's command for one shipped policy into ``out``, generating its demos first.
 
     The demos are regenerated with the entry's ``demos`` command (into ``out/demos`` unless
-    ``demos`` is given) and compared with the recorded sha256. Returns the train command's exit status.
+    ``demos`` is given) and compared with the recorded sha256; the policy is trained into
+    ``out/policy``. Returns the train command's exit status.
     """
     e = entry(task, kind, root)
     out = Path(out)
-    if (out / "policy.pt").exists():
-        raise FileExistsError(f"{out} already holds a trained policy; choose another --out")
+    if (out / "policy" / "policy.pt").exists():
+        raise FileExistsError(f"{out} already holds a trained policy ({out / 'policy'}); choose another --out")
     demos = Path(demos) if demos is not None else out / "demos"
     if not any(demos.glob("*.hdf5")):
         cmd = shlex.split(e["demos"]["command"].format(demos=demos))

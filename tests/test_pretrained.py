@@ -122,3 +122,22 @@ def test_verify_command_fails_on_a_damaged_manifest(tmp_path, monkeypatch, capsy
     monkeypatch.setattr(pretrained, "ROOT", tmp_path)
     assert cli(["pretrained", "verify"]) == 2
     assert "not valid JSON" in capsys.readouterr().err
+
+
+def test_reproduce_retrains_the_shipped_policy_from_its_manifest(smoke_run, tmp_path, monkeypatch, capsys):
+    root = tmp_path / "pretrained"
+    e = pretrained.add(smoke_run / "run", machine="test", root=root, episodes=1, second_seed=None)
+    monkeypatch.setattr(pretrained, "ROOT", root)
+    monkeypatch.setenv("OMP_NUM_THREADS", str(torch.get_num_threads()))  # the same float sums as the original
+    out = tmp_path / "again"
+    assert cli(["pretrained", "reproduce", "--task", "transfer_cube", "--policy", "cp", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "differ" not in text  # the regenerated demos are byte-identical to the recorded ones
+    assert file_digests(sorted((out / "demos").glob("*.hdf5"))) == e["demos"]["sha256"]
+    a = torch.load(root / "transfer_cube" / "cp" / "policy.pt", weights_only=True)["generator"]
+    b = torch.load(out / "policy" / "policy.pt", weights_only=True)["generator"]
+    assert a.keys() == b.keys()
+    worst = max(float((a[k].float() - b[k].float()).abs().max()) for k in a)
+    assert worst < 1e-5, worst
+    with pytest.raises(FileExistsError, match="already holds"):
+        pretrained.reproduce("transfer_cube", "cp", out, root=root)
