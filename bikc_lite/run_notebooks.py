@@ -23,9 +23,9 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def notebook_paths(folder: Path | None = None) -> list[Path]:
-    """The lesson notebooks in order (``NN_name.ipynb``)."""
+    """The lesson notebooks in order (``NN_name.ipynb``, ``NNb_name.ipynb`` after NN)."""
     folder = folder or REPO / "notebooks"
-    paths = sorted(p for p in folder.glob("[0-9][0-9]_*.ipynb"))
+    paths = sorted(p for p in folder.glob("[0-9][0-9]*_*.ipynb"))
     if not paths:
         raise FileNotFoundError(f"no notebooks named NN_*.ipynb in {folder}")
     return paths
