@@ -155,3 +155,22 @@ def test_act_trains_saves_loads_and_evaluates(tmp_path, capsys):
     rep = json.loads(js.read_text())
     k = pol.preset.act.chunk_size
     assert rep["temporal_ensemble"] is False and rep["chunks_per_episode"] == -(-12 // k)
+
+
+def test_act_in_the_image_mode_trains_a_step_and_acts():
+    # image tokens: ResNet cells with 2-D sine positions, no learned state-token positions
+    torch.manual_seed(2)
+    preset = get_preset("smoke")
+    spec = obs_spec("insertion", "image", preset.policy)
+    model = ACTModel(spec, preset.policy, preset.act)
+    h, w = preset.policy.image_size
+    k = preset.act.chunk_size
+    batch = {"obs": {"qpos": torch.rand(3, 2, 14), spec.image_key: torch.rand(3, 2, 3, h, w)},
+             "action": torch.rand(3, k, 14) * 2 - 1, "action_is_pad": torch.zeros(3, k, dtype=torch.bool)}
+    loss, info = model.loss(batch)
+    loss.backward()
+    assert torch.isfinite(loss) and info["kl"] >= 0
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.trunk.parameters())
+    out = model.eval().sample(batch["obs"])
+    assert out.shape == (3, k, 14) and out.abs().max() <= 1
+    assert model.token_pos.shape[1] == 2
