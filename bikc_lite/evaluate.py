@@ -199,6 +199,15 @@ def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfi
     return report, rollouts
 
 
+def json_report(report: dict, policy, checkpoint: str) -> dict:
+    """The ``eval --json`` schema: :func:`evaluate_policy`'s report with the policy kind, the
+    checkpoint and the evaluation settings the policy ran with."""
+    report = dict(report)
+    return {"task": report.pop("task"), "policy": policy.kind, "checkpoint": checkpoint, **report,
+            "keypose_threshold": policy.keypose_threshold, "action_smoothing": policy.action_smoothing,
+            "temporal_ensemble": policy.ensembling, "keypose_joints": policy.keypose_joints}
+
+
 def _stats(x: list[float]) -> dict:
     if not x:
         return {"mean": None, "p50": None, "p95": None}
@@ -351,9 +360,7 @@ def main(args) -> int:
 
     report, rollouts = evaluate_policy(policy, args.task, episodes, seed, steps=steps,
                                        videos=args.videos, progress=not args.no_progress)
-    report = {"task": report.pop("task"), "policy": policy.kind, "checkpoint": str(Path(args.checkpoint).resolve()),
-              **report, "keypose_threshold": policy.keypose_threshold, "action_smoothing": policy.action_smoothing,
-              "temporal_ensemble": policy.ensembling, "keypose_joints": policy.keypose_joints}
+    report = json_report(report, policy, str(Path(args.checkpoint).resolve()))
     recorded = [(vdir / f"rollout_seed{r.seed}.mp4", r.frames) for r in rollouts if r.frames]
     if args.videos:
         report["videos"] = [str(path) for path, _ in recorded]

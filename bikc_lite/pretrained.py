@@ -198,7 +198,7 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
     preset's evaluation settings, and writes the entry into the manifest. Returns the entry.
     """
     from .config import get_preset, preset_from_dict
-    from .evaluate import evaluate_policy, rollout_steps
+    from .evaluate import evaluate_policy, json_report, rollout_steps
     from .policies import load_policy, read_checkpoint_meta
 
     run, root = Path(run), Path(root or ROOT)
@@ -238,10 +238,7 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
     results = {}
     for s in [seed] + ([second_seed] if second_seed is not None else []):
         r, _ = evaluate_policy(policy, task, episodes, s, steps=steps, progress=progress)
-        r = {"task": r.pop("task"), "policy": kind, "checkpoint": f"data/pretrained/{task}/{kind}", **r,
-             "keypose_threshold": policy.keypose_threshold, "action_smoothing": policy.action_smoothing,
-             "temporal_ensemble": policy.ensembling}
-        results[s] = r
+        results[s] = json_report(r, policy, f"data/pretrained/{task}/{kind}")
     write_json(folder / "eval.json", results[seed])
     first = results[seed]
     e = {

@@ -52,6 +52,12 @@ def _matches(folder: Path, task: str, kind: str, obs_mode: str, preset: Preset) 
     return same_settings and (meta.get("task"), meta.get("kind"), meta.get("obs")) == (task, kind, obs_mode)
 
 
+def _train_report(folder: Path, policy) -> dict:
+    """``folder/train.json``, or the training info the checkpoint itself stores when it is missing."""
+    path = Path(folder) / "train.json"
+    return json.loads(path.read_text()) if path.is_file() else dict(policy.train_info)
+
+
 def load_or_train(task: str, kind: str, demos, preset: Preset | None = None, *, obs_mode: str = "state",
                   seed: int = 0, progress: bool = False):
     """A trained policy of ``kind`` for ``task``: loaded when a matching checkpoint exists, else trained.
@@ -77,9 +83,7 @@ def load_or_train(task: str, kind: str, demos, preset: Preset | None = None, *, 
             policy = load_policy(folder, task=task, obs_mode=obs_mode, kind=kind, device="cpu")
             policy.keypose_threshold = preset.eval.keypose_threshold  # this preset's evaluation rule
             policy.action_smoothing = preset.eval.action_smoothing
-            report_path = folder / "train.json"
-            report = json.loads(report_path.read_text()) if report_path.is_file() else dict(policy.train_info)
-            return policy, report, f"loaded {kind} ({preset.name} preset) from {folder}"
+            return policy, _train_report(folder, policy), f"loaded {kind} ({preset.name} preset) from {folder}"
     # never write into a folder that holds anything (another preset's policy, or a run in progress)
     out = main if not main.exists() or not any(main.iterdir()) else alt
     print(f"no {preset.name} checkpoint of {kind} for {task} in {main}: training one "
@@ -133,7 +137,7 @@ def get_policy(task: str, kind: str, demos, preset: Preset | None = None, *, sou
                              f"use source='train' for {obs_mode!r}")
         policy, e = pretrained.load(task, kind, device="cpu")  # the lessons' batches are CPU tensors
         folder = pretrained.policy_dir(task, kind)
-        report = json.loads((folder / "train.json").read_text())
+        report = _train_report(folder, policy)
         r = e["results"]
         return policy, report, (f"loaded the shipped {kind} ({e['preset']} preset, {e['steps']['generator']} generator "
                                 f"steps, {100 * r['overall_success']:.0f}% on seeds {r['seed']}.."
@@ -147,9 +151,7 @@ def get_policy(task: str, kind: str, demos, preset: Preset | None = None, *, sou
             raise FileNotFoundError(f"policy source {source!r}: neither {folder} nor {root} holds a checkpoint "
                                     f"(expected 'pretrained', 'train' or a folder with <task>/<policy>/policy.json)")
     policy = load_policy(folder, task=task, kind=kind, obs_mode=obs_mode, device="cpu")
-    report_path = folder / "train.json"
-    report = json.loads(report_path.read_text()) if report_path.is_file() else dict(policy.train_info)
-    return policy, report, f"loaded {kind} ({policy.preset.name} preset) from your folder {folder}"
+    return policy, _train_report(folder, policy), f"loaded {kind} ({policy.preset.name} preset) from your folder {folder}"
 
 
 def heldout_sets(task: str, demos, obs_keys: Sequence[str], normalizer, preset: Preset | None = None,
