@@ -63,6 +63,9 @@ class TaskSpec:
     """What each staged reward level 0..4 means."""
     keypose_names: tuple[str, ...]
     """Names of the merged keyposes on the scripted demos, k_0 first."""
+    arm_objects: tuple[str, str] | None = None
+    """The object each arm (left, right) takes, when each takes its own (Insertion); None when
+    the arms share one object (Transfer). :mod:`bikc_lite.modes` reads the grasp order from it."""
 
     @property
     def object_dim(self) -> int:
@@ -96,7 +99,7 @@ TASKS: dict[str, TaskSpec] = {
         stage_rewards=(2, 3, 4),
         reward_labels=("nothing", "both grippers touch their objects", "both objects lifted",
                        "peg touches socket (both off the table)", "peg touches pin (inserted)"),
-        keypose_names=("start", "grasp", "contact", "insert")),
+        keypose_names=("start", "grasp", "contact", "insert"), arm_objects=("socket", "peg")),
 }
 """The tasks, by name."""
 TASK_NAMES = tuple(TASKS)

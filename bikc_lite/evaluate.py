@@ -188,6 +188,11 @@ def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfi
         "mujoco_version": versions()["mujoco"], "torch_version": versions()["torch"],
         "device": getattr(policy, "device", "cpu"),
     }
+    if spec.arm_objects is not None:
+        from .modes import classify_mode, mode_report
+
+        report["modes"] = mode_report([classify_mode(r.qpos, r.object_poses, task_name) for r in rollouts],
+                                      [m >= spec.stage_rewards[-1] for m in max_rewards])
     if rollouts[0].realtime is not None:
         delays = [d for r in rollouts for d in r.realtime["delays"]]
         report["realtime"] = {
@@ -290,7 +295,11 @@ def summary_lines(report: dict) -> list[str]:
     lat = report["latency_ms"]
     ms = "-" if lat["mean"] is None else f"mean {lat['mean']:.2f} ms, p95 {lat['p95']:.2f} ms"
     overall = f"overall {100 * report['overall_success']:.0f}% of {report['episodes']}"
-    return [f"{report['policy']} on {report['task']}: {rates}; {overall}", f"latency per chunk: {ms}"]
+    lines = [f"{report['policy']} on {report['task']}: {rates}; {overall}", f"latency per chunk: {ms}"]
+    if "modes" in report:
+        h, won = report["modes"]["histogram"], report["modes"]["success_by_mode"]
+        lines.append("grasp order (bikc_lite/modes.py): " + ", ".join(f"{m} {h[m]} ({won[m]} successful)" for m in h))
+    return lines
 
 
 def main(args) -> int:

@@ -66,7 +66,7 @@ def test_demos_overwrite_keeps_the_old_dataset_until_the_new_one_is_complete(pri
     before = digests(out)
     real, calls = scripted.Demonstrator.record, []
 
-    def flaky(self, seed):
+    def flaky(self, seed, order=None):
         calls.append(seed)
         if len(calls) == 2:
             raise KeyboardInterrupt if failure is KeyboardInterrupt else RenderingUnavailable("no OpenGL here")

@@ -23,16 +23,40 @@ import numpy as np
 
 from . import tasks as T
 from ..utils import check_free_space, data_root
-from .scripted import MAX_NOISE, Demonstrator, RecordedEpisode
+from .scripted import MAX_NOISE, ORDERS, Demonstrator, RecordedEpisode, check_order
+
+DEMO_ORDERS = (*ORDERS, "both")
+"""Values of ``demos --order``: every episode in order A, every one in B, or both (A, B, A, B, ...)."""
 
 
-def default_demo_dir(task: str, camera: str | None = None, image_size: tuple[int, int] | None = None) -> Path:
-    """``data/demos/<task>`` for state-only demos, ``data/demos/<task>_<camera>_<H>x<W>`` with images."""
+def check_demo_order(task: str, order: str | None) -> str | None:
+    """``order`` when it is None or one of :data:`DEMO_ORDERS` and ``task`` has orders; ValueError otherwise."""
+    if order is None:
+        return None
+    if order not in DEMO_ORDERS:
+        raise ValueError(f"unknown --order {order!r}; expected one of {', '.join(DEMO_ORDERS)}")
+    check_order(task, "A")
+    return order
+
+
+def episode_order(order: str | None, index: int) -> str | None:
+    """The order of episode ``index`` in a folder made with ``order``: 'both' alternates A (even
+    indices) and B (odd), so the first 2n episodes hold n of each; otherwise ``order`` itself."""
+    if order == "both":
+        return ORDERS[index % 2]
+    return order
+
+
+def default_demo_dir(task: str, camera: str | None = None, image_size: tuple[int, int] | None = None,
+                     order: str | None = None) -> Path:
+    """``data/demos/<task>`` for state-only demos, ``data/demos/<task>_<camera>_<H>x<W>`` with images;
+    ``_order_<order>`` is appended for one-arm-first Insertion demos (``order`` A, B or both)."""
     T._check_task(task)
+    suffix = f"_order_{check_demo_order(task, order)}" if order else ""
     if camera is None:
-        return data_root() / "demos" / task
+        return data_root() / "demos" / f"{task}{suffix}"
     h, w = image_size or (240, 320)
-    return data_root() / "demos" / f"{task}_{camera}_{h}x{w}"
+    return data_root() / "demos" / f"{task}_{camera}_{h}x{w}{suffix}"
 
 
 def parse_image_size(text: str) -> tuple[int, int]:
@@ -46,7 +70,7 @@ def parse_image_size(text: str) -> tuple[int, int]:
 def _episode_attrs(ep: RecordedEpisode) -> dict:
     return {"task": ep.task, "success": bool(ep.success), "max_reward": ep.max_reward,
             "ee_success": bool(ep.ee_success), "ee_max_reward": int(ep.ee_rewards.max()),
-            "noise": ep.noise, "episode_len": len(ep.action)}
+            "noise": ep.noise, "episode_len": len(ep.action), **({"order": ep.order} if ep.order else {})}
 
 
 def _write(ep: RecordedEpisode, path: Path, overwrite: bool) -> None:
@@ -57,19 +81,21 @@ def _write(ep: RecordedEpisode, path: Path, overwrite: bool) -> None:
                   extra=_episode_attrs(ep), overwrite=overwrite)
 
 
-def _settings(task, seed, camera, image_size, noise) -> dict:
+def _settings(task, seed, camera, image_size, noise, order=None) -> dict:
     return {"task": task, "seed": int(seed), "camera": camera,
-            "image_size": list(image_size) if camera else None, "noise": float(noise)}
+            "image_size": list(image_size) if camera else None, "noise": float(noise), "order": order}
 
 
 def generate_demos(task: str, episodes: int, seed: int, out_dir, *, camera: str | None = None,
                    image_size: tuple[int, int] = (240, 320), noise: float = 0.0, overwrite: bool = False,
-                   progress: bool = True, start: int = 0, previous: dict | None = None) -> dict:
+                   progress: bool = True, start: int = 0, previous: dict | None = None,
+                   order: str | None = None) -> dict:
     """Record episodes ``start..episodes-1`` (episode i uses seed ``seed + i``) into ``out_dir``.
 
     Writes ``episode_<i>.hdf5`` files and then ``summary.json``; returns the summary dict.
     ``previous`` is an earlier summary of the same settings whose per-episode lists cover
-    episodes ``0..start-1`` (used when extending a folder).
+    episodes ``0..start-1`` (used when extending a folder). ``order`` (Insertion only): A,
+    B or both (:func:`episode_order`); each episode file then names its order.
     """
     from ..gl import import_mujoco
 
@@ -79,6 +105,7 @@ def generate_demos(task: str, episodes: int, seed: int, out_dir, *, camera: str 
     from .. import __version__
 
     T._check_task(task)
+    check_demo_order(task, order)
     if episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {episodes}")
     out = Path(out_dir)
@@ -93,7 +120,7 @@ def generate_demos(task: str, episodes: int, seed: int, out_dir, *, camera: str 
 
         bar = tqdm(range(start, episodes), desc=f"demos {task}", unit="ep", disable=not progress)
         for i in bar:
-            ep = demo.record(seed + i)
+            ep = demo.record(seed + i, episode_order(order, i))
             _write(ep, out / f"episode_{i}.hdf5", overwrite)
             succ.append(bool(ep.success))
             maxr.append(ep.max_reward)
@@ -110,8 +137,10 @@ def generate_demos(task: str, episodes: int, seed: int, out_dir, *, camera: str 
         "ee_successes": int(sum(ee_succ)), "ee_success_per_episode": ee_succ,
         "stage_success_counts": {s: int(sum(r >= thr for r in maxr))
                                  for s, thr in zip(T.STAGE_NAMES[task], T.STAGE_REWARDS[task])},
-        "bikc_lite_version": __version__,
+        "bikc_lite_version": __version__, "order": order,
     }
+    if order is not None:
+        summary["order_per_episode"] = [episode_order(order, i) for i in range(episodes)]
     write_json(out / "summary.json", summary)
     return summary
 
@@ -129,25 +158,25 @@ def read_summary(out_dir) -> dict | None:
 
 def ensure_demos(task: str, episodes: int, seed: int, out_dir, *, camera: str | None = None,
                  image_size: tuple[int, int] | None = None, noise: float = 0.0,
-                 progress: bool = True) -> list[Path]:
+                 progress: bool = True, order: str | None = None) -> list[Path]:
     """Paths of ``episodes`` scripted demos in ``out_dir``, generating them only when needed.
 
     A folder whose ``summary.json`` has the same task, seed, camera, image size and noise is
     reused: its first ``episodes`` files are returned when it holds at least that many,
     otherwise the missing ones (seeds ``seed + i``) are added. A missing or empty folder
     is filled. Any other content (different settings, no summary) is never overwritten:
-    FileExistsError says what is there.
+    FileExistsError says what is there. ``order``: see :func:`generate_demos`.
     """
     image_size = tuple(image_size) if image_size is not None else (240, 320)
     out = Path(out_dir)
-    want = _settings(task, seed, camera, image_size, noise)
+    want = _settings(task, seed, camera, image_size, noise, check_demo_order(task, order))
     have = read_summary(out)
     if have is None:
         if out.exists() and any(out.iterdir()):
             raise FileExistsError(f"{out} is not empty but has no summary.json (an interrupted run?); "
                                   f"delete it or rerun `python -m bikc_lite demos ... --out {out} --overwrite`")
         generate_demos(task, episodes, seed, out, camera=camera, image_size=image_size, noise=noise,
-                       progress=progress)
+                       progress=progress, order=order)
     else:
         got = {k: have.get(k) for k in want}
         if got.get("image_size") is not None:
@@ -162,7 +191,7 @@ def ensure_demos(task: str, episodes: int, seed: int, out_dir, *, camera: str | 
                                     f"{missing[:5]} are missing; regenerate the folder with --overwrite")
         if n_have < episodes:
             generate_demos(task, episodes, seed, out, camera=camera, image_size=image_size, noise=noise,
-                           progress=progress, start=n_have, previous=have)
+                           progress=progress, start=n_have, previous=have, order=order)
     return [out / f"episode_{i}.hdf5" for i in range(episodes)]
 
 
@@ -228,6 +257,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="HEIGHTxWIDTH of stored images (default: the preset's demos.image_size, 240x320 in lesson)")
     parser.add_argument("--noise", type=float, default=0.0,
                         help=f"uniform +-M metres of noise on the scripted EE positions, at most {MAX_NOISE} (default 0: off)")
+    parser.add_argument("--order", default=None, choices=DEMO_ORDERS,
+                        help="insertion only: one arm takes its object first; A = left (socket) first, "
+                             "B = right (peg) first, both = alternating A and B (default: both arms together, ACT's script)")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace episode files and summary.json already in --out")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -251,7 +283,8 @@ def main(args: argparse.Namespace) -> int:
         raise ValueError(f"--seed must be non-negative, got {args.seed}")
     if not np.isfinite(args.noise) or not 0 <= args.noise <= MAX_NOISE:
         raise ValueError(f"--noise must be a number of metres in [0, {MAX_NOISE}], got {args.noise}")
-    out = Path(args.out) if args.out else default_demo_dir(args.task, args.camera, size)
+    order = check_demo_order(args.task, getattr(args, "order", None))
+    out = Path(args.out) if args.out else default_demo_dir(args.task, args.camera, size, order)
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"--out {out} exists and is not a folder")
     parent = next(p for p in (out, *out.parents) if p.exists())
@@ -260,7 +293,7 @@ def main(args: argparse.Namespace) -> int:
     if args.seed + args.episodes - 1 > 2**32 - 1:
         raise ValueError(f"--seed {args.seed} + {args.episodes} episodes passes the largest seed 2**32 - 1")
     check_free_space(parent, _episode_bytes(args.task, args.camera, size) * args.episodes, f"--out {out}")
-    kw = dict(camera=args.camera, image_size=size, noise=args.noise, progress=not args.no_progress)
+    kw = dict(camera=args.camera, image_size=size, noise=args.noise, progress=not args.no_progress, order=order)
     if out.is_dir() and any(out.iterdir()):
         if not args.overwrite:
             raise FileExistsError(f"{out} is not empty; pass --overwrite to replace its episodes "

@@ -96,12 +96,33 @@ def _rows(points):
     return times, rows
 
 
-def make_schedule(task: str, first_obs: dict) -> Schedule:
+ORDERS = ("A", "B")
+"""Insertion's one-arm-first orders: A = the left arm takes the socket first, B = the right arm the peg first."""
+
+
+def check_order(task: str, order: str | None) -> str | None:
+    """``order`` when valid for ``task``: None (ACT's schedule, both arms together), or for
+    Insertion 'A' or 'B' (:func:`insertion_order_schedule`); a ValueError otherwise."""
+    if order is None:
+        return None
+    if order not in ORDERS:
+        raise ValueError(f"unknown demonstration order {order!r}; expected one of {', '.join(ORDERS)} "
+                         f"(or none for both arms together)")
+    if task != "insertion":
+        raise ValueError(f"demonstration orders exist for insertion only, not {task!r}")
+    return order
+
+
+def make_schedule(task: str, first_obs: dict, order: str | None = None) -> Schedule:
     """ACT's waypoint schedule for ``task`` from the mocap task's first observation.
 
     Uses ``first_obs['mocap_pose']`` ``(2, 7)`` (start poses of the two mocap bodies) and
     ``first_obs['object_poses']``. Gripper 0 = closed, 1 = open. Time steps of docs/facts.md Sec. 1.
+    ``order`` 'A' or 'B' (Insertion only) gives :func:`insertion_order_schedule` instead,
+    where one arm takes its object before the other moves.
     """
+    if check_order(task, order) is not None:
+        return insertion_order_schedule(first_obs, order)
     init_l, init_r = np.asarray(first_obs["mocap_pose"], dtype=np.float64)
     obj = np.asarray(first_obs["object_poses"], dtype=np.float64)
     p_l, q_l, p_r, q_r = init_l[:3], init_l[3:], init_r[:3], init_r[3:]
@@ -137,6 +158,65 @@ def make_schedule(task: str, first_obs: dict) -> Schedule:
     return Schedule(lt, lr, rt, rr)
 
 
+ORDER_TIMES = (245, 290, 340)
+"""Steps at which both objects are held, meet and are inserted in :func:`insertion_order_schedule`."""
+PICK_TIMES = (70, 120, 140, 165)
+"""Steps after its start at which an arm is above its object, down, closed and lifted."""
+SECOND_ARM_START = 80
+"""Step from which the second arm of a one-arm-first Insertion may leave its start pose."""
+
+
+def insertion_order_schedule(first_obs: dict, order: str) -> Schedule:
+    """Insertion done one arm at a time, in ``order`` 'A' (left/socket first) or 'B' (right/peg first).
+
+    The first arm approaches its object (above it at step 70), descends (120), closes
+    (140) and lifts it 8 cm (165), then holds it there; the second arm leaves its start
+    pose at step 90 and does the same 80 steps later (closed at 220, lifted at 245). From
+    step 245 both carry their objects to the meeting point (290) and insert (340), as in
+    ACT's schedule, holding until 400. The grasps are 80 steps (1.6 s) apart, so the
+    order is plain in every demonstration. Same grasp offsets and orientations as
+    :func:`make_schedule`'s Insertion.
+
+    The timings were tuned on the replayed joint-space episodes: a faster descent tips the
+    socket in the closing gripper, and a longer hold lets it slip. With these, 299 of 300
+    replays succeed (both orders on seeds 0-49, 1000-1049 and 5000-5049).
+    """
+    check_order("insertion", order)
+    init_l, init_r = np.asarray(first_obs["mocap_pose"], dtype=np.float64)
+    obj = np.asarray(first_obs["object_poses"], dtype=np.float64)
+    peg, socket, meet = obj[:3], obj[7:10], MEET_INSERTION
+    q_peg = quat_mul(init_r[3:], axis_angle_quat([0, 1, 0], -60))
+    q_sock = quat_mul(init_r[3:], axis_angle_quat([0, 1, 0], 60))
+    lift = np.array([0, 0, PEG_LIFT])
+    down, above, held = np.array([0, 0, -0.03]), np.array([0, 0, 0.08]), np.array([0, 0, 0.05])
+
+    def pick(start, obj_xyz, q, t0):
+        # (time, xyz, quat, gripper) rows of one arm's grasp and lift, beginning at t0
+        ta, td, tc, tl = (t0 + t for t in PICK_TIMES)
+        return [(ta, obj_xyz + above, q, 1), (td, obj_xyz + down, q, 1),
+                (tc, obj_xyz + down, q, 0), (tl, obj_xyz + held, q, 0)]
+
+    def finish(side, q, extra):
+        sign = -1 if side == "left" else 1
+        t_both, t_meet, t_in = ORDER_TIMES
+        return [(t_both, None, q, 0), (t_meet, meet + [sign * 0.1, 0, 0] + extra, q, 0),
+                (t_in, meet + [sign * 0.05, 0, 0] + extra, q, 0), (400, meet + [sign * 0.05, 0, 0] + extra, q, 0)]
+
+    first_left = order == "A"
+    t_l, t_r = (0, SECOND_ARM_START) if first_left else (SECOND_ARM_START, 0)
+    left = [(0, init_l[:3], init_l[3:], 0)] + ([(t_l + 10, init_l[:3], init_l[3:], 0)] if t_l else [])
+    left += pick(init_l[:3], socket, q_sock, t_l)
+    right = [(0, init_r[:3], init_r[3:], 0)] + ([(t_r + 10, init_r[:3], init_r[3:], 0)] if t_r else [])
+    right += pick(init_r[:3], peg, q_peg, t_r)
+    for rows, side, q, extra in ((left, "left", q_sock, 0), (right, "right", q_peg, lift)):
+        tail = finish(side, q, extra)
+        tail[0] = (ORDER_TIMES[0], rows[-1][1], q, 0)  # hold the lifted object until the second arm has lifted its own
+        rows.extend(p for p in tail if p[0] > rows[-1][0])
+    lt, lr = _rows(left)
+    rt, rr = _rows(right)
+    return Schedule(lt, lr, rt, rr)
+
+
 # ----------------------------------------------------------------------------- one episode
 @dataclass
 class RecordedEpisode:
@@ -159,6 +239,8 @@ class RecordedEpisode:
     schedule: Schedule
     noise: float = 0.0
     images: dict = field(default_factory=dict)
+    order: str | None = None
+    """Insertion's demonstrated order ('A' left first, 'B' right first), None for both arms together."""
 
     @property
     def max_reward(self) -> int:
@@ -185,21 +267,25 @@ class Demonstrator:
     """Records scripted episodes of one task, reusing its two simulators between episodes."""
 
     def __init__(self, task: str, *, camera: str | None = None, image_size: tuple[int, int] = (240, 320),
-                 noise: float = 0.0):
+                 noise: float = 0.0, order: str | None = None):
         if not np.isfinite(noise) or not 0 <= noise <= MAX_NOISE:
             raise ValueError(f"noise must be a number of metres in [0, {MAX_NOISE}], got {noise!r}")
         self.task = task
+        self.order = check_order(task, order)
         self.noise = float(noise)
         self.ee = T.make_task(task, mocap=True)
         self.joint = T.make_task(task, cameras=(camera,) if camera else (), image_size=image_size)
         self.camera = camera
 
-    def ee_rollout(self, seed: int) -> tuple[dict, Schedule, np.ndarray, np.ndarray, np.ndarray]:
-        """Steps 1-3: the mocap rollout; returns (first obs, schedule, qpos (T+1,14), ctrl (T+1,4), rewards (T,))."""
+    def ee_rollout(self, seed: int, order: str | None = None) -> tuple[dict, Schedule, np.ndarray, np.ndarray, np.ndarray]:
+        """Steps 1-3: the mocap rollout; returns (first obs, schedule, qpos (T+1,14), ctrl (T+1,4), rewards (T,)).
+
+        ``order`` overrides the demonstrator's order for this episode (see :func:`make_schedule`).
+        """
         n = self.ee.episode_len
         obs = self.ee.reset(seed)
         first = obs
-        sched = make_schedule(self.task, obs)
+        sched = make_schedule(self.task, obs, check_order(self.task, order) or self.order)
         plan = sched.action(np.arange(n))
         if self.noise > 0:
             # ACT's option: uniform position noise on both mocap targets at every step.
@@ -221,12 +307,16 @@ class Demonstrator:
             raise UnstableSimulation(f"{sim.name} seed {seed}: the physics became unstable in the {what} ({why}); "
                                      f"the episode is not stored (lower --noise?)")
 
-    def record(self, seed: int) -> RecordedEpisode:
-        """Make one demonstration with ``seed`` (steps 1-4 of the module doc)."""
-        first, sched, ee_qpos, ee_ctrl, ee_rewards = self.ee_rollout(seed)
+    def record(self, seed: int, order: str | None = None) -> RecordedEpisode:
+        """Make one demonstration with ``seed`` (steps 1-4 of the module doc), in ``order``
+        ('A'/'B', Insertion only; default: the demonstrator's)."""
+        order = check_order(self.task, order) or self.order
+        first, sched, ee_qpos, ee_ctrl, ee_rewards = self.ee_rollout(seed, order)
         # NOTE(bikc): ACT replays all 401 EE states as actions and keeps 400; here exactly the 400 stored actions are replayed and scored.
         actions = ee_actions_to_joint(ee_qpos, ee_ctrl)[: self.joint.episode_len]
-        return self.replay(seed, actions, first["object_poses"], ee_rewards, sched)
+        ep = self.replay(seed, actions, first["object_poses"], ee_rewards, sched)
+        ep.order = order
+        return ep
 
     def replay(self, seed, actions, object_poses, ee_rewards, sched) -> RecordedEpisode:
         """Step 4: replay ``actions`` ``(T, 14)`` in the joint-space task from the same start."""

@@ -1,0 +1,137 @@
+"""Which arm went first: the grasp order of a bimanual episode, and the mode histogram.
+
+The paper's Cup Insertion (Sec. 5.3) is demonstrated in two ways, left arm first or right
+arm first, and asks whether a policy keeps both (mode coverage), collapses to one, or
+mixes them (both arms move out at once). In simulation the same question is asked of
+Insertion, where each arm takes its own object (the left the socket, the right the peg;
+:attr:`bikc_lite.aloha.TaskSpec.arm_objects`) and the demonstrations can take them one at
+a time (:func:`bikc_lite.sim.scripted.insertion_order_schedule`).
+
+The mode is read from the episode alone: its object poses ``(T, D)`` and joints ``(T, 14)``.
+An arm *takes* its object at the first step ``t`` where the object's height is more than
+``lift`` metres above its height at step 0 (only a grasp lifts it). With ``t_L`` and
+``t_R`` the steps at which the left and the right object are taken and the lag
+``t_R - t_L``:
+
+- both taken, ``lag > within``: **A** (left first); ``lag < -within``: **B** (right first);
+  ``|lag| <= within``: **mixed** (both together);
+- one taken: the order of the arm that took its object (the other never did);
+- none taken: **neither**.
+
+The joints are not used: every episode begins with both arms swinging from the robot's
+rest pose to the scripted start pose (about 1 rad in the first 20 steps), and a waiting arm
+sags slowly under gravity, so "an arm has left" has no clean threshold in joint space. The
+object heights have one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Sequence
+
+import numpy as np
+
+from .aloha import POSE_DIM, QPOS_DIM, task_spec
+
+MODES = ("A", "B", "mixed", "neither")
+"""Mode labels: A = left arm's object taken first, B = right arm's first, mixed = both within
+``within`` steps, neither = no object taken."""
+LIFT_M = 0.02
+"""Height gain (m) over the start at which an object counts as taken."""
+WITHIN_STEPS = 30
+"""Largest gap (steps, 0.6 s) between the two grasps of a 'mixed' episode. The one-arm-first
+demonstrations take their objects 80 steps apart; ACT's script takes both within a few steps."""
+
+
+@dataclass(frozen=True)
+class Mode:
+    """The mode of one episode (steps are control steps from 0; None when it never happened)."""
+
+    mode: str
+    """One of :data:`MODES`."""
+    left_take: int | None
+    """First step the left arm's object is more than ``lift`` above its start height."""
+    right_take: int | None
+    """Same for the right arm's object."""
+
+    @property
+    def lag(self) -> int | None:
+        """``right_take - left_take`` (positive: left first) when both objects were taken."""
+        if self.left_take is None or self.right_take is None:
+            return None
+        return self.right_take - self.left_take
+
+    def to_dict(self) -> dict:
+        return {**asdict(self), "lag": self.lag}
+
+
+def first_step(mask: np.ndarray) -> int | None:
+    """Index of the first True in a boolean ``(T,)`` array, or None."""
+    mask = np.asarray(mask, dtype=bool)
+    return int(np.argmax(mask)) if mask.any() else None
+
+
+def _object_column(task: str, arm: int) -> int:
+    spec = task_spec(task)
+    if spec.arm_objects is None:
+        raise ValueError(f"task {task!r} has no per-arm objects (arm_objects is None); modes are defined "
+                         f"for tasks where each arm takes its own object, e.g. insertion")
+    return spec.objects.index(spec.arm_objects[arm]) * POSE_DIM + 2
+
+
+def classify_mode(qpos: np.ndarray, object_poses: np.ndarray, task: str = "insertion", *,
+                  lift: float = LIFT_M, within: int = WITHIN_STEPS) -> Mode:
+    """The :class:`Mode` of one episode from its joints ``(T, 14)`` and object poses ``(T, D)``.
+
+    The rule is the module docstring's (``qpos`` only fixes the episode length and is checked
+    for shape). Raises ValueError on arrays of the wrong shape or a task without per-arm objects.
+    """
+    spec = task_spec(task)
+    qpos = np.asarray(qpos, dtype=np.float64)
+    poses = np.asarray(object_poses, dtype=np.float64)
+    if qpos.ndim != 2 or qpos.shape[1] != QPOS_DIM or len(qpos) < 1:
+        raise ValueError(f"qpos must be (T, {QPOS_DIM}) with T >= 1, got {qpos.shape}")
+    if poses.shape != (len(qpos), spec.object_dim):
+        raise ValueError(f"object_poses must be (T, {spec.object_dim}) = ({len(qpos)}, {spec.object_dim}) "
+                         f"for {task}, got {poses.shape}")
+    if not lift > 0 or within < 0:
+        raise ValueError(f"need lift > 0 and within >= 0; got lift={lift}, within={within}")
+    takes = []
+    for arm in (0, 1):
+        z = poses[:, _object_column(task, arm)]
+        takes.append(first_step(z - z[0] > lift))
+    t_l, t_r = takes
+    if t_l is None and t_r is None:
+        mode = "neither"
+    elif t_r is None:
+        mode = "A"
+    elif t_l is None:
+        mode = "B"
+    elif abs(t_r - t_l) <= within:
+        mode = "mixed"
+    else:
+        mode = "A" if t_r > t_l else "B"
+    return Mode(mode, t_l, t_r)
+
+
+def histogram(modes: Sequence[Mode | str]) -> dict[str, int]:
+    """Count of each label of :data:`MODES` (all present, zeros included)."""
+    labels = [m.mode if isinstance(m, Mode) else m for m in modes]
+    bad = sorted(set(labels) - set(MODES))
+    if bad:
+        raise ValueError(f"unknown mode labels {bad}; expected {', '.join(MODES)}")
+    return {m: labels.count(m) for m in MODES}
+
+
+def mode_report(modes: Sequence[Mode], successes: Sequence[bool]) -> dict:
+    """The ``modes`` section of an ``eval --json`` report.
+
+    ``histogram`` (counts per label), ``success_by_mode`` (successes per label),
+    ``per_episode`` (label, take steps and lag of each episode) and the rule's settings.
+    """
+    if len(modes) != len(successes):
+        raise ValueError(f"{len(modes)} modes but {len(successes)} success flags")
+    hist = histogram(modes)
+    won = {m: sum(bool(s) for x, s in zip(modes, successes) if x.mode == m) for m in MODES}
+    return {"histogram": hist, "success_by_mode": won, "per_episode": [m.to_dict() for m in modes],
+            "rule": {"lift_m": LIFT_M, "within_steps": WITHIN_STEPS}}
