@@ -1,6 +1,7 @@
 """Policies this project trained itself and ships in ``data/pretrained``, with their manifest.
 
-Layout: ``data/pretrained/<task>/<policy>/`` holds ``policy.pt`` (the weights as trained, float32;
+Layout: ``data/pretrained/<task>/<policy>/`` (``<task>_order_<order>/<policy>/`` for a policy
+trained on one-arm-first Insertion demos, ``demos --order``) holds ``policy.pt`` (the weights as trained, float32;
 ``add --half`` stores float16), ``policy.json`` (how to rebuild the policy), ``train.json`` (the training report)
 and ``eval.json`` (the closed-loop evaluation of exactly these files on seeds 1000-1049).
 ``data/pretrained/MANIFEST.json`` lists, for each policy, the command that trained it, the
@@ -60,36 +61,53 @@ def read_manifest(root: Path | None = None) -> dict:
     return m
 
 
-def policy_dir(task: str, kind: str, root: Path | None = None) -> Path:
-    """``data/pretrained/<task>/<kind>``."""
-    return Path(root or ROOT) / task / kind
+def folder_name(task: str, order: str | None = None) -> str:
+    """``<task>``, or ``<task>_order_<order>`` for a policy trained on one-arm-first demos
+    (``demos --order``, :mod:`bikc_lite.sim.demos`)."""
+    return task if order is None else f"{task}_order_{order}"
 
 
-def entry(task: str, kind: str, root: Path | None = None) -> dict:
+def policy_dir(task: str, kind: str, root: Path | None = None, order: str | None = None) -> Path:
+    """``data/pretrained/<task>/<kind>`` (``<task>_order_<order>`` with ``order``)."""
+    return Path(root or ROOT) / folder_name(task, order) / kind
+
+
+def _key(e: dict) -> tuple:
+    return e.get("task"), e.get("policy"), e.get("order")
+
+
+def _name(key: tuple) -> str:
+    return f"{folder_name(key[0], key[2])}/{key[1]}"
+
+
+def entry(task: str, kind: str, root: Path | None = None, order: str | None = None) -> dict:
     """The manifest entry of one shipped policy; a ValueError lists what is shipped when it is not."""
     m = read_manifest(root)
     for e in m["policies"]:
-        if (e["task"], e["policy"]) == (task, kind):
+        if _key(e) == (task, kind, order):
             return e
-    have = ", ".join(f"{e['task']}/{e['policy']}" for e in m["policies"]) or "none"
-    raise ValueError(f"no shipped policy for task {task!r} and policy {kind!r} in {manifest_path(root)}; shipped: {have}")
+    have = ", ".join(_name(_key(e)) for e in m["policies"]) or "none"
+    what = f" trained on demos in order {order!r}" if order else ""
+    raise ValueError(f"no shipped policy for task {task!r} and policy {kind!r}{what} in {manifest_path(root)}; "
+                     f"shipped: {have}")
 
 
-def available(root: Path | None = None) -> list[tuple[str, str]]:
-    """``[(task, policy), ...]`` of the manifest (possibly empty)."""
-    return [(e["task"], e["policy"]) for e in read_manifest(root)["policies"]]
+def available(root: Path | None = None, order: str | None = None) -> list[tuple[str, str]]:
+    """``[(task, policy), ...]`` of the manifest's entries trained on demos of ``order`` (None: ACT's script)."""
+    return [(e["task"], e["policy"]) for e in read_manifest(root)["policies"] if e.get("order") == order]
 
 
-def load(task: str, kind: str, *, root: Path | None = None, device: str | None = None, check: bool = True):
+def load(task: str, kind: str, *, root: Path | None = None, device: str | None = None, check: bool = True,
+         order: str | None = None):
     """Load a shipped policy (its hashes checked first when ``check``); returns ``(policy, entry)``."""
     from .policies import load_policy
 
-    e = entry(task, kind, root)
-    folder = policy_dir(task, kind, root)
+    e = entry(task, kind, root, order)
+    folder = policy_dir(task, kind, root, order)
     if check:
         bad = _hash_problems(e, folder)
         if bad:
-            raise ValueError(f"shipped policy {task}/{kind} does not match its manifest: {'; '.join(bad)}")
+            raise ValueError(f"shipped policy {_name(_key(e))} does not match its manifest: {'; '.join(bad)}")
     return load_policy(folder, task=task, kind=kind, obs_mode=e["obs"], device=device), e
 
 
@@ -120,12 +138,12 @@ def verify(root: Path | None = None) -> list[str]:
     m = read_manifest(root)
     problems, seen = [], set()
     for e in m["policies"]:
-        key = (e.get("task"), e.get("policy"))
-        name = f"{key[0]}/{key[1]}"
+        key = _key(e)
+        name = _name(key)
         if key in seen:
             problems.append(f"{name} is listed twice")
         seen.add(key)
-        folder = policy_dir(*key, root)
+        folder = policy_dir(key[0], key[1], root, key[2])
         problems += _hash_problems(e, folder)
         if any(not (folder / f).is_file() for f in FILES):
             continue
@@ -146,9 +164,9 @@ def verify(root: Path | None = None) -> list[str]:
             if got != want:
                 problems.append(f"{name}: {what} is {got!r}, the manifest says {want!r}")
     if root.is_dir():
+        listed = {_name(k) for k in seen}
         for pt in sorted(root.glob("*/*/policy.pt")):
-            key = (pt.parent.parent.name, pt.parent.name)
-            if key not in seen:
+            if f"{pt.parent.parent.name}/{pt.parent.name}" not in listed:
                 problems.append(f"{pt.parent} holds a policy that the manifest does not list")
         total = sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
         if total > MAX_TOTAL_BYTES:
@@ -216,7 +234,8 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
     summary = json.loads((demos / "summary.json").read_text()) if (demos / "summary.json").is_file() else {}
     n_demos = int(summary.get("episodes", rep["train_episodes"] + rep["val_episodes"]))
     demo_seed = int(summary.get("seed", 0))
-    folder = policy_dir(task, kind, root)
+    order = summary.get("order")
+    folder = policy_dir(task, kind, root, order)
     folder.mkdir(parents=True, exist_ok=True)
     for p in folder.iterdir():  # in place: the folder holds exactly the new files afterwards
         if p.name not in FILES:
@@ -238,14 +257,15 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
     results = {}
     for s in [seed] + ([second_seed] if second_seed is not None else []):
         r, _ = evaluate_policy(policy, task, episodes, s, steps=steps, progress=progress)
-        results[s] = json_report(r, policy, f"data/pretrained/{task}/{kind}")
+        results[s] = json_report(r, policy, f"data/pretrained/{folder_name(task, order)}/{kind}")
     write_json(folder / "eval.json", results[seed])
     first = results[seed]
     e = {
-        "task": task, "policy": kind, "obs": meta["obs"], "seed": rep["seed"], "preset": rep["preset"],
+        "task": task, "policy": kind, **({"order": order} if order else {}),
+        "obs": meta["obs"], "seed": rep["seed"], "preset": rep["preset"],
         "command": "python -m bikc_lite " + shlex.join(train_command(rep, steps_flag)),
         "demos": {"command": f"python -m bikc_lite demos --task {task} --episodes {n_demos} --seed {demo_seed} "
-                             "--out {demos} --no-progress",
+                             + (f"--order {order} " if order else "") + "--out {demos} --no-progress",
                   "seeds": [demo_seed, demo_seed + n_demos - 1],
                   "sha256": file_digests(sorted(demos.glob("*.hdf5"))) if demos.is_dir() else None},
         "commit": commit or rep.get("commit"),
@@ -259,14 +279,17 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
                     "stage_names": list(spec.stage_names), "stage_success": first["stage_success"],
                     "stage_success_cumulative": first["stage_success_cumulative"],
                     "latency_ms_per_chunk": first.get("latency_ms"),
+                    **({"modes": first["modes"]["histogram"]} if "modes" in first else {}),
                     **({"second_block": {"seed": second_seed, "overall_success": results[second_seed]["overall_success"],
-                                         "stage_success": results[second_seed]["stage_success"]}}
+                                         "stage_success": results[second_seed]["stage_success"],
+                                         **({"modes": results[second_seed]["modes"]["histogram"]}
+                                            if "modes" in results[second_seed] else {})}}
                        if second_seed is not None else {})},
         "sha256": file_digests([folder / f for f in FILES]),
     }
     m = read_manifest(root)
-    m["policies"] = [x for x in m["policies"] if (x["task"], x["policy"]) != (task, kind)] + [e]
-    m["policies"].sort(key=lambda x: (x["task"], ["bikc", "cp", "dp"].index(x["policy"])
+    m["policies"] = [x for x in m["policies"] if _key(x) != (task, kind, order)] + [e]
+    m["policies"].sort(key=lambda x: (x["task"], x.get("order") or "", ["bikc", "cp", "dp"].index(x["policy"])
                                       if x["policy"] in ("bikc", "cp", "dp") else 9))
     write_json(manifest_path(root), m)
     return e
@@ -274,14 +297,16 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
 
 # --------------------------------------------------------------------------- reproduce
 
-def reproduce(task: str, kind: str, out: Path, *, root: Path | None = None, demos: Path | None = None) -> int:
+def reproduce(task: str, kind: str, out: Path, *, root: Path | None = None, demos: Path | None = None,
+              order: str | None = None) -> int:
     """Run the manifest's command for one shipped policy into ``out``, generating its demos first.
 
     The demos are regenerated with the entry's ``demos`` command (into ``out/demos`` unless
     ``demos`` is given) and compared with the recorded sha256; the policy is trained into
-    ``out/policy``. Returns the train command's exit status.
+    ``out/policy``. Returns the train command's exit status. ``order`` picks a policy trained on
+    one-arm-first demos (:func:`folder_name`).
     """
-    e = entry(task, kind, root)
+    e = entry(task, kind, root, order)
     out = Path(out)
     if (out / "policy" / "policy.pt").exists():
         raise FileExistsError(f"{out} already holds a trained policy ({out / 'policy'}); choose another --out")
@@ -312,7 +337,7 @@ def table_rows(root: Path | None = None) -> list[str]:
     for e in read_manifest(root)["policies"]:
         r = e["results"]
         second = r.get("second_block")
-        rows.append((e["task"], e["policy"], e["preset"], str(e["steps"]["generator"]),
+        rows.append((folder_name(e["task"], e.get("order")), e["policy"], e["preset"], str(e["steps"]["generator"]),
                      f"{e['train_seconds'] / 60:.0f} min", f"{100 * r['overall_success']:.0f}%",
                      " / ".join("-" if x is None else f"{100 * x:.0f}" for x in r["stage_success"].values()),
                      f"{100 * second['overall_success']:.0f}% (from {second['seed']})" if second else "-"))
@@ -330,6 +355,8 @@ def add_arguments(p) -> None:
     r.add_argument("--policy", required=True)
     r.add_argument("--out", required=True, help="an empty folder for the demos and the retrained policy")
     r.add_argument("--demos", default=None, help="use these demos instead of regenerating them")
+    r.add_argument("--order", default=None, choices=("A", "B", "both"),
+                   help="the policy trained on one-arm-first Insertion demos of this order (data/pretrained/insertion_order_<order>)")
     a = sub.add_parser("add", help="ship a trained run folder (replaces the shipped policy of its task and kind)")
     a.add_argument("--run", required=True, help="a folder written by the train command")
     a.add_argument("--machine", required=True, help="what it was trained on, e.g. '2-core CPU, 1 thread, beside one other job'")
@@ -355,9 +382,9 @@ def main(args) -> int:
     if args.action == "reproduce":
         check_choice("policy", args.policy, POLICY_KINDS)
         task_spec(args.task)
-        return reproduce(args.task, args.policy, Path(args.out), demos=args.demos)
+        return reproduce(args.task, args.policy, Path(args.out), demos=args.demos, order=args.order)
     e = add(Path(args.run), machine=args.machine, commit=args.commit, note=args.note, half=args.half,
             progress=not args.no_progress)
-    print(f"shipped {e['task']}/{e['policy']}: overall {100 * e['results']['overall_success']:.0f}% on seeds "
+    print(f"shipped {_name(_key(e))}: overall {100 * e['results']['overall_success']:.0f}% on seeds "
           f"{e['results']['seed']}..{e['results']['seed'] + e['results']['episodes'] - 1}")
     return 0

@@ -21,9 +21,10 @@ from .config import TRAINING_SECTIONS, Preset, get_preset, preset_from_dict
 from .utils import data_root
 
 
-def run_folder(task: str, kind: str) -> Path:
-    """``data_root()/runs/<task>/<kind>``, where trained lesson policies live."""
-    return data_root() / "runs" / task / kind
+def run_folder(task: str, kind: str, order: str | None = None) -> Path:
+    """``data_root()/runs/<task>/<kind>``, where trained lesson policies live (``<task>_order_<order>``
+    for policies learned from one-arm-first Insertion demos)."""
+    return data_root() / "runs" / (task if order is None else f"{task}_order_{order}") / kind
 
 
 def checkpoint_preset(folder) -> str | None:
@@ -59,7 +60,7 @@ def _train_report(folder: Path, policy) -> dict:
 
 
 def load_or_train(task: str, kind: str, demos, preset: Preset | None = None, *, obs_mode: str = "state",
-                  seed: int = 0, progress: bool = False):
+                  seed: int = 0, progress: bool = False, order: str | None = None):
     """A trained policy of ``kind`` for ``task``: loaded when a matching checkpoint exists, else trained.
 
     Looks in ``run_folder(task, kind)`` and then in ``<that>_<preset>`` for a checkpoint with
@@ -76,7 +77,7 @@ def load_or_train(task: str, kind: str, demos, preset: Preset | None = None, *, 
     from .train import train_policy
 
     preset = preset or get_preset()
-    main = run_folder(task, kind)
+    main = run_folder(task, kind, order)
     alt = main.with_name(f"{kind}_{preset.name}")
     for folder in (main, alt):
         if _matches(folder, task, kind, obs_mode, preset):
@@ -101,9 +102,9 @@ SHIPPED_PRESETS = ("lesson", "reference")
 """Presets whose notebooks load the shipped policies by default (they share every network size)."""
 
 
-def default_source(preset: Preset | None = None) -> str:
+def default_source(preset: Preset | None = None, order: str | None = None) -> str:
     """``$BIKC_LITE_POLICIES`` when set, else 'pretrained' for the lesson and reference presets
-    when the project ships policies, else 'train'."""
+    when the project ships policies (of demos in ``order``, when given), else 'train'."""
     import os
 
     from . import pretrained
@@ -112,11 +113,11 @@ def default_source(preset: Preset | None = None) -> str:
     if env:
         return env
     preset = preset or get_preset()
-    return "pretrained" if preset.name in SHIPPED_PRESETS and pretrained.available() else "train"
+    return "pretrained" if preset.name in SHIPPED_PRESETS and pretrained.available(order=order) else "train"
 
 
 def get_policy(task: str, kind: str, demos, preset: Preset | None = None, *, source: str = "train",
-               obs_mode: str = "state", seed: int = 0, progress: bool = False):
+               obs_mode: str = "state", seed: int = 0, progress: bool = False, order: str | None = None):
     """The policy a lesson uses, from ``source``; returns ``(policy, report, message)`` like :func:`load_or_train`.
 
     - ``'pretrained'``: the shipped policy of this task and kind (hashes checked; its own
@@ -124,26 +125,29 @@ def get_policy(task: str, kind: str, demos, preset: Preset | None = None, *, sou
     - ``'train'``: :func:`load_or_train` at ``preset`` (trains when no matching checkpoint exists);
     - a folder: ``<folder>/<task>/<kind>`` (the layout of ``data/runs`` and ``data/pretrained``)
       or, when ``folder`` itself is a checkpoint of this task and kind, that checkpoint.
+
+    ``order`` ('A', 'B', 'both'): the policy learned from one-arm-first Insertion demos of that
+    order (``demos`` must then be such a folder; the shipped one is ``data/pretrained/<task>_order_<order>``).
     """
     from . import pretrained
     from .policies import load_policy
 
     if source == "train":
-        return load_or_train(task, kind, demos, preset, obs_mode=obs_mode, seed=seed, progress=progress)
+        return load_or_train(task, kind, demos, preset, obs_mode=obs_mode, seed=seed, progress=progress, order=order)
     if source == "pretrained":
-        e = pretrained.entry(task, kind)
+        e = pretrained.entry(task, kind, order=order)
         if e["obs"] != obs_mode:
             raise ValueError(f"the shipped {task}/{kind} policy sees {e['obs']!r} observations, not {obs_mode!r}; "
                              f"use source='train' for {obs_mode!r}")
-        policy, e = pretrained.load(task, kind, device="cpu")  # the lessons' batches are CPU tensors
-        folder = pretrained.policy_dir(task, kind)
+        policy, e = pretrained.load(task, kind, device="cpu", order=order)  # the lessons' batches are CPU tensors
+        folder = pretrained.policy_dir(task, kind, order=order)
         report = _train_report(folder, policy)
         r = e["results"]
         return policy, report, (f"loaded the shipped {kind} ({e['preset']} preset, {e['steps']['generator']} generator "
                                 f"steps, {100 * r['overall_success']:.0f}% on seeds {r['seed']}.."
                                 f"{r['seed'] + r['episodes'] - 1}) from {folder}")
     root = Path(source).expanduser()
-    folder = root / task / kind
+    folder = root / pretrained.folder_name(task, order) / kind
     if not (folder / "policy.json").is_file():
         if (root / "policy.json").is_file():
             folder = root

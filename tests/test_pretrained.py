@@ -22,7 +22,7 @@ def test_every_shipped_policy_matches_its_manifest():
     assert pretrained.verify() == []
     m = pretrained.read_manifest()
     for e in m["policies"]:
-        folder = pretrained.policy_dir(e["task"], e["policy"])
+        folder = pretrained.policy_dir(e["task"], e["policy"], order=e.get("order"))
         assert set(e["sha256"]) == set(pretrained.FILES)
         assert file_digests([folder / f for f in pretrained.FILES]) == e["sha256"]
         ev = json.loads((folder / "eval.json").read_text())
@@ -141,3 +141,19 @@ def test_reproduce_retrains_the_shipped_policy_from_its_manifest(smoke_run, tmp_
     assert worst < 1e-5, worst
     with pytest.raises(FileExistsError, match="already holds"):
         pretrained.reproduce("transfer_cube", "cp", out, root=root)
+
+
+def test_a_policy_of_two_order_demos_ships_beside_the_standard_one(tmp_path):
+    demos = ensure_demos("insertion", 2, 0, tmp_path / "insertion_order_both", order="both", progress=False)[0].parent
+    train_policy("insertion", "cp", demos, tmp_path / "run", progress=False)
+    root = tmp_path / "pretrained"
+    e = pretrained.add(tmp_path / "run", machine="test", root=root, episodes=2, second_seed=None)
+    assert e["order"] == "both" and "--order both" in e["demos"]["command"]
+    assert (root / "insertion_order_both" / "cp" / "policy.pt").is_file() and not (root / "insertion").exists()
+    assert sum(e["results"]["modes"].values()) == 2  # the grasp-order histogram of the 2 evaluated episodes
+    assert pretrained.verify(root) == []
+    assert pretrained.available(root) == [] and pretrained.available(root, order="both") == [("insertion", "cp")]
+    with pytest.raises(ValueError, match="no shipped policy"):
+        pretrained.entry("insertion", "cp", root)  # the standard-demo policy is another entry
+    policy, got = pretrained.load("insertion", "cp", root=root, order="both")
+    assert got == e and policy.kind == "cp"
