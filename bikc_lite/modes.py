@@ -9,8 +9,9 @@ a time (:func:`bikc_lite.sim.scripted.insertion_order_schedule`).
 
 The mode is read from the episode alone: its object poses ``(T, D)`` and joints ``(T, 14)``.
 An arm *takes* its object at the first step ``t`` where the object's height is more than
-``lift`` metres above its height at step 0 (only a grasp lifts it). With ``t_L`` and
-``t_R`` the steps at which the left and the right object are taken and the lag
+``lift`` metres above its height at step 0 (a grasp and lift; see below). With ``t_L`` and
+``t_R`` the steps at which the left and the right object are taken (a push that tips an
+object over can raise its centre too, so a rollout's video is the final word) and the lag
 ``t_R - t_L``:
 
 - both taken, ``lag > within``: **A** (left first); ``lag < -within``: **B** (right first);
@@ -79,6 +80,34 @@ def _object_column(task: str, arm: int) -> int:
     return spec.objects.index(spec.arm_objects[arm]) * POSE_DIM + 2
 
 
+def order_from_heights(left_z: np.ndarray, right_z: np.ndarray, lift: float = LIFT_M,
+                       within: int = WITHIN_STEPS) -> tuple[str, int | None, int | None]:
+    """The grasp-order rule on two height traces: ``(mode, t_L, t_R)``.
+
+    ``left_z``, ``right_z``: ``(T,)`` heights (m) of the left and the right arm's objects.
+    ``t_L`` is the first step with ``left_z[t] - left_z[0] > lift`` (None if never), ``t_R``
+    likewise; the mode follows the module docstring's rule.
+    """
+    left_z, right_z = np.asarray(left_z, dtype=np.float64), np.asarray(right_z, dtype=np.float64)
+    if left_z.ndim != 1 or left_z.shape != right_z.shape or len(left_z) < 1:
+        raise ValueError(f"expected two height traces (T,) of the same length, got {left_z.shape} and {right_z.shape}")
+    if not lift > 0 or within < 0:
+        raise ValueError(f"need lift > 0 and within >= 0; got lift={lift}, within={within}")
+    t_l = first_step(left_z - left_z[0] > lift)
+    t_r = first_step(right_z - right_z[0] > lift)
+    if t_l is None and t_r is None:
+        mode = "neither"
+    elif t_r is None:
+        mode = "A"
+    elif t_l is None:
+        mode = "B"
+    elif abs(t_r - t_l) <= within:
+        mode = "mixed"
+    else:
+        mode = "A" if t_r > t_l else "B"
+    return mode, t_l, t_r
+
+
 def classify_mode(qpos: np.ndarray, object_poses: np.ndarray, task: str = "insertion", *,
                   lift: float = LIFT_M, within: int = WITHIN_STEPS) -> Mode:
     """The :class:`Mode` of one episode from its joints ``(T, 14)`` and object poses ``(T, D)``.
@@ -94,23 +123,8 @@ def classify_mode(qpos: np.ndarray, object_poses: np.ndarray, task: str = "inser
     if poses.shape != (len(qpos), spec.object_dim):
         raise ValueError(f"object_poses must be (T, {spec.object_dim}) = ({len(qpos)}, {spec.object_dim}) "
                          f"for {task}, got {poses.shape}")
-    if not lift > 0 or within < 0:
-        raise ValueError(f"need lift > 0 and within >= 0; got lift={lift}, within={within}")
-    takes = []
-    for arm in (0, 1):
-        z = poses[:, _object_column(task, arm)]
-        takes.append(first_step(z - z[0] > lift))
-    t_l, t_r = takes
-    if t_l is None and t_r is None:
-        mode = "neither"
-    elif t_r is None:
-        mode = "A"
-    elif t_l is None:
-        mode = "B"
-    elif abs(t_r - t_l) <= within:
-        mode = "mixed"
-    else:
-        mode = "A" if t_r > t_l else "B"
+    mode, t_l, t_r = order_from_heights(poses[:, _object_column(task, 0)], poses[:, _object_column(task, 1)],
+                                        lift, within)
     return Mode(mode, t_l, t_r)
 
 

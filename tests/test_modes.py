@@ -139,3 +139,48 @@ def test_eval_report_has_modes(both_demos):
     with pytest.raises(ValueError, match="success flags"):
         mode_report([], [True])
     assert list(mode_report([], [])["histogram"]) == list(MODES)
+
+
+# ----------------------------------------------------------------------------- notebook 08's exercise
+from bikc_lite import checks  # noqa: E402
+from checker_contract import assert_checker_contract  # noqa: E402
+
+
+def _from_the_table(left_z, right_z, lift=0.02, within=30):  # height above the table, not above the start
+    t_l = next((t for t, z in enumerate(left_z) if z > lift), None)
+    t_r = next((t for t, z in enumerate(right_z) if z > lift), None)
+    if t_l is None and t_r is None:
+        return "neither", None
+    if t_l is None or t_r is None:
+        return ("A" if t_r is None else "B"), None
+    lag = t_r - t_l
+    return ("mixed" if abs(lag) <= within else "A" if lag > 0 else "B"), lag
+
+
+def _strict_window(left_z, right_z, lift=0.02, within=30):  # |lag| < within instead of <=
+    mode, lag = checks.reference_grasp_order(left_z, right_z, lift, within)
+    if lag is not None and abs(lag) == within:
+        mode = "A" if lag > 0 else "B"
+    return mode, lag
+
+
+def _lag_reversed(left_z, right_z, lift=0.02, within=30):
+    mode, lag = checks.reference_grasp_order(left_z, right_z, lift, within)
+    return mode, None if lag is None else -lag
+
+
+@pytest.mark.parametrize("broken", [_from_the_table, _strict_window, _lag_reversed])
+def test_grasp_order_checker_contract(broken, capsys):
+    assert_checker_contract(checks.check_grasp_order, checks.reference_grasp_order, broken, capsys)
+
+
+def test_grasp_order_reference_by_hand():
+    z = np.full(10, 0.01)
+    left, right = z.copy(), z.copy()
+    left[3:] += 0.03
+    right[6:] += 0.03
+    assert checks.reference_grasp_order(left, right, within=2) == ("A", 3)
+    assert checks.reference_grasp_order(left, right, within=3) == ("mixed", 3)
+    assert checks.reference_grasp_order(right, left, within=2) == ("B", -3)
+    with pytest.raises(ValueError, match="same length"):
+        checks.reference_grasp_order(left, right[:5])
