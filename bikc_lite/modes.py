@@ -115,6 +115,7 @@ def classify_mode(qpos: np.ndarray, object_poses: np.ndarray, task: str = "inser
     The rule is the module docstring's (``qpos`` only fixes the episode length and is checked
     for shape). Raises ValueError on arrays of the wrong shape or a task without per-arm objects.
     """
+    # NOTE(bikc): the paper judges the executed mode of Cup Insertion by eye; here it is measured from the objects' heights.
     spec = task_spec(task)
     qpos = np.asarray(qpos, dtype=np.float64)
     poses = np.asarray(object_poses, dtype=np.float64)

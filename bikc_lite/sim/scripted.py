@@ -181,6 +181,7 @@ def insertion_order_schedule(first_obs: dict, order: str) -> Schedule:
     socket in the closing gripper, and a longer hold lets it slip. With these, 299 of 300
     replays succeed (both orders on seeds 0-49, 1000-1049 and 5000-5049).
     """
+    # NOTE(bikc): the paper's two-order task is Cup Insertion on its real robot (teleoperated demos); here simulated Insertion is scripted one arm at a time, approaching faster than ACT's script so both grasps fit in 400 steps.
     check_order("insertion", order)
     init_l, init_r = np.asarray(first_obs["mocap_pose"], dtype=np.float64)
     obj = np.asarray(first_obs["object_poses"], dtype=np.float64)
