@@ -57,7 +57,12 @@ def plot_keyposes(qpos: np.ndarray, action: np.ndarray, result: KeyposeResult, e
         for k, arm in enumerate(ARMS):
             ax.plot(t, ee_speed(ee[:, k], cfg.dt, cfg.stall_window), color=ARM_COLORS[arm], lw=1.2,
                     label=f"{arm} end-effector speed")
-        ax.axhline(cfg.stall_speed, color="k", ls="--", lw=0.8, label=f"stall threshold {cfg.stall_speed:g} m/s")
+        if cfg.stall and cfg.stall_arms:
+            who = " and ".join(cfg.stall_arms)
+            ax.axhline(cfg.stall_speed, color="k", ls="--", lw=0.8,
+                       label=f"stall threshold {cfg.stall_speed:g} m/s ({who} arm)")
+        else:
+            ax.set_title("motion-stall heuristic off for this task: speeds shown for reference only", fontsize=8)
         ax.set_ylim(0, max(0.3, 4 * cfg.stall_speed))  # the start-up transient would squash the rest
         ax.set_ylabel("speed (m/s)")
         ax.legend(fontsize=7, loc="upper right")

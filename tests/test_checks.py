@@ -9,6 +9,8 @@ from checker_contract import assert_checker_contract
 CASES = [
     (checks.check_karras_sigmas, cm.karras_sigmas,
      lambda n, a, b, r: cm.karras_sigmas(n, a, b, r).flip(0)),
+    (checks.check_karras_sigmas, cm.karras_sigmas,   # right values, but float32 where float64 is asked for
+     lambda n, a, b, r: cm.karras_sigmas(n, a, b, r).float()),
     (checks.check_scalings, cm.scalings,
      lambda s, sd=0.5, sm=0.002: tuple(v * 1.01 for v in cm.scalings(s, sd, sm))),
     (checks.check_curriculum_n, cm.curriculum_n,

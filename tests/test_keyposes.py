@@ -344,3 +344,24 @@ def test_notebook_checkers_pass_fail_and_fall_back(capsys):
     assert checks.check_motion_stall(stall_brute, strict=False).check.status == "pass"
     assert checks.check_motion_stall(stall_wrong, strict=False).check.status == "fail"
     capsys.readouterr()
+
+
+def test_keypose_figure_draws_the_stall_threshold_only_where_the_heuristic_is_on():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from bikc_lite.keyposes import KeyposeConfig, find_keyposes
+    from bikc_lite.plots import plot_keyposes
+
+    T = 120
+    t = np.linspace(0, 1, T)
+    qpos = np.zeros((T, 14))
+    qpos[:, 6] = qpos[:, 13] = (t > 0.5).astype(float)
+    ee = np.stack([np.stack([t, 0 * t, 0 * t], 1), np.stack([-t, 0 * t, 0 * t], 1)], 1)
+    for task, want in (("transfer_cube", False), ("insertion", True)):
+        cfg = KeyposeConfig.for_task(task)
+        fig = plot_keyposes(qpos, qpos, find_keyposes(qpos, qpos, ee, cfg), ee, cfg)
+        labels = [ln.get_label() for ln in fig.axes[-1].get_lines()]
+        assert any("stall threshold" in s for s in labels) == want, (task, labels)
+        plt.close(fig)

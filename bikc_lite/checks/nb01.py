@@ -21,7 +21,8 @@ def check_karras_sigmas(fn: Callable, **kw) -> Callable:
     from ..consistency import karras_sigmas
 
     cases = [((11, 0.002, 80.0, 7.0), {}), ((161, 0.002, 80.0, 7.0), {}), ((5, 0.01, 10.0, 3.0), {})]
-    return run_check("karras_sigmas", fn, karras_sigmas, cases, atol=1e-8, rtol=1e-6, **kw)
+    # rtol 1e-10: float64 arithmetic in any order agrees to ~1e-15, a float32 result is off by ~1e-7 and fails
+    return run_check("karras_sigmas", fn, karras_sigmas, cases, atol=1e-12, rtol=1e-10, **kw)
 
 
 def check_scalings(fn: Callable, **kw) -> Callable:
