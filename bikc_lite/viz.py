@@ -313,6 +313,23 @@ def plot_joints(qpos: np.ndarray, action: np.ndarray | None = None, *, dt: float
     return fig
 
 
+def frame_strip(frames, n: int = 8, *, steps: Sequence[int] | None = None, ncols: int | None = None,
+                width: float = 2.4):
+    """The static stand-in for :func:`frame_slider` (it survives HTML export and print): a figure of
+    ``n`` evenly spaced frames of ``(T, H, W, 3)``, or those at ``steps``, each titled with its index."""
+    f = _check_frames(frames)
+    if steps is None:
+        if n < 1:
+            raise ValueError(f"n must be >= 1, got {n}")
+        steps = np.unique(np.linspace(0, len(f) - 1, min(n, len(f))).round().astype(int))
+    steps = [int(s) for s in steps]
+    bad = [s for s in steps if not 0 <= s < len(f)]
+    if bad or not steps:
+        raise ValueError(f"steps must be indices into the {len(f)} frames, got {steps}")
+    return image_grid({f"step {s}": f[s] for s in dict.fromkeys(steps)}, ncols=ncols or min(len(steps), 4),
+                      width=width)
+
+
 def frame_slider(frames, *, description: str = "step", width: int | None = None):
     """An ipywidgets slider (with a play button) that scrubs through ``(T, H, W, 3)`` frames."""
     import ipywidgets as widgets

@@ -142,6 +142,14 @@ def test_plots_and_slider_build():
     plt.close("all")
     w = viz.frame_slider(_video(t=5))
     assert w.children[0].children[1].max == 4
+    v = _video(t=9)
+    strip = viz.frame_strip(v, n=3)
+    assert [x.get_title() for x in strip.axes][:3] == ["step 0", "step 4", "step 8"]
+    np.testing.assert_array_equal(np.asarray(strip.axes[1].images[0].get_array()), v[4])
+    assert [x.get_title() for x in viz.frame_strip(v, steps=[2, 2, 7]).axes][:2] == ["step 2", "step 7"]
+    with pytest.raises(ValueError, match="indices into the 9 frames"):
+        viz.frame_strip(v, steps=[9])
+    plt.close("all")
 
 
 def test_a_long_label_shrinks_to_fit_the_tile():
