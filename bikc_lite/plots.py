@@ -167,7 +167,8 @@ def plot_chunks(batch: dict, chunks: dict, normalizer, item: int = 0, joints: Se
     """One window: the demonstrated chunk (padded steps marked) against sampled chunks.
 
     chunks: ``{label: (S, B, H, 14)}`` normalized samples; keyposes: ``{label: (14,)}`` raw
-    keyposes drawn as stars at the chunk's end. Returns the figure.
+    target keyposes drawn as dotted levels (the stage may end after the chunk does); a target
+    outside the chunks' range sits on the axis edge with its value written. Returns the figure.
     """
     import matplotlib.pyplot as plt
 
@@ -185,8 +186,18 @@ def plot_chunks(batch: dict, chunks: dict, normalizer, item: int = 0, joints: Se
             for k in range(raw.shape[0]):
                 ax.plot(np.arange(H), raw[k, :, j], color=colors[(ci + 1) % len(colors)], lw=1, alpha=0.7,
                         label=label if k == 0 else None)
+        lo, hi = ax.get_ylim()  # the chunks' range: the target keypose must not squash it
         for ci, (label, kp) in enumerate((keyposes or {}).items()):
-            ax.plot([H - 1], [kp[j]], "*", ms=12, color=colors[(ci + 1) % len(colors)], mec="k", label=label)
+            # the target is where the stage ends, which may be many steps past this chunk: a level, not a point
+            color = colors[(ci + 1) % len(colors)]
+            if lo <= kp[j] <= hi:
+                ax.axhline(kp[j], color=color, ls=":", lw=1.5, label=label)
+            else:
+                edge = hi if kp[j] > hi else lo
+                ax.axhline(edge, color=color, ls=":", lw=1.5, label=label)
+                ax.annotate(f"{kp[j]:.2f} {'above' if kp[j] > hi else 'below'}", (0.02, edge), color=color,
+                            xycoords=("axes fraction", "data"), va="top" if kp[j] > hi else "bottom", fontsize=7)
+        ax.set_ylim(lo, hi)
         ax.set_title(JOINT_LABELS_14[j], fontsize=9)
         ax.set_xlabel("chunk step")
     handles, labels = axes[0][0].get_legend_handles_labels()

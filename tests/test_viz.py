@@ -162,3 +162,28 @@ def test_a_long_label_shrinks_to_fit_the_tile():
     strip = label_frames(frames, text)[0, :18]
     lit = np.where((strip > 128).any(axis=(0, 2)))[0]   # columns with text pixels
     assert lit.size and lit.max() < 320 - 2               # the text ends inside the tile
+
+
+def test_chunk_figure_keeps_the_chunks_scale_when_the_target_keypose_is_far():
+    import matplotlib.pyplot as plt
+    import torch
+
+    from bikc_lite.plots import plot_chunks
+
+    class Identity:
+        def unnormalize(self, key, x):
+            return x
+
+    H = 16
+    demo = torch.linspace(0, 1, H)[:, None].repeat(1, 14)[None]            # (1, H, 14), values in [0, 1]
+    batch = {"action": demo, "action_is_pad": torch.zeros(1, H, dtype=torch.bool)}
+    chunks = {"sample": demo[None] + 0.05}                                 # (S=1, B=1, H, 14)
+    near, far = np.full(14, 0.5), np.full(14, 40.0)
+    fig = plot_chunks(batch, chunks, Identity(), joints=(0, 7), keyposes={"near": near, "far": far})
+    ax = fig.axes[0]
+    lo, hi = ax.get_ylim()
+    assert lo > -0.5 and hi < 1.6                       # the far target (40 rad) did not stretch the axis
+    levels = [ln.get_ydata()[0] for ln in ax.get_lines() if ln.get_label() in ("near", "far")]
+    assert levels[0] == 0.5 and levels[1] == hi        # near at its value, far pinned to the top edge
+    assert any("40.00 above" in t.get_text() for t in ax.texts)
+    plt.close(fig)
