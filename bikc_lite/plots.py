@@ -106,7 +106,7 @@ def plot_traj_window(episode: StagedEpisode, t: int, obs_horizon: int = 2, horiz
         for k in episode.keyposes:
             if lo <= k < hi:
                 ax.axvline(k, color="tab:purple", lw=0.8, ls="--")
-        ax.set_ylabel(f"dim {j}")
+        ax.set_ylabel(JOINT_LABELS_14[j])
     axes[0].legend(fontsize=7, ncol=3, loc="upper center", bbox_to_anchor=(0.5, 1.55))
     axes[-1].set_xlabel(f"step (window at t={t}, stage {int(st['stage'][t])} ends at {int(st['end'][t])})")
     fig.tight_layout()

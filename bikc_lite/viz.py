@@ -16,7 +16,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from .aloha import ARM_JOINT_NAMES, DT, task_spec
+from .aloha import ARM_JOINT_NAMES, DT, JOINT_LABELS_14, task_spec
 from .utils import atomic_path
 
 DEFAULT_FPS = 50
@@ -246,7 +246,7 @@ def plot_rewards(rewards: Mapping[str, np.ndarray], *, dt: float = DT, ax=None):
         r = np.asarray(r)
         if r.ndim != 1:
             raise ValueError(f"rewards[{task!r}] must have shape (T,), got {r.shape}")
-        t = np.arange(len(r)) * dt
+        t = np.arange(len(r))
         a.step(t, r, where="post", lw=2)
         a.set_yticks(range(5))
         spec = task_spec(task)
@@ -257,12 +257,23 @@ def plot_rewards(rewards: Mapping[str, np.ndarray], *, dt: float = DT, ax=None):
                 a.axvline(t[hit[0]], ls="--", lw=1, color="gray")
                 a.text(t[hit[0]] + 0.04 * t[-1] / 8, 0.1, name, rotation=90, fontsize=7, va="bottom", color="dimgray")
         a.set_ylim(-0.3, 4.3)
-        a.set_xlabel("time (s)")
+        a.set_xlabel(step_label(dt))
         a.set_title(task, fontsize=10)
     axes[0].figure.tight_layout()
     return axes[0].figure
 
 
+
+
+def step_label(dt: float = DT) -> str:
+    """The x-axis label of every per-step plot: 'step (1 step = 20 ms)'. Plots count control steps."""
+    return f"step (1 step = {1000 * dt:g} ms)"
+
+
+def joint_label(k: int) -> str:
+    """Label of entry ``k`` of the 14-D joint vector, the same in every notebook: 'L0 waist', ..., 'L grip', 'R0 waist', ..."""
+    name = JOINT_LABELS_14[k]
+    return name if k in (6, 13) else f"{name} {ARM_JOINT_NAMES[k % 7]}"
 
 
 def gripper_events(g: np.ndarray, threshold: float = 0.5) -> list[tuple[int, str]]:
@@ -289,7 +300,7 @@ def plot_joints(qpos: np.ndarray, action: np.ndarray | None = None, *, dt: float
     a = None if action is None else np.asarray(action)
     if a is not None and a.shape != q.shape:
         raise ValueError(f"action must have the shape of qpos {q.shape}, got {a.shape}")
-    t = np.arange(len(q)) * dt
+    t = np.arange(len(q))
     fig, axes = plt.subplots(7, 2, figsize=(11, 11), sharex=True)
     for side, arm in enumerate(("left", "right")):
         grip = (a if a is not None else q)[:, 7 * side + 6]
@@ -302,10 +313,10 @@ def plot_joints(qpos: np.ndarray, action: np.ndarray | None = None, *, dt: float
                 ax.plot(t, a[:, k], lw=1, ls="--", label="action")
             for step, kind in events:
                 ax.axvline(t[step], color="tab:green" if kind == "open" else "tab:red", lw=0.8, alpha=0.7)
-            ax.set_ylabel(ARM_JOINT_NAMES[j], fontsize=8)
+            ax.set_ylabel(joint_label(k), fontsize=8)
             ax.tick_params(labelsize=7)
         axes[0, side].set_title(f"{arm} arm", fontsize=10)
-        axes[-1, side].set_xlabel("time (s)")
+        axes[-1, side].set_xlabel(step_label(dt))
     axes[0, 0].legend(fontsize=7, loc="upper right")
     if title:
         fig.suptitle(title)

@@ -97,7 +97,7 @@ def test_plots_and_slider_build():
     a = q + 0.1
     fig = viz.plot_joints(q, a, title="t")
     assert len(fig.axes) == 14
-    t = np.arange(50) * 0.02
+    t = np.arange(50)                                    # every per-step plot counts control steps
     assert fig._suptitle.get_text() == "t"
     for side, arm in enumerate(("left", "right")):
         events = viz.gripper_events(a[:, 7 * side + 6])   # the gripper command, from the actions
@@ -109,13 +109,13 @@ def test_plots_and_slider_build():
             np.testing.assert_array_equal(ax.lines[0].get_ydata(), q[:, k])
             np.testing.assert_array_equal(ax.lines[1].get_ydata(), a[:, k])
             assert ax.lines[1].get_linestyle() == "--"
-            assert ax.get_ylabel() == ARM_JOINTS[j]
+            assert ax.get_ylabel() == (("L", "R")[side] + (f"{j} {ARM_JOINTS[j]}" if j < 6 else " grip"))
             vlines = ax.lines[2:]
             assert [ln.get_xdata()[0] for ln in vlines] == pytest.approx([t[s] for s, _ in events])
             assert [ln.get_color() for ln in vlines] == ["tab:green" if kind == "open" else "tab:red"
                                                          for _, kind in events]
         assert fig.axes[side].get_title() == f"{arm} arm"
-        assert fig.axes[12 + side].get_xlabel() == "time (s)"
+        assert fig.axes[12 + side].get_xlabel() == "step (1 step = 20 ms)"
     assert [x.get_text() for x in fig.axes[0].get_legend().get_texts()] == ["qpos", "action"]
 
     r = np.r_[np.zeros(10), np.ones(10), 4 * np.ones(5)]
@@ -123,13 +123,13 @@ def test_plots_and_slider_build():
     ax2 = fig2.axes[0]
     assert ax2.get_title() == "transfer_cube"
     np.testing.assert_array_equal(ax2.lines[0].get_ydata(), r)
-    np.testing.assert_array_equal(ax2.lines[0].get_xdata(), np.arange(25) * 0.02)
+    np.testing.assert_array_equal(ax2.lines[0].get_xdata(), np.arange(25))
     assert ax2.lines[0].get_drawstyle() == "steps-post"
     # stage thresholds 1, 2, 4 are first reached at steps 10, 20, 20: one dashed line and label each
-    assert [ln.get_xdata()[0] for ln in ax2.lines[1:]] == pytest.approx([0.2, 0.4, 0.4])
+    assert [ln.get_xdata()[0] for ln in ax2.lines[1:]] == [10, 20, 20]
     assert [x.get_text() for x in ax2.texts] == ["To grasp", "Lifting", "Transferring"]
     assert [x.get_text() for x in ax2.get_yticklabels()][0] == "0: nothing"
-    assert ax2.get_xlabel() == "time (s)"
+    assert ax2.get_xlabel() == "step (1 step = 20 ms)"
 
     im_a, im_b, im_c = _video(t=1, seed=1)[0], _video(t=1, seed=2)[0], _video(t=1, seed=3)[0]
     fig3 = viz.image_grid({"a": im_a, "b": im_b, "c": im_c}, ncols=2)
