@@ -44,3 +44,18 @@ def test_compare_reports_shape_and_value_differences():
     assert "largest deviation" in checks.compare(torch.zeros(3), torch.tensor([0, 0, 1.0]), 1e-6, 1e-6)
     assert checks.compare((1, torch.ones(2)), (1, torch.ones(2)), 1e-6, 1e-6) is None
     assert "expected 3, got 4" in checks.compare(3, 4, 0, 0)
+
+
+def test_summary_reports_the_latest_attempt_of_each_exercise(capsys):
+    def stub(*a, **k):
+        raise NotImplementedError
+
+    checks.check_scalings(stub)
+    checks.check_karras_sigmas(cm.karras_sigmas)
+    capsys.readouterr()
+    got = checks.summary(["karras_sigmas", "scalings", "never_checked"])
+    assert got == {"karras_sigmas": "pass", "scalings": "unsolved", "never_checked": "not run"}
+    assert "1/3 passed" in capsys.readouterr().out
+    checks.check_scalings(cm.scalings)                 # solved later: the latest attempt counts
+    capsys.readouterr()
+    assert checks.summary(["scalings"]) == {"scalings": "pass"}

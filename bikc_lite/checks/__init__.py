@@ -4,7 +4,7 @@
 (:func:`run_check`) is documented in :mod:`bikc_lite.checks.core`.
 """
 
-from .core import CheckFailed, CheckResult, compare, run_check  # noqa: F401
+from .core import RESULTS, CheckFailed, CheckResult, compare, run_check, summary  # noqa: F401
 from .nb01 import *  # noqa: F401,F403
 from .nb02 import *  # noqa: F401,F403
 from .nb03 import *  # noqa: F401,F403

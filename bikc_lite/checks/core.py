@@ -157,6 +157,7 @@ def run_check(name: str, user_fn: Callable, reference: Callable, cases: Sequence
     if status == "pass":
         message = f"PASS {name}: {len(cases)} cases match the reference."
     print(message)
+    RESULTS[name] = CheckResult(name, status, message)
     if strict and status != "pass":
         raise CheckFailed(message)
     chosen = user_fn if status == "pass" else reference
@@ -167,6 +168,23 @@ def run_check(name: str, user_fn: Callable, reference: Callable, cases: Sequence
 
     wrapper.check = CheckResult(name, status, message)
     return wrapper
+
+
+RESULTS: dict[str, CheckResult] = {}
+"""The latest result of every exercise checked in this Python session, by name (see :func:`summary`)."""
+
+
+def summary(names: Sequence[str] | None = None) -> dict[str, str]:
+    """Print and return ``{exercise: 'pass' | 'fail' | 'unsolved' | 'not run'}`` for ``names``
+    (default: every exercise checked so far in this session), latest attempt of each."""
+    names = list(RESULTS) if names is None else list(names)
+    got = {n: RESULTS[n].status if n in RESULTS else "not run" for n in names}
+    mark = {"pass": "PASS", "fail": "FAILED (the reference is used)", "unsolved": "not solved yet (the reference is used)",
+            "not run": "not run"}
+    done = sum(v == "pass" for v in got.values())
+    lines = [f"exercises: {done}/{len(got)} passed"] + [f"  {n:24s} {mark[v]}" for n, v in got.items()]
+    print("\n".join(lines))
+    return got
 
 
 def adapted_check(name: str, fn: Callable, reference: Callable, inputs: dict, *, atol: float = 1e-6,
