@@ -170,12 +170,15 @@ def save_video(path, frames, *, fps: float = DEFAULT_FPS, overwrite: bool = Fals
 # ----------------------------------------------------------------------------- sim pictures
 def render_episode(task: str, qpos: np.ndarray, object_poses: np.ndarray | None = None, *,
                    camera: str = "top", size: tuple[int, int] = (240, 320), stride: int = 1,
-                   sim=None) -> np.ndarray:
+                   sim=None, ghost_qpos: np.ndarray | None = None) -> np.ndarray:
     """Render a recorded episode by posing the simulator at each step (no physics).
 
     qpos: ``(T, 14)``; object_poses: ``(T, D)`` or None (objects stay at their initial
     poses). Returns ``(ceil(T / stride), H, W, 3)`` uint8 frames from ``camera``.
-    ``sim`` reuses an existing joint-space task of the same name.
+    ``sim`` reuses an existing joint-space task of the same name. ``ghost_qpos`` ``(T, 14)``
+    (NaN rows: none) draws a second pose of the arms over each frame, tinted green (left)
+    and orange (right) by :func:`tint_ghost`, e.g. BiKC's target keypose
+    (:func:`bikc_lite.report.targets_over_time`).
     """
     from .sim import make_task
 
@@ -186,19 +189,52 @@ def render_episode(task: str, qpos: np.ndarray, object_poses: np.ndarray | None 
         raise ValueError(f"object_poses must have {len(q)} rows like qpos, got {len(object_poses)}")
     if stride < 1:
         raise ValueError(f"stride must be >= 1, got {stride}")
+    g = None if ghost_qpos is None else np.asarray(ghost_qpos, dtype=np.float64)
+    if g is not None and g.shape != q.shape:
+        raise ValueError(f"ghost_qpos must have the shape of qpos {q.shape}, got {g.shape}")
     own = sim is None
     sim = sim or make_task(task)
     try:
         if object_poses is None:
             sim.reset(0)
+        arms = sim.arm_geoms() if g is not None else None
         frames = []
         for t in range(0, len(q), stride):
-            sim.set_kinematic_state(q[t], None if object_poses is None else object_poses[t])
-            frames.append(sim.render(camera, *size))
+            poses = None if object_poses is None else object_poses[t]
+            sim.set_kinematic_state(q[t], poses)
+            frame = sim.render(camera, *size)
+            if g is not None and np.all(np.isfinite(g[t])):
+                sim.set_kinematic_state(g[t], poses)
+                frame = tint_ghost(frame, sim.render(camera, *size), sim.render_segmentation(camera, *size), arms)
+            frames.append(frame)
         return np.stack(frames)
     finally:
         if own:
             sim.close()
+
+
+GHOST_COLORS = {"left": (44, 160, 44), "right": (255, 127, 14)}
+"""RGB tint of each arm's ghost: matplotlib's tab:green and tab:orange, the arm colours of every figure."""
+
+
+def tint_ghost(frame: np.ndarray, ghost: np.ndarray, seg: np.ndarray, arm_geoms: Mapping[str, np.ndarray],
+               alpha: float = 0.5) -> np.ndarray:
+    """Draw the arms of a ghost picture over ``frame``, tinted per arm.
+
+    frame, ghost: ``(H, W, 3)`` uint8 pictures of the actual state and of the ghost's state (same
+    camera); seg: ``(H, W)`` geom ids of the ghost picture (:meth:`AlohaTask.render_segmentation`);
+    arm_geoms: ``{'left': ids, 'right': ids}``. Where the ghost shows an arm of side s, the result
+    is ``(1 - alpha) * frame + alpha * (ghost + colour_s) / 2``; elsewhere it is ``frame``.
+    """
+    frame, ghost = np.asarray(frame), np.asarray(ghost)
+    if frame.shape != ghost.shape or frame.shape[:2] != np.shape(seg):
+        raise ValueError(f"frame {frame.shape}, ghost {ghost.shape} and seg {np.shape(seg)} must share (H, W)")
+    out = frame.astype(np.float64)
+    for side, color in GHOST_COLORS.items():
+        m = np.isin(seg, arm_geoms[side])
+        shade = (ghost[m].astype(np.float64) + np.asarray(color, dtype=np.float64)) / 2
+        out[m] = (1 - alpha) * out[m] + alpha * shade
+    return np.clip(np.round(out), 0, 255).astype(np.uint8)
 
 
 def camera_views(task, cameras: Sequence[str] | None = None, *, size: tuple[int, int] = (240, 320)) -> dict:

@@ -187,3 +187,43 @@ def test_chunk_figure_keeps_the_chunks_scale_when_the_target_keypose_is_far():
     assert levels[0] == 0.5 and levels[1] == hi        # near at its value, far pinned to the top edge
     assert any("40.00 above" in t.get_text() for t in ax.texts)
     plt.close(fig)
+
+
+def test_tint_ghost_blends_only_the_ghost_arms_by_hand():
+    frame = np.full((2, 3, 3), 100, np.uint8)
+    ghost = np.full((2, 3, 3), 200, np.uint8)
+    seg = np.array([[5, 7, -1], [9, 5, 1]])              # geoms 5 = left arm, 7 = right arm, others not arms
+    out = viz.tint_ghost(frame, ghost, seg, {"left": np.array([5]), "right": np.array([7])}, alpha=0.5)
+    green, orange = np.array(viz.GHOST_COLORS["left"]), np.array(viz.GHOST_COLORS["right"])
+    np.testing.assert_array_equal(out[0, 0], np.round(0.5 * 100 + 0.5 * (200 + green) / 2))
+    np.testing.assert_array_equal(out[0, 1], np.round(0.5 * 100 + 0.5 * (200 + orange) / 2))
+    for i, j in ((0, 2), (1, 0), (1, 2)):
+        np.testing.assert_array_equal(out[i, j], [100, 100, 100])   # not an arm of the ghost: the frame itself
+    with pytest.raises(ValueError, match="share"):
+        viz.tint_ghost(frame, ghost[:1], seg, {"left": [], "right": []})
+
+
+def test_segmentation_finds_both_arms_and_the_ghost_changes_only_arm_pixels():
+    pytest.importorskip("mujoco")
+    task = sim.make_task("insertion")
+    try:
+        task.reset(1000)
+        seg = task.render_segmentation("top", 96, 128)
+        arms = task.arm_geoms()
+        assert seg.shape == (96, 128) and (seg == -1).any()
+        assert np.isin(seg, arms["left"]).any() and np.isin(seg, arms["right"]).any()
+        assert not set(arms["left"]) & set(arms["right"])
+        q = np.tile(task.observation()["qpos"], (2, 1))
+        ghost = q.copy()
+        ghost[1, 0] += 0.6                                    # row 0 NaN-free and equal to q: no visible ghost offset
+        ghost[0] = np.nan
+        poses = np.tile(task.object_poses, (2, 1))
+        with_ghost = viz.render_episode("insertion", q, poses, size=(96, 128), sim=task, ghost_qpos=ghost)
+        plain = viz.render_episode("insertion", q, poses, size=(96, 128), sim=task)
+        np.testing.assert_array_equal(with_ghost[0], plain[0])   # NaN row: no ghost
+        task.set_kinematic_state(ghost[1], poses[1])
+        ghost_arms = np.isin(task.render_segmentation("top", 96, 128), np.r_[arms["left"], arms["right"]])
+        changed = (with_ghost[1] != plain[1]).any(axis=2)
+        assert changed.any() and not (changed & ~ghost_arms).any()   # only where the ghost shows an arm
+    finally:
+        task.close()

@@ -420,6 +420,33 @@ class AlohaTask:
         r.update_scene(self.data, camera=camera)
         return r.render()
 
+    def render_segmentation(self, camera: str = "top", height: int | None = None, width: int | None = None) -> np.ndarray:
+        """Which geom each pixel of :meth:`render` shows: ``(height, width)`` int geom ids, -1 where no geom."""
+        self._check_camera(camera)
+        h, w = _check_size((height or self.image_size[0], width or self.image_size[1]))
+        r = self._renderers.get((h, w, "seg"))
+        if r is None:
+            glob = self.model.vis.global_
+            glob.offwidth, glob.offheight = max(glob.offwidth, w), max(glob.offheight, h)
+            from ..gl import make_renderer
+            r = self._renderers[(h, w, "seg")] = make_renderer(self.model, h, w)
+            r.enable_segmentation_rendering()
+        r.update_scene(self.data, camera=camera)
+        seg = r.render()
+        ids = seg[..., 0].astype(np.int64)
+        ids[seg[..., 1] != int(mujoco.mjtObj.mjOBJ_GEOM)] = -1
+        return ids
+
+    def arm_geoms(self) -> dict[str, np.ndarray]:
+        """``{'left': geom ids, 'right': geom ids}``: every geom of each arm's bodies (links and fingers)."""
+        m = self.model
+        out = {}
+        for side in ("left", "right"):
+            bodies = [b for b in range(m.nbody)
+                      if (mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or "").startswith(f"vx300s_{side}/")]
+            out[side] = np.flatnonzero(np.isin(m.geom_bodyid, bodies))
+        return out
+
     def close(self) -> None:
         """Free the OpenGL renderers (the task stays usable; renderers are recreated on demand)."""
         for r in self._renderers.values():
