@@ -184,6 +184,48 @@ def train_toy(method: str, data: torch.Tensor, preset: Preset | None = None, *, 
     return result
 
 
+def train_regression(data: torch.Tensor, preset: Preset | None = None, *, seed: int = 0,
+                     steps: int | None = None) -> TrainResult:
+    """The non-generative baseline: the same :class:`ToyDenoiser` trained by regression.
+
+    Input: fresh noise ``z ~ N(0, I)`` ``(B, 2)`` with the noise level fixed at 0; target: a
+    data sample drawn independently of ``z``; loss ``||F(z, 0) - x||^2`` (mean over the batch),
+    AdamW at the toy's learning rate, ``steps`` (default ``toy.ct_steps // 4``). Since ``z``
+    says nothing about ``x``, the MSE-optimal output is the data mean E[x] for every ``z``: a
+    policy trained by regression on a multimodal target lands between the modes. Sample with
+    :func:`draw_regression`.
+    """
+    preset = preset or get_preset()
+    tcfg = preset.toy
+    steps = steps if steps is not None else max(1, tcfg.ct_steps // 4)
+    torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed + 1)
+    net = make_denoiser(tcfg)
+    opt = adamw(net.parameters(), tcfg.lr, 0.0)
+    result = TrainResult(net, "regression")
+    t0 = time.perf_counter()
+    for k in range(steps):
+        for group in opt.param_groups:
+            group["lr"] = cosine_lr(k, steps, tcfg.lr, tcfg.warmup_steps)
+        x = data[torch.randint(0, data.shape[0], (tcfg.batch_size,), generator=gen)]
+        z = torch.randn(x.shape, generator=gen)
+        loss = (net(z, torch.zeros(len(z))) - x).pow(2).sum(1).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        result.losses.append(loss.item())
+    result.seconds = time.perf_counter() - t0
+    net.eval()
+    return result
+
+
+@torch.no_grad()
+def draw_regression(net: nn.Module, n: int, *, seed: int = 0) -> torch.Tensor:
+    """``n`` outputs ``(n, 2)`` of a :func:`train_regression` network on fresh noise."""
+    z = torch.randn(n, 2, generator=torch.Generator().manual_seed(seed))
+    return net(z, torch.zeros(n))
+
+
 # --------------------------------------------------------------------------- samplers
 
 SAMPLER_NAMES = ("ct_1", "ct_2", "ddim_10", "ddpm_100")

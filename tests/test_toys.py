@@ -110,3 +110,18 @@ def test_toys_keep_the_papers_curriculum_whatever_the_policies_use():
 
     toys.draw("ct_1", spy, 5, lesson)
     assert seen == [pytest.approx(lesson.consistency.noise_input_scale * math.log(80.0))]
+
+
+def test_regression_baseline_collapses_to_the_data_mean():
+    from bikc_lite import toys
+    from bikc_lite.config import get_preset
+
+    preset = get_preset("smoke")                          # a small MLP: the collapse needs no capacity
+    data = toys.sample_toy("eight_gaussians", 4000, seed=0)
+    res = toys.train_regression(data, preset, seed=0, steps=300)
+    x = toys.draw_regression(res.net, 2000, seed=1)
+    mean = data.mean(0)
+    spread = (data - mean).norm(dim=1).mean()            # the modes' distance from the centre, ~ the circle's radius
+    assert (x.mean(0) - mean).norm() < 0.15 * spread      # it outputs the mean ...
+    assert (x - x.mean(0)).norm(dim=1).mean() < 0.15 * spread   # ... for every input
+    assert toys.modes_covered(x)["on_mode"] < 0.05        # and almost nothing lands on a mode
