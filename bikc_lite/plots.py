@@ -207,3 +207,54 @@ def plot_chunks(batch: dict, chunks: dict, normalizer, item: int = 0, joints: Se
     rows = int(np.ceil(len(labels) / min(4, len(labels))))
     fig.tight_layout(rect=(0, 0.07 * rows + 0.02, 1, 1))
     return fig
+
+
+def absorbed_by(step: int, merged: Sequence[int]) -> int:
+    """The merged keypose that a removed step was merged into: the next kept one at or after it
+    (the later of two close keyposes survives), or step 0 when the step lies closer to step 0
+    than to that one (step 0 always survives and takes the place of a keypose right after it)."""
+    merged = np.asarray(merged, dtype=int)
+    later = merged[merged >= step]
+    nxt = int(later[0]) if later.size else int(merged[-1])
+    if merged[0] == 0 and not (merged[(merged > 0) & (merged < step)]).size and step < nxt - step:
+        return 0
+    return nxt
+
+
+def plot_merge_timeline(result: KeyposeResult, min_gap: int | None = None, *, title: str = ""):
+    """The bimanual merge as a timeline (the paper's Fig. 2): each arm's keypose steps on its own
+    row, their union below, and the merged keyposes after the gap rule on the last row.
+
+    A union step that the gap rule removed is drawn hollow, with an arrow to the kept keypose
+    that absorbed it (:func:`absorbed_by`). Returns the figure.
+    """
+    import matplotlib.pyplot as plt
+
+    left, right, merged = (np.asarray(x, dtype=int) for x in (result.left, result.right, result.merged))
+    union = np.union1d(left, right)
+    T = int(result.length or (union.max() + 1 if union.size else 1))
+    fig, ax = plt.subplots(figsize=(10, 2.6))
+    rows = {"left arm": (3, left, ARM_COLORS["left"]), "right arm": (2, right, ARM_COLORS["right"]),
+            "union": (1, union, "0.35"), "merged": (0, merged, "tab:purple")}
+    for name, (y, steps, color) in rows.items():
+        ax.hlines(y, 0, T - 1, color="0.85", lw=1)
+        if name == "union":
+            kept = np.isin(steps, merged)
+            ax.plot(steps[kept], np.full(kept.sum(), y), "o", color=color, ms=6)
+            ax.plot(steps[~kept], np.full((~kept).sum(), y), "o", mfc="white", mec=color, ms=6,
+                    label="removed by the gap rule" if (~kept).any() else None)
+            for s_ in steps[~kept]:
+                ax.annotate("", (absorbed_by(int(s_), merged), 0.1), (s_, y - 0.1),
+                            arrowprops=dict(arrowstyle="->", color="0.5", lw=0.8))
+        else:
+            ax.plot(steps, np.full(len(steps), y), "o" if name != "merged" else "D", color=color, ms=6)
+    for j, s_ in enumerate(merged):
+        ax.text(s_, -0.45, f"k{j}", ha="center", va="top", fontsize=8, color="tab:purple")
+    ax.set_yticks([rows[n][0] for n in rows], list(rows))
+    ax.set_ylim(-0.9, 3.5)
+    ax.set_xlabel("step t" + (f"  (gap rule: keyposes closer than {min_gap} steps merge)" if min_gap else ""))
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7, loc="lower left", bbox_to_anchor=(0.0, 1.0), frameon=False)
+    ax.set_title(title or "bimanual keypose merging", fontsize=10, loc="right")
+    fig.tight_layout()
+    return fig

@@ -365,3 +365,25 @@ def test_keypose_figure_draws_the_stall_threshold_only_where_the_heuristic_is_on
         labels = [ln.get_label() for ln in fig.axes[-1].get_lines()]
         assert any("stall threshold" in s for s in labels) == want, (task, labels)
         plt.close(fig)
+
+
+def test_merge_timeline_marks_what_the_gap_rule_removed_and_where_it_went():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from bikc_lite.keyposes import KeyposeResult, enforce_min_gap
+    from bikc_lite.plots import absorbed_by, plot_merge_timeline
+
+    left, right = np.array([0, 100, 300, 399]), np.array([0, 12, 310, 399])
+    merged = enforce_min_gap(np.union1d(left, right), 50)
+    assert merged.tolist() == [0, 100, 310, 399]          # 12 merges into step 0, 300 into 310 (by hand)
+    assert absorbed_by(12, merged) == 0 and absorbed_by(300, merged) == 310 and absorbed_by(100, merged) == 100
+    fig = plot_merge_timeline(KeyposeResult(left, right, merged, length=400), 50)
+    ax = fig.axes[0]
+    hollow = [ln for ln in ax.get_lines() if ln.get_markerfacecolor() == "white"]
+    assert len(hollow) == 1 and sorted(hollow[0].get_xdata()) == [12, 300]
+    targets = sorted(a.xy[0] for a in ax.texts if hasattr(a, "arrow_patch") and a.arrow_patch is not None)
+    assert targets == [0, 310]
+    assert [t.get_text() for t in ax.texts if t.get_text().startswith("k")] == ["k0", "k1", "k2", "k3"]
+    plt.close(fig)
