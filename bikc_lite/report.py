@@ -341,7 +341,7 @@ def plot_rollout_keyposes(rollout, joints: Sequence[int] = (0, 6, 7, 13), *, eps
         ks = np.arange(0, T, action_horizon)
         axes[-1].plot(ks, dev[ks], ".", color="tab:blue", ms=4, label="checked at a new chunk")
     if epsilon is not None:
-        axes[-1].axhline(epsilon, color="tab:red", ls=":", label=f"epsilon = {epsilon:g}")
+        axes[-1].axhline(epsilon, color="tab:red", ls=":", label=f"threshold δ = {epsilon:g}")
     axes[-1].set_ylabel("deviation")
     for ax in axes:
         for s in switches:
@@ -351,6 +351,59 @@ def plot_rollout_keyposes(rollout, joints: Sequence[int] = (0, 6, 7, 13), *, eps
     axes[-1].set_xlabel("step t (dashed: keypose switches)")
     if title:
         fig.suptitle(title, y=1.0)
+    fig.tight_layout()
+    return fig
+
+
+def plot_receding_horizon(rollout, action_horizon: int, horizon: int, delta: float, *,
+                          window: tuple[int, int] | None = None, title: str = ""):
+    """BiKC's online loop on one rollout as a timeline (the paper's Fig. 1, bottom half).
+
+    Top row: every chunk, as a bar over the ``horizon`` steps it predicts (light) and the
+    ``action_horizon`` steps that ran (dark); one chunk starts every ``action_horizon`` steps.
+    Middle row: at each chunk start the arrival test ``||q_t - target|| < delta`` against the
+    target in force until then; filled where it passed, which is where the rollout recorded a
+    switch. Bottom row: the index j of the target keypose k_j in force, with the
+    switches. ``window`` = (first, last) step shown (default: the whole rollout). Returns the figure.
+    """
+    import matplotlib.pyplot as plt
+
+    qpos = np.asarray(rollout.qpos)
+    T = len(qpos)
+    lo, hi = window or (0, T)
+    lo, hi = max(0, int(lo)), min(T, int(hi))
+    index = np.full(T, np.nan)
+    for j, (s_, _, _) in enumerate(sorted(rollout.targets, key=lambda e: e[0])):
+        index[int(s_):] = j + 1
+    starts = np.arange(0, T, action_horizon)
+    fig, axes = plt.subplots(3, 1, figsize=(10, 3.6), sharex=True, gridspec_kw={"height_ratios": [1.3, 0.7, 1]})
+    for n, s_ in enumerate(starts):
+        if s_ + horizon < lo or s_ > hi:
+            continue
+        y = n % 2
+        axes[0].barh(y, horizon, left=s_, height=0.8, color="tab:blue", alpha=0.18)
+        axes[0].barh(y, min(action_horizon, T - s_), left=s_, height=0.8, color="tab:blue", alpha=0.75)
+    axes[0].set_yticks([])
+    axes[0].set_ylabel("chunks", rotation=0, ha="right", va="center")
+    checked = starts[starts > 0]
+    # the test at step s compares q_s with the target in force *before* s; the recorded switches are
+    # the chunk starts where it passed (each pass takes a new target)
+    switched = {int(e[0]) for e in rollout.targets[1:]}
+    ok = np.array([int(c) in switched for c in checked], dtype=bool)
+    axes[1].plot(checked[ok], np.zeros(ok.sum()), "o", color="tab:green", ms=5, label="arrived: new target")
+    axes[1].plot(checked[~ok], np.zeros((~ok).sum()), "o", mfc="white", mec="0.5", ms=5, label="not yet")
+    axes[1].set_yticks([])
+    axes[1].set_ylabel(f"test < δ={delta:g}", rotation=0, ha="right", va="center")
+    axes[1].legend(fontsize=7, ncol=2, loc="upper right", frameon=False)
+    axes[2].step(np.arange(T), index, where="post", color="tab:purple")
+    for s_, _, _ in rollout.targets[1:]:
+        for ax in axes:
+            ax.axvline(int(s_), color="tab:purple", ls="--", lw=0.8)
+    axes[2].set_ylabel("target k_j", rotation=0, ha="right", va="center")
+    axes[2].set_xlabel(f"step t (a chunk of {horizon} every {action_horizon} steps; dashed: a new target)")
+    axes[2].set_xlim(lo, hi)
+    if title:
+        fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     return fig
 

@@ -144,9 +144,28 @@ def test_plots_run():
         assert [list(ln.get_xdata()) for ln in ax.lines if ln.get_linestyle() == "--"] == [[24, 24]]
     assert last.get_ylabel() == "deviation" and fig._suptitle.get_text() == "t"
     assert [t.get_text() for t in last.get_legend().get_texts()] == [
-        "||q_t - target||", "checked at a new chunk", "epsilon = 0.3"]
+        "||q_t - target||", "checked at a new chunk", "threshold δ = 0.3"]
     assert [t.get_text() for t in fig.axes[0].get_legend().get_texts()] == [
         "actual joint q_t", "target keypose in force"]
+
+
+def test_receding_horizon_timeline_by_hand():
+    import matplotlib.pyplot as plt
+
+    class R:
+        qpos = np.linspace(0, 1, 40)[:, None] * np.ones((1, 14))
+        targets = [(0, np.full(14, 0.5), math.inf), (24, np.ones(14), 0.2)]
+    fig = report.plot_receding_horizon(R(), action_horizon=8, horizon=16, delta=0.3)
+    chunks, tests, index = fig.axes
+    bars = chunks.patches
+    assert len(bars) == 2 * 5                                            # chunks at 0, 8, 16, 24, 32: horizon + executed
+    assert sorted({round(b.get_x()) for b in bars}) == [0, 8, 16, 24, 32]
+    assert sorted({round(b.get_width()) for b in bars}) == [8, 16]
+    # tests at the chunk starts 8, 16, 24, 32; the rollout switched at 24, so that test passed
+    assert list(tests.lines[0].get_xdata()) == [24]
+    assert sorted(tests.lines[1].get_xdata()) == [8, 16, 32]
+    np.testing.assert_array_equal(index.lines[0].get_ydata(), np.r_[np.ones(24), 2 * np.ones(16)])
+    plt.close(fig)
 
     reps = {"transfer_cube": {k: _report("transfer_cube", [0, 1, 4]) for k in ("dp", "cp", "bikc")}}
     fig = report.plot_table1(reps)
