@@ -156,13 +156,15 @@ class CTLossInfo:
 def ct_loss(net: Network, x: torch.Tensor, cond, k: int, total_steps: int,
             cfg: ConsistencyConfig = ConsistencyConfig(), *,
             rng: torch.Generator | None = None,
-            target_net: Network | None = None) -> tuple[torch.Tensor, CTLossInfo]:
+            target_net: Network | None = None, pair_loss=None) -> tuple[torch.Tensor, CTLossInfo]:
     """Consistency-training loss at training step ``k`` of ``total_steps`` (eq. cm_loss / traj_loss).
 
     x: ``(B, ...)`` clean data (normalized to about [-1, 1]). One z ~ N(0, I) is shared by
     the two points x + sigma_{n+1} z (student, with gradients) and x + sigma_n z (target,
     no gradients). The target network theta^- = stopgrad(theta) (mu = 0): by default the
     same ``net`` evaluated under ``torch.no_grad``; pass ``target_net`` for an EMA copy.
+    This function draws the pair indices n and z; :func:`ct_pair_loss` (or ``pair_loss``, a
+    function with its signature, e.g. a notebook's own) computes the loss from them.
     Returns the batch mean of lambda(sigma_n) d(., .) and a :class:`CTLossInfo`.
     """
     n_points = curriculum_n(k, total_steps, cfg.s0, cfg.s1)
@@ -170,17 +172,32 @@ def ct_loss(net: Network, x: torch.Tensor, cond, k: int, total_steps: int,
     probs = index_probabilities(sigmas, cfg)
     b = x.shape[0]
     idx = torch.multinomial(probs, b, replacement=True, generator=rng)
+    z = torch.randn(x.shape, generator=rng, dtype=x.dtype).to(x.device)
+    fn = pair_loss or ct_pair_loss
+    per = fn(net, x, z, idx, sigmas, cfg, cond=cond, target_net=target_net)
+    weight = 1.0 / (sigmas[idx + 1] - sigmas[idx])
+    info = CTLossInfo(n_points, float(weight.mean()), per.detach())
+    return per.mean(), info
+
+
+def ct_pair_loss(net: Network, x: torch.Tensor, z: torch.Tensor, idx: torch.Tensor, sigmas: torch.Tensor,
+                 cfg: ConsistencyConfig = ConsistencyConfig(), *, cond=None,
+                 target_net: Network | None = None) -> torch.Tensor:
+    """The per-sample consistency-training loss for given pairs and noise, ``(B,)``.
+
+    x, z: ``(B, ...)`` data and one shared standard normal draw; idx: ``(B,)`` pair indices n;
+    sigmas: the ``(N,)`` ascending grid. Student f_theta(x + sigma_{n+1} z, sigma_{n+1}) with
+    gradients; target f_theta-(x + sigma_n z, sigma_n) without (theta- = stopgrad(theta), or
+    ``target_net``); returns lambda(sigma_n) d(student, target) with lambda = 1/(sigma_{n+1} -
+    sigma_n) and d the pseudo-Huber distance with c = :func:`huber_c` of the sample size.
+    """
     sig_lo = sigmas[idx].to(x.dtype).to(x.device)
     sig_hi = sigmas[idx + 1].to(x.dtype).to(x.device)
-    z = torch.randn(x.shape, generator=rng, dtype=x.dtype).to(x.device)
     student = denoise(net, x + _bcast(sig_hi, x) * z, sig_hi, cond, cfg)
     with torch.no_grad():
         target = denoise(target_net if target_net is not None else net, x + _bcast(sig_lo, x) * z, sig_lo, cond, cfg)
     weight = 1.0 / (sig_hi - sig_lo)
-    dim = x[0].numel()
-    per = weight * pseudo_huber(student, target, huber_c(dim, cfg.huber_c_scale))
-    info = CTLossInfo(n_points, float(weight.mean()), per.detach())
-    return per.mean(), info
+    return weight * pseudo_huber(student, target, huber_c(x[0].numel(), cfg.huber_c_scale))
 
 
 @torch.no_grad()

@@ -142,12 +142,14 @@ def toy_consistency(preset: Preset | None = None) -> ConsistencyConfig:
 
 
 def train_toy(method: str, data: torch.Tensor, preset: Preset | None = None, *, seed: int = 0,
-              steps: int | None = None, progress: bool = True, device=None) -> TrainResult:
+              steps: int | None = None, progress: bool = True, device=None, pair_loss=None) -> TrainResult:
     """Train a fresh :class:`ToyDenoiser` on ``data`` ``(n, 2)`` with 'ct' or 'ddpm'.
 
     AdamW, batch ``toy.batch_size``, cosine learning rate with warm-up. For CT the
-    curriculum's K is the actual number of steps of this run. ``device``: default CUDA
-    when available, else CPU; the returned network is moved back to the CPU.
+    curriculum's K is the actual number of steps of this run, and ``pair_loss`` replaces
+    :func:`bikc_lite.consistency.ct_pair_loss` (same signature; notebook 01 passes the
+    student's). ``device``: default CUDA when available, else CPU; the returned network is
+    moved back to the CPU.
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
@@ -169,7 +171,7 @@ def train_toy(method: str, data: torch.Tensor, preset: Preset | None = None, *, 
         idx = torch.randint(0, data.shape[0], (tcfg.batch_size,), generator=gen)
         x = data[idx].to(device)
         if method == "ct":
-            loss, info = cm.ct_loss(net, x, None, k, steps, toy_consistency(preset), rng=gen)
+            loss, info = cm.ct_loss(net, x, None, k, steps, toy_consistency(preset), rng=gen, pair_loss=pair_loss)
             result.n_points.append(info.n_points)
         else:
             loss = ddpm.loss(net, x, None, rng=gen)

@@ -59,3 +59,52 @@ def test_summary_reports_the_latest_attempt_of_each_exercise(capsys):
     checks.check_scalings(cm.scalings)                 # solved later: the latest attempt counts
     capsys.readouterr()
     assert checks.summary(["scalings"]) == {"scalings": "pass"}
+
+
+def _consistency_without_skip(net, x, sigma, cfg):       # forgot c_skip * x: the boundary f(x, eps) = x breaks
+    c_skip, c_out, c_in = cm.scalings(sigma, cfg.sigma_data, cfg.sigma_min)
+    return c_out[:, None] * net(c_in[:, None] * x, cfg.noise_input_scale * torch.log(sigma))
+
+
+def _pair_loss_target_with_grad(net, x, z, idx, sigmas, cfg, *, cond=None, target_net=None):
+    lo, hi = sigmas[idx].to(x.dtype), sigmas[idx + 1].to(x.dtype)
+    student = cm.denoise(net, x + hi[:, None] * z, hi, None, cfg)
+    target = cm.denoise(net, x + lo[:, None] * z, lo, None, cfg)      # no stop-gradient: same value, other gradient
+    return cm.pseudo_huber(student, target, cm.huber_c(x[0].numel())) / (hi - lo)
+
+
+def _pair_loss_two_noises(net, x, z, idx, sigmas, cfg, *, cond=None, target_net=None):
+    lo, hi = sigmas[idx].to(x.dtype), sigmas[idx + 1].to(x.dtype)
+    student = cm.denoise(net, x + hi[:, None] * z, hi, None, cfg)
+    with torch.no_grad():
+        target = cm.denoise(net, x + lo[:, None] * z.flip(0), lo, None, cfg)   # not the shared z
+    return cm.pseudo_huber(student, target, cm.huber_c(x[0].numel())) / (hi - lo)
+
+
+@pytest.mark.parametrize("checker,reference,broken", [
+    (checks.check_consistency_fn, checks.reference_consistency_fn, _consistency_without_skip),
+    (checks.check_ct_pair_loss, checks.reference_ct_pair_loss, _pair_loss_target_with_grad),
+    (checks.check_ct_pair_loss, checks.reference_ct_pair_loss, _pair_loss_two_noises),
+])
+def test_ct_step_checkers(checker, reference, broken, capsys):
+    assert_checker_contract(checker, reference, broken, capsys)
+
+
+def test_target_without_stop_gradient_has_the_same_loss_but_another_gradient():
+    # why the checker compares gradients: an independent check that the two differ only there
+    from bikc_lite.config import ConsistencyConfig
+
+    cfg = ConsistencyConfig()
+    sig = cm.karras_sigmas(11)
+    g = torch.Generator().manual_seed(0)
+    x, z = torch.randn(4, 2, generator=g, dtype=torch.float64), torch.randn(4, 2, generator=g, dtype=torch.float64)
+    idx = torch.tensor([0, 3, 5, 9])
+    out = []
+    for f in (cm.ct_pair_loss, _pair_loss_target_with_grad):
+        torch.manual_seed(3)
+        net = checks.nb01._tiny_net()
+        per = f(net, x, z, idx, sig, cfg)
+        grad = torch.autograd.grad(per.mean(), list(net.parameters()))
+        out.append((per.detach(), torch.cat([gr.flatten() for gr in grad])))
+    assert torch.allclose(out[0][0], out[1][0])
+    assert not torch.allclose(out[0][1], out[1][1])

@@ -7,10 +7,11 @@ from typing import Callable
 
 import torch
 
-from .core import run_check
+from .core import adapted_check, run_check
 
 __all__ = ["check_karras_sigmas", "check_scalings", "check_curriculum_n", "check_ct_loss",
-           "reference_ct_loss_from_outputs"]
+           "reference_ct_loss_from_outputs", "check_consistency_fn", "check_ct_pair_loss",
+           "reference_consistency_fn", "reference_ct_pair_loss"]
 
 def _sig(*vals):
     return torch.tensor(vals, dtype=torch.float64)
@@ -69,3 +70,90 @@ def check_ct_loss(fn: Callable, **kw) -> Callable:
         cases.append(((s, t, lo, hi, c), {}))
     return run_check("ct_loss_from_outputs", fn, reference_ct_loss_from_outputs, cases,
                      atol=1e-9, rtol=1e-7, **kw)
+
+
+def _tiny_net(seed: int = 3):
+    from ..toys import ToyDenoiser
+
+    torch.manual_seed(seed)
+    return ToyDenoiser(2, hidden=16, blocks=1, emb_dim=8).double()
+
+
+def reference_consistency_fn(net, x: torch.Tensor, sigma: torch.Tensor, cfg) -> torch.Tensor:
+    """f_theta(x, sigma) = c_skip(sigma) x + c_out(sigma) F(c_in(sigma) x, 250 ln sigma): x ``(B, ...)``,
+    sigma ``(B,)`` (:func:`bikc_lite.consistency.denoise`)."""
+    from ..consistency import denoise
+
+    return denoise(net, x, sigma, None, cfg)
+
+
+def check_consistency_fn(fn: Callable, **kw) -> Callable:
+    """Exercise: ``consistency_fn(net, x, sigma, cfg) -> (B, 2)``, the boundary-parameterized network."""
+    from ..config import ConsistencyConfig
+
+    cfg = ConsistencyConfig()
+    net = _tiny_net()
+    g = torch.Generator().manual_seed(11)
+    x = torch.randn(5, 2, generator=g, dtype=torch.float64)
+    inputs = {
+        "sigma = sigma_min for every sample (f must return x itself)": ((net, x, torch.full((5,), cfg.sigma_min, dtype=torch.float64), cfg), {}),
+        "five noise levels from 0.01 to 80": ((net, x, torch.tensor([0.01, 0.3, 1.0, 7.0, 80.0], dtype=torch.float64), cfg), {}),
+        "a second config (sigma_data 1.0)": ((net, x, torch.tensor([0.05, 0.5, 2.0, 9.0, 40.0], dtype=torch.float64),
+                                              ConsistencyConfig(sigma_data=1.0)), {}),
+    }
+    return adapted_check("consistency_fn", fn, reference_consistency_fn, inputs, atol=1e-9, rtol=1e-7, **kw)
+
+
+def reference_ct_pair_loss(net, x, z, idx, sigmas, cfg, *, cond=None, target_net=None) -> torch.Tensor:
+    """The per-sample CT loss ``(B,)`` for given pairs and noise (:func:`bikc_lite.consistency.ct_pair_loss`)."""
+    from ..consistency import ct_pair_loss
+
+    return ct_pair_loss(net, x, z, idx, sigmas, cfg, cond=cond, target_net=target_net)
+
+
+def check_ct_pair_loss(fn: Callable, **kw) -> Callable:
+    """Exercise: ``ct_pair_loss(net, x, z, idx, sigmas, cfg, *, cond=None, target_net=None) -> (B,)``.
+
+    Compared: the per-sample losses and the gradient of their mean with respect to every
+    network weight (a target computed with gradients changes the gradient, not the value).
+    """
+    from ..config import ConsistencyConfig
+    from ..consistency import karras_sigmas
+
+    cfg = ConsistencyConfig()
+    g = torch.Generator().manual_seed(12)
+    cases = {}
+    for n_points, b in ((11, 6), (41, 4)):
+        sig = karras_sigmas(n_points, cfg.sigma_min, cfg.sigma_max, cfg.rho)
+        x = torch.randn(b, 2, generator=g, dtype=torch.float64)
+        z = torch.randn(b, 2, generator=g, dtype=torch.float64)
+        idx = torch.randint(0, n_points - 1, (b,), generator=g)
+        cases[f"N = {n_points}, batch {b}, pairs n = {idx.tolist()}"] = (x, z, idx, sig)
+
+    def run(f):
+        def at(label):
+            x, z, idx, sig = cases[label]
+            net = _tiny_net()
+            per = f(net, x, z, idx, sig, cfg)
+            grads = torch.autograd.grad(per.mean(), list(net.parameters()), allow_unused=True)
+            flat = torch.cat([(gr if gr is not None else torch.zeros_like(p)).flatten()
+                              for gr, p in zip(grads, net.parameters())])
+            return per.detach(), flat
+        return at
+
+    return _graded("ct_pair_loss", fn, reference_ct_pair_loss, run, list(cases), **kw)
+
+
+def _graded(name, fn, reference, run, labels, **kw):
+    """run_check on labelled cases where ``run(f)(label)`` returns what is compared; hands back fn or the reference."""
+    import functools
+
+    res = run_check(name, run(fn), run(reference), [((label,), {}) for label in labels], atol=1e-9, rtol=1e-6, **kw)
+    chosen = fn if res.check.passed else reference
+
+    @functools.wraps(chosen)
+    def wrapper(*a, **k):
+        return chosen(*a, **k)
+
+    wrapper.check = res.check
+    return wrapper
