@@ -1,5 +1,6 @@
 """Checkers of notebooks 04 and 05: each accepts the reference, rejects a broken version, falls back."""
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -115,3 +116,30 @@ def test_a_passing_solution_is_the_one_handed_back(capsys):
         return x * s + b
 
     assert checks.check_film(mine).__wrapped__ is mine
+
+
+def _pads_with_the_keypose_frame(keyposes, length, t, obs_horizon, horizon):
+    # the official code's rule: past the stage end, repeat the action at the keypose step itself
+    ref = checks.reference_traj_window(keyposes, length, t, obs_horizon, horizon)
+    end_action = ref["action"].copy()
+    end_action[ref["is_pad"].astype(bool)] = ref["target"]
+    return {**ref, "action": end_action}
+
+
+def _history_clipped_wrong(keyposes, length, t, obs_horizon, horizon):
+    ref = checks.reference_traj_window(keyposes, length, t, obs_horizon, horizon)
+    return {**ref, "obs": np.arange(t - obs_horizon + 1, t + 1)}          # negative indices at the start
+
+
+@pytest.mark.parametrize("broken", [_pads_with_the_keypose_frame, _history_clipped_wrong])
+def test_traj_window_checker(broken, capsys):
+    assert_checker_contract(checks.check_traj_window, checks.reference_traj_window, broken, capsys)
+
+
+def test_traj_window_reference_by_hand():
+    w = checks.reference_traj_window(np.array([0, 167, 306, 399]), 400, 160, 2, 16)
+    assert w["obs"].tolist() == [159, 160] and w["target"] == 167
+    assert w["action"].tolist() == list(range(160, 167)) + [166] * 9          # padded with a_{t_{j+1} - 1}
+    assert w["is_pad"].tolist() == [0] * 7 + [1] * 9
+    last = checks.reference_traj_window(np.array([0, 167, 306, 399]), 400, 399, 2, 16)
+    assert last["action"].tolist() == [399] * 16 and last["is_pad"].tolist() == [0] + [1] * 15

@@ -8,13 +8,16 @@ the reference otherwise, with the exercise's signature.
 
 from __future__ import annotations
 
+import functools
 from typing import Callable
 
+import numpy as np
 import torch
 
-from .core import adapted_check
+from .core import adapted_check, run_check
 
-__all__ = ["check_film", "check_keypose_ct_loss", "reference_film", "reference_keypose_ct_loss"]
+__all__ = ["check_film", "check_keypose_ct_loss", "check_traj_window", "reference_film", "reference_keypose_ct_loss",
+           "reference_traj_window"]
 
 
 def reference_film(x: torch.Tensor, cond: torch.Tensor, proj) -> torch.Tensor:
@@ -97,5 +100,49 @@ def check_keypose_ct_loss(fn: Callable, **kw) -> Callable:
 
     wrapper.__name__ = getattr(chosen, "__name__", "keypose_ct_loss")
     wrapper.__doc__ = chosen.__doc__
+    wrapper.check = res.check
+    return wrapper
+
+
+def reference_traj_window(keyposes, length: int, t: int, obs_horizon: int, horizon: int) -> dict:
+    """One T_traj sample's indices (:func:`bikc_lite.datasets.trajectory_indices` at step ``t``):
+    ``obs`` (H_o,), ``action`` (H,), ``is_pad`` (H,) as int arrays, ``target`` the step of k_{j+1}."""
+    from ..datasets import trajectory_indices
+
+    idx = trajectory_indices(np.asarray(keyposes), int(length), obs_horizon, horizon)
+    return {"obs": idx["obs"][t].astype(np.int64), "action": idx["action"][t].astype(np.int64),
+            "is_pad": idx["is_pad"][t].astype(np.int64), "target": int(idx["target"][t])}
+
+
+def check_traj_window(fn: Callable, **kw) -> Callable:
+    """Exercise: ``traj_window(keyposes, length, t, obs_horizon, horizon) -> dict`` (the T_traj padding rule)."""
+    k = np.array([0, 167, 306, 399])
+    cases = {
+        "t = 0: the history before the start repeats o_0": (k, 400, 0, 2, 16),
+        "t = 100, inside stage 0": (k, 400, 100, 2, 16),
+        "t = 160, the window crosses the end of stage 0 (167)": (k, 400, 160, 2, 16),
+        "t = 166, the last step of stage 0": (k, 400, 166, 2, 16),
+        "t = 167, the first step of stage 1": (k, 400, 167, 2, 16),
+        "t = 390, the last stage runs to the end of the episode": (k, 400, 390, 2, 16),
+        "t = 399, the last step": (k, 400, 399, 2, 16),
+        "H_o = 3, H = 8 on other keyposes": (np.array([0, 50, 120, 199]), 200, 45, 3, 8),
+    }
+
+    def call(f):
+        def run(label):
+            out = f(*cases[label])
+            if not isinstance(out, dict):
+                return out
+            return {key: (np.asarray(v).astype(np.int64) if key != "target" else int(v)) for key, v in out.items()}
+        return run
+
+    res = run_check("traj_window", call(fn), call(reference_traj_window), [((label,), {}) for label in cases],
+                    atol=0, rtol=0, **kw)
+    chosen = fn if res.check.passed else reference_traj_window
+
+    @functools.wraps(chosen)
+    def wrapper(*a, **k_):
+        return chosen(*a, **k_)
+
     wrapper.check = res.check
     return wrapper
