@@ -104,10 +104,11 @@ def rollout(policy, task, seed: int, steps: int, *, record: bool = False, camera
 
     With ``record``, frames from ``camera`` are kept; with a ``ghost`` task (a second
     instance of the same task), BiKC's current target keypose is drawn over each frame as
-    a translucent ghost of the arms.
+    a translucent ghost of the arms, tinted green (left) and orange (right) (:func:`bikc_lite.viz.tint_ghost`).
     """
-    from .viz import label_frames
+    from .viz import label_frames, tint_ghost
 
+    ghost_arms = ghost.arm_geoms() if ghost is not None else None
     obs = task.reset(seed)
     policy.reset(seed)
     rewards, qpos, poses, frames = [], [], [], []
@@ -124,8 +125,8 @@ def rollout(policy, task, seed: int, steps: int, *, record: bool = False, camera
             target = getattr(policy, "target_keypose", None)
             if ghost is not None and target is not None:
                 ghost.set_kinematic_state(target, task.object_poses)
-                g = ghost.render(camera, *size)
-                frame = (0.65 * frame + 0.35 * g).astype(np.uint8)
+                frame = tint_ghost(frame, ghost.render(camera, *size), ghost.render_segmentation(camera, *size),
+                                   ghost_arms)
             frames.append(frame)
     duration = time.perf_counter() - t0
     events = [(e.step, e.target, e.deviation) for e in getattr(policy, "keypose_events", [])]
