@@ -17,7 +17,7 @@ families of heuristics and merges the two arms' keypose steps:
    below a threshold.
 
 The first and the last step are always keyposes. The bimanual keyposes are
-(paper, equation after Fig. 3)::
+(paper, eq. (4), after Fig. 3)::
 
     sort(unique(t^l_1, t^l_2, ..., t^r_1, t^r_2, ...))
 
