@@ -108,3 +108,28 @@ def test_target_without_stop_gradient_has_the_same_loss_but_another_gradient():
         out.append((per.detach(), torch.cat([gr.flatten() for gr in grad])))
     assert torch.allclose(out[0][0], out[1][0])
     assert not torch.allclose(out[0][1], out[1][1])
+
+
+def test_targeted_hints_name_the_common_mistakes(capsys):
+    # c_out with sigma instead of sigma - sigma_min (the review's first trial)
+    def c_out_without_eps(sigma, sigma_data=0.5, sigma_min=0.002):
+        c_skip, c_out, c_in = cm.scalings(sigma, sigma_data, sigma_min)
+        return c_skip, sigma_data * sigma / torch.sqrt(sigma_data ** 2 + sigma ** 2), c_in
+
+    checks.check_scalings(c_out_without_eps)
+    out = capsys.readouterr().out
+    assert "FAILED" in out and "c_out must vanish at sigma = sigma_min" in out
+
+    # pseudo-Huber per element instead of on the per-sample vector
+    def per_element(s, t, lo, hi, c):
+        return ((torch.sqrt((s - t) ** 2 + c * c) - c).flatten(1).sum(1) / (hi - lo)).mean()
+
+    checks.check_ct_loss(per_element)
+    assert "per-sample vector" in capsys.readouterr().out
+
+    # a correct function gets no hint
+    checks.check_scalings(cm.scalings)
+    assert "Hint" not in capsys.readouterr().out
+    # banners stay narrow: no line of the failure message is longer than about 170 characters
+    checks.check_ct_loss(per_element)
+    assert max(len(line) for line in capsys.readouterr().out.splitlines()) < 180

@@ -143,3 +143,30 @@ def test_traj_window_reference_by_hand():
     assert w["is_pad"].tolist() == [0] * 7 + [1] * 9
     last = checks.reference_traj_window(np.array([0, 167, 306, 399]), 400, 399, 2, 16)
     assert last["action"].tolist() == [399] * 16 and last["is_pad"].tolist() == [0] + [1] * 15
+
+
+def test_hints_for_the_condition_the_rng_and_the_tokens(capsys):
+    from bikc_lite.policies import KeyposePredictor  # noqa: F401  (the checker builds its own models)
+
+    def no_keypose(generator, batch, step, total_steps, rng):       # the keypose left out of the condition
+        return cm.ct_loss(generator.unet, batch["action"], generator.encoder(batch["obs"]), step, total_steps,
+                          generator.objective.cfg, rng=rng)
+
+    checks.check_keypose_ct_loss(no_keypose)
+    assert "C_obs + C_k" in capsys.readouterr().out
+
+    def no_rng(generator, batch, step, total_steps, rng):            # fresh randomness instead of the given rng
+        cond = torch.cat([generator.encoder(batch["obs"]), generator.keypose_mlp(batch["target_keypose"])], dim=1)
+        return cm.ct_loss(generator.unet, batch["action"], cond, step, total_steps, generator.objective.cfg)
+
+    checks.check_keypose_ct_loss(no_rng)
+    assert "rng=rng" in capsys.readouterr().out
+
+    def no_type_embedding(model, obs, last_keypose):                 # the last-keypose token without its type embedding
+        mem = checks.reference_memory_tokens(model, obs, last_keypose).clone()
+        mem[:, -1] = mem[:, -1] - model.type_embedding.weight[2] if hasattr(model, "type_embedding") else mem[:, -1] + 1
+        return mem
+
+    checks.check_memory_tokens(no_type_embedding)
+    out = capsys.readouterr().out
+    assert "the last-keypose token differs" in out and "observation token" not in out.split("Hint:")[1].split("(")[0]

@@ -111,23 +111,60 @@ def compare(expected, got, atol: float, rtol: float, path: str = "output") -> st
     return None if e == g else f"{path}: expected {e!r}, got {g!r}"
 
 
-def _describe(args, kwargs) -> str:
+def _describe(args, kwargs, limit: int = 110) -> str:
+    """A short description of a case's inputs: small tensors to 4 significant digits, others by shape."""
     def short(v):
         if isinstance(v, torch.Tensor):
-            return f"tensor{tuple(v.shape)}" if v.numel() > 6 else f"tensor({v.tolist()})"
+            return f"tensor{tuple(v.shape)}" if v.numel() > 6 else f"tensor({[float(f'{x:.4g}') for x in v.flatten().tolist()]})"
         if isinstance(v, np.ndarray):
             return f"array{v.shape}"
-        return repr(v)
+        if isinstance(v, float):
+            return f"{v:.4g}"
+        text = repr(v)
+        return text if len(text) <= 40 else type(v).__name__
     parts = [short(a) for a in args] + [f"{k}={short(v)}" for k, v in kwargs.items()]
-    return ", ".join(parts)
+    out = ", ".join(parts)
+    return out if len(out) <= limit else out[: limit - 3] + "..."
+
+
+Hint = tuple[Callable[..., bool], object]
+"""A targeted hint: ``(applies(args, kwargs, expected, got_or_exception) -> bool, message)``; the
+message is a string or a function of the same four arguments returning one."""
+
+
+def _hints(hints: Sequence[Hint], args, kwargs, expected, got) -> list[str]:
+    out = []
+    for applies, text in hints or ():
+        try:
+            if applies(args, kwargs, expected, got):
+                import textwrap
+
+                msg = text(args, kwargs, expected, got) if callable(text) else text
+                out += textwrap.wrap(f"Hint: {msg}", 110, subsequent_indent="      ")
+        except Exception:  # a hint must never hide the real message
+            pass
+    return out
+
+
+def raised(*fragments: str) -> Callable[..., bool]:
+    """A hint test: the learner's function raised an exception whose text contains one of ``fragments``."""
+    return lambda a, k, e, got: isinstance(got, BaseException) and any(f in str(got) for f in fragments)
+
+
+def returned() -> Callable[..., bool]:
+    """A hint test: the learner's function returned (a wrong value) rather than raising."""
+    return lambda a, k, e, got: not isinstance(got, BaseException)
 
 
 def run_check(name: str, user_fn: Callable, reference: Callable, cases: Sequence[tuple[tuple, dict]],
-              *, atol: float = 1e-6, rtol: float = 1e-5, strict: bool | None = None) -> Callable:
+              *, atol: float = 1e-6, rtol: float = 1e-5, strict: bool | None = None,
+              hints: Sequence[Hint] = ()) -> Callable:
     """Compare ``user_fn`` with ``reference`` on ``cases`` = [(args, kwargs), ...].
 
     Returns the function to use from here on (the learner's on a pass, the reference
-    otherwise), with ``.check`` set to the :class:`CheckResult`.
+    otherwise), with ``.check`` set to the :class:`CheckResult`. On a failure, every
+    :data:`Hint` whose test holds for the failing case (with the learner's output, or the
+    exception it raised) adds its message to the banner.
     """
     if strict is None:
         strict = os.environ.get("BIKC_LITE_STRICT_CHECKS", "") not in ("", "0")
@@ -142,8 +179,9 @@ def run_check(name: str, user_fn: Callable, reference: Callable, cases: Sequence
             break
         except Exception as exc:  # the learner's code crashed: say how, fall back
             status = "fail"
-            message = _banner([f"{name}: FAILED, your function raised {type(exc).__name__}: {exc}",
+            message = _banner([f"{name}: FAILED, your function raised {type(exc).__name__}: {str(exc)[:160]}",
                                f"  on input ({_describe(args, kwargs)})",
+                               *_hints(hints, args, kwargs, None, exc),
                                "Using the REFERENCE solution from here on."])
             break
         expected = reference(*args, **kwargs)
@@ -151,7 +189,8 @@ def run_check(name: str, user_fn: Callable, reference: Callable, cases: Sequence
         if why:
             status = "fail"
             message = _banner([f"{name}: FAILED on input ({_describe(args, kwargs)})",
-                               *why.splitlines(),
+                               *[line if len(line) <= 160 else line[:157] + "..." for line in why.splitlines()],
+                               *_hints(hints, args, kwargs, expected, got),
                                "Using the REFERENCE solution from here on."])
             break
     if status == "pass":

@@ -32,7 +32,17 @@ def check_scalings(fn: Callable, **kw) -> Callable:
 
     cases = [((_sig(0.002, 0.01, 0.5, 1.0, 80.0), 0.5, 0.002), {}),
              ((_sig(0.05, 3.0, 20.0), 1.0, 0.05), {})]
-    return run_check("scalings", fn, scalings, cases, atol=1e-9, rtol=1e-7, **kw)
+    def at_sigma_min(i):
+        def test(args, kwargs, expected, got):
+            sig, sm = args[0], args[2]
+            here = (sig - sm).abs() < 1e-12
+            return bool(here.any()) and not torch.allclose(torch.as_tensor(got[i])[here].double(), expected[i][here])
+        return test
+
+    hints = [(at_sigma_min(1), "c_out must vanish at sigma = sigma_min (f(x, sigma_min) = x exactly): "
+                               "its numerator is sigma_data * (sigma - sigma_min), not sigma_data * sigma"),
+             (at_sigma_min(0), "c_skip must be 1 at sigma = sigma_min: (sigma - sigma_min)^2 in its denominator")]
+    return run_check("scalings", fn, scalings, cases, atol=1e-9, rtol=1e-7, hints=hints, **kw)
 
 
 def check_curriculum_n(fn: Callable, **kw) -> Callable:
@@ -68,8 +78,16 @@ def check_ct_loss(fn: Callable, **kw) -> Callable:
         hi = lo + torch.rand(shape[0], generator=g, dtype=torch.float64) + 0.01
         c = 0.00054 * math.sqrt(s[0].numel())
         cases.append(((s, t, lo, hi, c), {}))
+    def per_element(args, kwargs, expected, got):
+        s, t, lo, hi, c = args
+        alt = ((torch.sqrt((s - t) ** 2 + c * c) - c).flatten(1).sum(1) / (hi - lo)).mean()
+        return not isinstance(got, BaseException) and torch.allclose(torch.as_tensor(got).double(), alt, rtol=1e-6)
+
+    hints = [(per_element, "that is the pseudo-Huber distance per element, summed; the paper's d is on the whole "
+                           "per-sample vector: sqrt(||student - target||^2 + c^2) - c, the squares summed over every "
+                           "non-batch element first")]
     return run_check("ct_loss_from_outputs", fn, reference_ct_loss_from_outputs, cases,
-                     atol=1e-9, rtol=1e-7, **kw)
+                     atol=1e-9, rtol=1e-7, hints=hints, **kw)
 
 
 def _tiny_net(seed: int = 3):

@@ -77,7 +77,19 @@ def _inputs(models, batch_sizes=(3, 1)):
 
 def check_memory_tokens(fn: Callable, **kw) -> Callable:
     """Exercise: ``memory_tokens(model, obs, last_keypose) -> (B, n + 2, d)`` (state observations)."""
-    return adapted_check("memory_tokens", fn, reference_memory_tokens, _inputs(_predictors()), **kw)
+    def same_shape(a, k, expected, got):
+        return not isinstance(got, BaseException) and tuple(torch.as_tensor(got).shape) == tuple(expected.shape)
+
+    def which_token(a, k, expected, got):
+        got = torch.as_tensor(got)
+        bad = [i for i in range(expected.shape[1]) if not torch.allclose(got[:, i].float(), expected[:, i].float(), atol=1e-5)]
+        n = expected.shape[1] - 2
+        names = [f"observation token {i}" for i in range(n)] + ["the joints token", "the last-keypose token"]
+        return (f"{', '.join(names[i] for i in bad[:4])} differ{'s' if len(bad) == 1 else ''} (tokens 0..{n - 1} are the "
+                f"observation, {n} the joints, {n + 1} the last keypose; each type adds its own type embedding)")
+
+    return adapted_check("memory_tokens", fn, reference_memory_tokens, _inputs(_predictors()),
+                         hints=[(same_shape, which_token)], **kw)
 
 
 def check_predictor_forward(fn: Callable, **kw) -> Callable:

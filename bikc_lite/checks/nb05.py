@@ -14,7 +14,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from .core import adapted_check, run_check
+from .core import adapted_check, raised, run_check
 
 __all__ = ["check_film", "check_keypose_ct_loss", "check_traj_window", "reference_film", "reference_keypose_ct_loss",
            "reference_traj_window"]
@@ -91,8 +91,15 @@ def check_keypose_ct_loss(fn: Callable, **kw) -> Callable:
         return run
 
     cases = {label: ((label,), {}) for label in inputs}
+    hints = [(raised("cannot be multiplied", "size mismatch", "Expected"),
+              "the UNet expects a condition of C_obs + C_k numbers: the observation features and the keypose "
+              "embedding, torch.cat([generator.encoder(batch['obs']), generator.keypose_mlp(batch['target_keypose'])], dim=1)"),
+             (lambda a, k, e, got: not isinstance(got, BaseException) and isinstance(got, tuple) and len(got) == 2
+              and got[1] == e[1],
+              "N(k) matches but the loss does not: did you pass rng=rng to cm.ct_loss? The checker draws the pairs and "
+              "the noise from the same seeded generator for you and for the reference")]
     res = adapted_check("keypose_ct_loss", call(fn), call(reference_keypose_ct_loss), cases,
-                        atol=1e-6, rtol=1e-4, **kw)
+                        atol=1e-6, rtol=1e-4, hints=hints, **kw)
     chosen = fn if res.check.passed else reference_keypose_ct_loss
 
     def wrapper(*a, **k):
