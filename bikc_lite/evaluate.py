@@ -300,6 +300,9 @@ def summary_lines(report: dict) -> list[str]:
     if "modes" in report:
         h, won = report["modes"]["histogram"], report["modes"]["success_by_mode"]
         lines.append("grasp order (bikc_lite/modes.py): " + ", ".join(f"{m} {h[m]} ({won[m]} successful)" for m in h))
+        if "reach_histogram" in report["modes"]:
+            lines.append("reach order (which gripper opened first): "
+                         + ", ".join(f"{m} {v}" for m, v in report["modes"]["reach_histogram"].items()))
     return lines
 
 

@@ -19,10 +19,16 @@ object over can raise its centre too, so a rollout's video is the final word) an
 - one taken: the order of the arm that took its object (the other never did);
 - none taken: **neither**.
 
-The joints are not used: every episode begins with both arms swinging from the robot's
-rest pose to the scripted start pose (about 1 rad in the first 20 steps), and a waiting arm
-sags slowly under gravity, so "an arm has left" has no clean threshold in joint space. The
-object heights have one.
+The same rule applied to when each gripper first opens past ``open_at`` (normalized 0.5)
+gives the **reach order**: every script opens a gripper on the way to its object (ACT's script
+both at about step 70; the one-arm-first script the first arm at about 45 and the second at
+about 130), so it says which arm *set out* first even in an episode where no grasp succeeds. A
+policy that moves both arms out at once (the paper's description of BiKC on its two-order task)
+is "mixed" in reach order whatever happens to its grasps.
+
+The arm joints themselves are not used: every episode begins with both arms swinging from the
+robot's rest pose to the scripted start pose (about 1 rad in the first 20 steps), and a waiting
+arm sags slowly under gravity, so "an arm has left" has no clean threshold in joint space.
 """
 
 from __future__ import annotations
@@ -32,13 +38,15 @@ from typing import Sequence
 
 import numpy as np
 
-from .aloha import POSE_DIM, QPOS_DIM, task_spec
+from .aloha import GRIPPER_INDEX, POSE_DIM, QPOS_DIM, task_spec
 
 MODES = ("A", "B", "mixed", "neither")
 """Mode labels: A = left arm's object taken first, B = right arm's first, mixed = both within
 ``within`` steps, neither = no object taken."""
 LIFT_M = 0.02
 """Height gain (m) over the start at which an object counts as taken."""
+OPEN_AT = 0.5
+"""Normalized gripper position (0 closed, 1 open) past which a gripper counts as opened."""
 WITHIN_STEPS = 30
 """Largest gap (steps, 0.6 s) between the two grasps of a 'mixed' episode. The one-arm-first
 demonstrations take their objects 80 steps apart; ACT's script takes both within a few steps."""
@@ -54,6 +62,19 @@ class Mode:
     """First step the left arm's object is more than ``lift`` above its start height."""
     right_take: int | None
     """Same for the right arm's object."""
+    reach: str = "neither"
+    """The reach order (one of :data:`MODES`): the same rule on the gripper-opening steps."""
+    left_open: int | None = None
+    """First step the left gripper is more than ``OPEN_AT`` open (None if never)."""
+    right_open: int | None = None
+    """Same for the right gripper."""
+
+    @property
+    def reach_lag(self) -> int | None:
+        """``right_open - left_open`` (positive: the left gripper opened first) when both opened."""
+        if self.left_open is None or self.right_open is None:
+            return None
+        return self.right_open - self.left_open
 
     @property
     def lag(self) -> int | None:
@@ -63,7 +84,7 @@ class Mode:
         return self.right_take - self.left_take
 
     def to_dict(self) -> dict:
-        return {**asdict(self), "lag": self.lag}
+        return {**asdict(self), "lag": self.lag, "reach_lag": self.reach_lag}
 
 
 def first_step(mask: np.ndarray) -> int | None:
@@ -95,6 +116,11 @@ def order_from_heights(left_z: np.ndarray, right_z: np.ndarray, lift: float = LI
         raise ValueError(f"need lift > 0 and within >= 0; got lift={lift}, within={within}")
     t_l = first_step(left_z - left_z[0] > lift)
     t_r = first_step(right_z - right_z[0] > lift)
+    return order_from_times(t_l, t_r, within), t_l, t_r
+
+
+def order_from_times(t_l: int | None, t_r: int | None, within: int = WITHIN_STEPS) -> str:
+    """The mode of two event steps (left, right; None = never) by the module docstring's rule."""
     if t_l is None and t_r is None:
         mode = "neither"
     elif t_r is None:
@@ -105,15 +131,15 @@ def order_from_heights(left_z: np.ndarray, right_z: np.ndarray, lift: float = LI
         mode = "mixed"
     else:
         mode = "A" if t_r > t_l else "B"
-    return mode, t_l, t_r
+    return mode
 
 
 def classify_mode(qpos: np.ndarray, object_poses: np.ndarray, task: str = "insertion", *,
                   lift: float = LIFT_M, within: int = WITHIN_STEPS) -> Mode:
     """The :class:`Mode` of one episode from its joints ``(T, 14)`` and object poses ``(T, D)``.
 
-    The rule is the module docstring's (``qpos`` only fixes the episode length and is checked
-    for shape). Raises ValueError on arrays of the wrong shape or a task without per-arm objects.
+    The rules are the module docstring's: the grasp order from the object heights, the reach
+    order from the gripper columns of ``qpos``. Raises ValueError on arrays of the wrong shape or a task without per-arm objects.
     """
     # NOTE(bikc): the paper judges the executed mode of Cup Insertion by eye; here it is measured from the objects' heights.
     spec = task_spec(task)
@@ -126,7 +152,8 @@ def classify_mode(qpos: np.ndarray, object_poses: np.ndarray, task: str = "inser
                          f"for {task}, got {poses.shape}")
     mode, t_l, t_r = order_from_heights(poses[:, _object_column(task, 0)], poses[:, _object_column(task, 1)],
                                         lift, within)
-    return Mode(mode, t_l, t_r)
+    o_l, o_r = (first_step(qpos[:, GRIPPER_INDEX[arm]] > OPEN_AT) for arm in ("left", "right"))
+    return Mode(mode, t_l, t_r, order_from_times(o_l, o_r, within), o_l, o_r)
 
 
 def histogram(modes: Sequence[Mode | str]) -> dict[str, int]:
@@ -141,12 +168,15 @@ def histogram(modes: Sequence[Mode | str]) -> dict[str, int]:
 def mode_report(modes: Sequence[Mode], successes: Sequence[bool]) -> dict:
     """The ``modes`` section of an ``eval --json`` report.
 
-    ``histogram`` (counts per label), ``success_by_mode`` (successes per label),
-    ``per_episode`` (label, take steps and lag of each episode) and the rule's settings.
+    ``histogram`` (grasp order: counts per label), ``success_by_mode`` (successes per label),
+    ``reach_histogram`` (reach order), ``per_episode`` (both labels, the take and opening steps
+    and lags of each episode) and the rule's settings.
     """
     if len(modes) != len(successes):
         raise ValueError(f"{len(modes)} modes but {len(successes)} success flags")
     hist = histogram(modes)
     won = {m: sum(bool(s) for x, s in zip(modes, successes) if x.mode == m) for m in MODES}
-    return {"histogram": hist, "success_by_mode": won, "per_episode": [m.to_dict() for m in modes],
-            "rule": {"lift_m": LIFT_M, "within_steps": WITHIN_STEPS}}
+    reach = histogram([m.reach for m in modes])
+    return {"histogram": hist, "success_by_mode": won, "reach_histogram": reach,
+            "per_episode": [m.to_dict() for m in modes],
+            "rule": {"lift_m": LIFT_M, "within_steps": WITHIN_STEPS, "open_at": OPEN_AT}}

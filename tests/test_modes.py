@@ -49,6 +49,20 @@ def test_rule_on_hand_built_traces(t_left, t_right, want):
     assert m.lag == (None if None in (t_left, t_right) else t_right - t_left)
 
 
+def test_reach_order_from_the_grippers_when_no_grasp_succeeds():
+    q, poses = _trace(None, None)
+    q[40:, 6] = q[40:, 13] = 1.0                       # both grippers open at step 40, nothing is lifted
+    m = classify_mode(q, poses)
+    assert (m.mode, m.reach, m.left_open, m.right_open, m.reach_lag) == ("neither", "mixed", 40, 40, 0)
+    q[:, 13] = 0.0
+    q[40 + WITHIN_STEPS + 1:, 13] = 0.6                 # the right one opens 31 steps later, past 0.5
+    assert classify_mode(q, poses).reach == "A"
+    q[:, 6] = 0.4                                       # the left one never passes 0.5
+    assert classify_mode(q, poses).reach == "B"
+    rep = mode_report([classify_mode(q, poses)], [False])
+    assert rep["reach_histogram"] == {"A": 0, "B": 1, "mixed": 0, "neither": 0}
+
+
 def test_small_wobble_is_not_a_grasp():
     q, poses = _trace(None, None)
     poses[100:110, 9] += 0.015  # a nudge below the 2 cm threshold
@@ -81,6 +95,7 @@ def test_demos_both_alternate_and_are_labelled(both_demos):
         m = classify_mode(ep.qpos, ep.object_poses)
         assert m.mode == ep.attrs["order"]  # the classifier recovers the demonstrated order
         assert abs(m.lag) > 2 * WITHIN_STEPS  # and the two grasps are far apart
+        assert m.reach == ep.attrs["order"] and abs(m.reach_lag) > 2 * WITHIN_STEPS   # the first arm also set out first
 
 
 def test_act_script_is_mixed():
@@ -91,6 +106,7 @@ def test_act_script_is_mixed():
         demo.close()
     m = classify_mode(ep.qpos, ep.object_poses)
     assert ep.success and m.mode == "mixed" and abs(m.lag) < 10
+    assert m.reach == "mixed" and abs(m.reach_lag) <= 2   # both grippers open together in ACT's script
 
 
 def test_keyposes_mark_stage_boundaries_in_each_order(both_demos):
