@@ -195,7 +195,7 @@ def plot_chunks(batch: dict, chunks: dict, normalizer, item: int = 0, joints: Se
             else:
                 edge = hi if kp[j] > hi else lo
                 ax.axhline(edge, color=color, ls=":", lw=1.5, label=label)
-                ax.annotate(f"{kp[j]:.2f} {'above' if kp[j] > hi else 'below'}", (0.02, edge), color=color,
+                ax.annotate(f"{kp[j]:.2f} {'above' if kp[j] > hi else 'below'}", (0.02 + 0.32 * ci, edge), color=color,
                             xycoords=("axes fraction", "data"), va="top" if kp[j] > hi else "bottom", fontsize=7)
         ax.set_ylim(lo, hi)
         ax.set_title(JOINT_LABELS_14[j], fontsize=9)
