@@ -243,8 +243,14 @@ def adapted_check(name: str, fn: Callable, reference: Callable, inputs: dict, *,
                 return conv(f(*inputs[label][0], **inputs[label][1]))
         return run
 
-    res = run_check(name, adapt(fn), adapt(reference), [((label,), {}) for label in inputs],
-                    atol=atol, rtol=rtol, **kw)
+    return graded_check(name, fn, reference, adapt, list(inputs), atol=atol, rtol=rtol, **kw)
+
+
+def graded_check(name: str, fn: Callable, reference: Callable, run: Callable, labels: Sequence[str], *,
+                 atol: float = 1e-6, rtol: float = 1e-5, **kw) -> Callable:
+    """:func:`run_check` on labelled cases where ``run(f)(label)`` gives what is compared; hands back
+    ``fn`` itself on a pass (else ``reference``), untouched, with ``.check`` set."""
+    res = run_check(name, run(fn), run(reference), [((label,), {}) for label in labels], atol=atol, rtol=rtol, **kw)
     chosen = fn if res.check.passed else reference
 
     @functools.wraps(chosen)

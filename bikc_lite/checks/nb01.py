@@ -7,7 +7,7 @@ from typing import Callable
 
 import torch
 
-from .core import adapted_check, run_check
+from .core import adapted_check, graded_check, run_check
 
 __all__ = ["check_karras_sigmas", "check_scalings", "check_curriculum_n", "check_ct_loss",
            "reference_ct_loss_from_outputs", "check_consistency_fn", "check_ct_pair_loss",
@@ -159,19 +159,5 @@ def check_ct_pair_loss(fn: Callable, **kw) -> Callable:
             return per.detach(), flat
         return at
 
-    return _graded("ct_pair_loss", fn, reference_ct_pair_loss, run, list(cases), **kw)
+    return graded_check("ct_pair_loss", fn, reference_ct_pair_loss, run, list(cases), atol=1e-9, rtol=1e-6, **kw)
 
-
-def _graded(name, fn, reference, run, labels, **kw):
-    """run_check on labelled cases where ``run(f)(label)`` returns what is compared; hands back fn or the reference."""
-    import functools
-
-    res = run_check(name, run(fn), run(reference), [((label,), {}) for label in labels], atol=1e-9, rtol=1e-6, **kw)
-    chosen = fn if res.check.passed else reference
-
-    @functools.wraps(chosen)
-    def wrapper(*a, **k):
-        return chosen(*a, **k)
-
-    wrapper.check = res.check
-    return wrapper

@@ -8,13 +8,12 @@ the reference otherwise, with the exercise's signature.
 
 from __future__ import annotations
 
-import functools
 from typing import Callable
 
 import numpy as np
 import torch
 
-from .core import adapted_check, raised, run_check
+from .core import adapted_check, graded_check, raised
 
 __all__ = ["check_film", "check_keypose_ct_loss", "check_traj_window", "reference_film", "reference_keypose_ct_loss",
            "reference_traj_window"]
@@ -143,13 +142,4 @@ def check_traj_window(fn: Callable, **kw) -> Callable:
             return {key: (np.asarray(v).astype(np.int64) if key != "target" else int(v)) for key, v in out.items()}
         return run
 
-    res = run_check("traj_window", call(fn), call(reference_traj_window), [((label,), {}) for label in cases],
-                    atol=0, rtol=0, **kw)
-    chosen = fn if res.check.passed else reference_traj_window
-
-    @functools.wraps(chosen)
-    def wrapper(*a, **k_):
-        return chosen(*a, **k_)
-
-    wrapper.check = res.check
-    return wrapper
+    return graded_check("traj_window", fn, reference_traj_window, call, list(cases), atol=0, rtol=0, **kw)
