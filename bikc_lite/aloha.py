@@ -46,7 +46,7 @@ class TaskSpec:
     """Everything about one task that is not physics."""
 
     name: str
-    """Task name used on the command line and in files ('transfer_cube', 'insertion')."""
+    """Task name used on the command line and in files ('transfer_cube', 'insertion', 'conveyor')."""
     title: str
     """Row title in the paper's Table 1."""
     objects: tuple[str, ...]
@@ -66,6 +66,8 @@ class TaskSpec:
     arm_objects: tuple[str, str] | None = None
     """The object each arm (left, right) takes, when each takes its own (Insertion); None when
     the arms share one object (Transfer). :mod:`bikc_lite.modes` reads the grasp order from it."""
+    belt_speed: float = 0.0
+    """Default speed (m/s, toward the right arm, +x) of the task's conveyor belt; 0 = the task has no belt."""
 
     @property
     def object_dim(self) -> int:
@@ -100,6 +102,14 @@ TASKS: dict[str, TaskSpec] = {
         reward_labels=("nothing", "both grippers touch their objects", "both objects lifted",
                        "peg touches socket (both off the table)", "peg touches pin (inserted)"),
         keypose_names=("start", "grasp", "contact", "insert"), arm_objects=("socket", "peg")),
+    "conveyor": TaskSpec(
+        # NOTE(bikc): the paper's conveyor task is real-world only (its Table 2, a bag on a 74 mm/s belt); here it is simulated on the ALOHA scene with ACT's red box and a driven belt.
+        name="conveyor", title="Placing and Picking on Conveyor", objects=("box",), episode_len=400, eval_steps=400,
+        stage_names=("Put", "Pick"),
+        stage_rewards=(3, 4),
+        reward_labels=("nothing", "left finger touches box", "box lifted by left gripper",
+                       "box rests on the belt, released", "box lifted off the belt by right gripper"),
+        keypose_names=("start", "put", "pick", "end"), belt_speed=0.074),
 }
 """The tasks, by name."""
 TASK_NAMES = tuple(TASKS)

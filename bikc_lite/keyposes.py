@@ -51,13 +51,16 @@ from .aloha import ARMS, DT, GRIPPER_INDEX, QPOS_DIM, TABLE_HEIGHT, canonical_ta
 
 # --------------------------------------------------------------------------- config
 
+CONTACT_EVENTS = ("open_onset", "close_end")
+"""The two events of the contact-mode heuristic (1): a gripper begins to open, a gripper finishes closing."""
+
 
 @dataclass(frozen=True)
 class KeyposeConfig:
     """Thresholds and switches of the keypose heuristics (one per task, see :meth:`for_task`)."""
 
     task: str = "generic"
-    """Task these settings are meant for ('transfer_cube', 'insertion' or 'generic')."""
+    """Task these settings are meant for ('transfer_cube', 'insertion', 'conveyor' or 'generic')."""
     dt: float = DT
     """Seconds per step; rates and speeds below are per second."""
 
@@ -65,6 +68,9 @@ class KeyposeConfig:
     """Use heuristic (1), contact-mode change from the gripper."""
     contact_arms: tuple[str, ...] = ARMS
     """Arms heuristic (1) is applied to."""
+    contact_events: tuple[tuple[str, str], ...] = ()
+    """Which events of heuristic (1) become keyposes, as (arm, 'open_onset' | 'close_end') pairs;
+    empty = both events on every arm of ``contact_arms``."""
     smooth_window: int = 5
     """Moving-average window (steps, odd) of the normalized gripper position (official: 5)."""
     gripper_rate_threshold: float = 0.2
@@ -113,6 +119,12 @@ class KeyposeConfig:
             bad = [a for a in arms if a not in ARMS]
             if bad:
                 raise ValueError(f"KeyposeConfig.{name}: unknown arm(s) {bad}; expected a subset of {ARMS}")
+        pairs = tuple(tuple(p) for p in self.contact_events)
+        object.__setattr__(self, "contact_events", pairs)
+        bad = [p for p in pairs if len(p) != 2 or p[0] not in ARMS or p[1] not in CONTACT_EVENTS]
+        if bad:
+            raise ValueError(f"KeyposeConfig.contact_events: {bad} are not (arm, event) pairs; arms {ARMS}, "
+                             f"events {CONTACT_EVENTS}")
         if min(self.smooth_window, self.stall_window, self.stall_hold) < 1:
             raise ValueError("KeyposeConfig: smooth_window, stall_window and stall_hold must be >= 1 steps")
         if self.merge_gap < 1:
@@ -129,18 +141,24 @@ class KeyposeConfig:
         - 'insertion': the same plus the left arm's end-effector speed drop through
           0.07 m/s held 10 steps. On the scripted demos: start 0, grasp ~216,
           contact (the socket arm ends its lift) ~290, end (insert) 399.
+        - 'conveyor': the left gripper's opening onsets and the right gripper's closing ends,
+          merge gap 50. On the scripted demos: start 0, put (the left gripper lets go) ~219,
+          pick (the right gripper has closed on the box) ~306, end 399.
         - anything else / None: 'generic', contact-mode changes only, merge gap 5.
 
         :meth:`official` gives the settings docs/facts.md Sec. 2 reports for the official code.
         """
         name = canonical_task(task) if task else "generic"
         base = dict(task=name, table_height=TABLE_HEIGHT)
-        if name in ("transfer_cube", "insertion"):
+        if name in ("transfer_cube", "insertion", "conveyor"):
             # NOTE(bikc): merge gap 50 steps (1 s) instead of the official 5: with 5 the grippers' first opening from the start pose (~step 16) and, in Transfer, the right gripper's release onset (~273, 33 steps before the left grasp ends) stay as extra keyposes (6 instead of the paper's 4).
             base.update(merge_gap=50)
         if name == "insertion":
             # NOTE(bikc): stall threshold 0.07 m/s held 10 steps instead of the official 0.05 m/s: by forward kinematics the socket arm's slow approach (steps ~290..340) moves at 0.045..0.061 m/s, straddling 0.05, which gives late or repeated stalls.
             base.update(stall=True, stall_arms=("left",), stall_speed=0.07, stall_hold=10)
+        if name == "conveyor":
+            # NOTE(bikc): conveyor keyposes use only the left gripper's opening onsets and the right gripper's closing ends, so the left grasp of the box is not a boundary and the keyposes are the paper's start, put, pick, end.
+            base.update(contact_events=(("left", "open_onset"), ("right", "close_end")))
         base.update(overrides)
         return cls(**base)
 
@@ -217,7 +235,9 @@ def contact_mode_keyposes(position: np.ndarray, command: np.ndarray | None = Non
     *opening* when r_t > rate_threshold, *closing* when r_t < -rate_threshold, *still*
     otherwise. Returns ``{"open_onset": steps, "close_end": steps}`` (sorted int arrays):
 
-    - open_onset: the first step of each opening (the gripper begins to open);
+    - open_onset: the first step of each opening (the gripper begins to open); with a
+      ``command``, only while the command is at/above ``closed_command`` (fingers pushed
+      apart by a held object while commanded closed do not open);
     - close_end: the first step, after a closing began, at which the gripper is still
       again and (when ``command`` is given) the command is below ``closed_command``
       (the gripper finishes closing). If the command never gets there before the next
@@ -237,6 +257,9 @@ def contact_mode_keyposes(position: np.ndarray, command: np.ndarray | None = Non
     state, stood_still = "still", None
     for t in range(len(r)):
         up, down = r[t] > rate_threshold, r[t] < -rate_threshold
+        if up and command is not None and command[t] < closed_command:
+            # NOTE(bikc): fingers pushed apart while the command says closed (a held box squeezing them open, ~0.2/s) are not an opening; the official code reads the position rate alone.
+            up = False
         if state == "still":
             if up:
                 opens.append(t)
@@ -470,6 +493,8 @@ def find_keyposes(qpos: np.ndarray, action: np.ndarray | None = None, ee: np.nda
             cm = contact_mode_keyposes(qpos[:, g], None if (action is None or not cfg.use_command) else action[:, g],
                                        dt=cfg.dt, window=cfg.smooth_window,
                                        rate_threshold=cfg.gripper_rate_threshold, closed_command=cfg.closed_command)
+            if cfg.contact_events:
+                cm = {e: v for e, v in cm.items() if (arm, e) in cfg.contact_events}
             ev.update(cm)
         if cfg.stall and arm in cfg.stall_arms:
             ev["stall"] = motion_stall_keyposes(ee[:, k], dt=cfg.dt, speed_threshold=cfg.stall_speed,

@@ -32,6 +32,14 @@ MEET_INSERTION = np.array([0.0, 0.5, 0.15])
 """Meeting point of Insertion (world xyz, m)."""
 PEG_LIFT = 0.00715
 """Extra height of the peg arm's meeting waypoints in Insertion (m)."""
+CONVEYOR_TIMES = {"above": 60, "down": 100, "close": 120, "lift": 150, "over_belt": 190, "lower": 210,
+                  "release": 220, "retreat": 250, "home": 320}
+"""Steps of the conveyor's left arm: above the box, down, closed, lifted, over the belt, lowered, open, up, back."""
+CONVEYOR_PICK_TIMES = {"ready": 170, "plan": 235, "above": 265, "down": 290, "close": 305, "lift": 335}
+"""Steps of the conveyor's right arm: waiting over the belt (ready), reading the box (plan), above it,
+down on it, closed, lifted; from ``plan`` on every waypoint follows the box's predicted motion."""
+CONVEYOR_READY = np.array([0.1, 0.0, 0.16])
+"""Where the right arm waits for the box (world x, offset from the belt line in y, z; m)."""
 
 
 # ----------------------------------------------------------------------------- quaternions
@@ -123,6 +131,8 @@ def make_schedule(task: str, first_obs: dict, order: str | None = None) -> Sched
     """
     if check_order(task, order) is not None:
         return insertion_order_schedule(first_obs, order)
+    if task == "conveyor":
+        return conveyor_schedule(first_obs)
     init_l, init_r = np.asarray(first_obs["mocap_pose"], dtype=np.float64)
     obj = np.asarray(first_obs["object_poses"], dtype=np.float64)
     p_l, q_l, p_r, q_r = init_l[:3], init_l[3:], init_r[:3], init_r[3:]
@@ -156,6 +166,68 @@ def make_schedule(task: str, first_obs: dict, order: str | None = None) -> Sched
     lt, lr = _rows(left)
     rt, rr = _rows(right)
     return Schedule(lt, lr, rt, rr)
+
+
+def conveyor_schedule(first_obs: dict) -> Schedule:
+    """The conveyor's left arm in full, and the right arm up to the moment it reads the box.
+
+    Left arm: above the box (step 60), down (100), closed (120), lifted 10 cm (150), carried
+    straight back in y over the belt (190), lowered until the box's bottom is 5 mm above the
+    belt (210), opened (220), raised (250) and brought back to its start pose (320). The
+    right arm waits over the belt at :data:`CONVEYOR_READY` with its gripper open (170 to
+    235); the rest of its schedule depends on where the box is then and is made by
+    :func:`conveyor_pick`. Grasp offsets and orientations are Transfer Cube's (mirrored for
+    the left arm, as Insertion's socket grasp).
+    """
+    from .tasks import BELT_TOP, BELT_Y
+    init_l, init_r = np.asarray(first_obs["mocap_pose"], dtype=np.float64)
+    box = np.asarray(first_obs["object_poses"], dtype=np.float64)[:3]
+    q_left = quat_mul(init_r[3:], axis_angle_quat([0, 1, 0], 60))
+    q_right = quat_mul(init_r[3:], axis_angle_quat([0, 1, 0], -60))
+    c = CONVEYOR_TIMES
+    grasp = box + [0, 0, -0.015]  # the box spawns 3 cm above the table; the end-effector point sits 1.5 cm above its centre
+    over = np.array([box[0], BELT_Y, grasp[2] + 0.10])
+    lower = np.array([box[0], BELT_Y, BELT_TOP + 0.02 + 0.005 + 0.015])
+    left = [(0, init_l[:3], init_l[3:], 0), (c["above"], box + [0, 0, 0.08], q_left, 1),
+            (c["down"], grasp, q_left, 1), (c["close"], grasp, q_left, 0),
+            (c["lift"], grasp + [0, 0, 0.10], q_left, 0), (c["over_belt"], over, q_left, 0),
+            (c["lower"], lower, q_left, 0), (c["release"], lower, q_left, 1),
+            (c["retreat"], lower + [0, 0, 0.10], q_left, 1), (c["home"], init_l[:3], init_l[3:], 1),
+            (400, init_l[:3], init_l[3:], 1)]
+    ready = CONVEYOR_READY + [0, BELT_Y, 0]
+    p = CONVEYOR_PICK_TIMES
+    right = [(0, init_r[:3], init_r[3:], 0), (p["ready"], ready, q_right, 1), (p["plan"], ready, q_right, 1)]
+    lt, lr = _rows(left)
+    rt, rr = _rows(right)
+    return Schedule(lt, lr, rt, rr)
+
+
+def conveyor_pick(sched: Schedule, box_pose: np.ndarray, t_now: int, belt_speed: float) -> Schedule:
+    """The right arm's pick of the moving box, planned at step ``t_now`` from the box's pose then.
+
+    box_pose: ``(7,)`` the box's pose at ``t_now``. The box rides the belt at ``belt_speed``
+    m/s along +x, so at step t it will be at x(t) = x_now + belt_speed * (t - t_now) * DT;
+    every waypoint of the pick (above, down, closed, lifted: :data:`CONVEYOR_PICK_TIMES`) is
+    placed at the predicted position of its own step, and because the schedule interpolates
+    linearly between waypoints the gripper moves with the box in between. After the lift
+    it holds. Returns a new schedule: the left arm and the right arm's rows before ``t_now``
+    are kept.
+    """
+    from .tasks import DT
+    box = np.asarray(box_pose, dtype=np.float64)[:3]
+    q = sched.right_rows[-1, 3:7]
+    p = CONVEYOR_PICK_TIMES
+
+    def at(step, dz):
+        return box + [belt_speed * (step - t_now) * DT, 0, dz]
+
+    keep = sched.right_times <= t_now
+    rows = [(t, r[:3], r[3:7], r[7]) for t, r in zip(sched.right_times[keep], sched.right_rows[keep])]
+    rows += [(p["above"], at(p["above"], 0.07), q, 1), (p["down"], at(p["down"], 0.015), q, 1),
+             (p["close"], at(p["close"], 0.015), q, 0), (p["lift"], at(p["lift"], 0.12), q, 0),
+             (400, at(p["lift"], 0.12), q, 0)]
+    rt, rr = _rows(rows)
+    return Schedule(sched.left_times, sched.left_rows, rt, rr)
 
 
 ORDER_TIMES = (245, 290, 340)
@@ -268,14 +340,15 @@ class Demonstrator:
     """Records scripted episodes of one task, reusing its two simulators between episodes."""
 
     def __init__(self, task: str, *, camera: str | None = None, image_size: tuple[int, int] = (240, 320),
-                 noise: float = 0.0, order: str | None = None):
+                 noise: float = 0.0, order: str | None = None, belt_speed: float | None = None):
         if not np.isfinite(noise) or not 0 <= noise <= MAX_NOISE:
             raise ValueError(f"noise must be a number of metres in [0, {MAX_NOISE}], got {noise!r}")
         self.task = task
         self.order = check_order(task, order)
         self.noise = float(noise)
-        self.ee = T.make_task(task, mocap=True)
-        self.joint = T.make_task(task, cameras=(camera,) if camera else (), image_size=image_size)
+        self.ee = T.make_task(task, mocap=True, belt_speed=belt_speed)
+        self.joint = T.make_task(task, cameras=(camera,) if camera else (), image_size=image_size,
+                                 belt_speed=belt_speed)
         self.camera = camera
 
     def ee_rollout(self, seed: int, order: str | None = None) -> tuple[dict, Schedule, np.ndarray, np.ndarray, np.ndarray]:
@@ -287,14 +360,19 @@ class Demonstrator:
         obs = self.ee.reset(seed)
         first = obs
         sched = make_schedule(self.task, obs, check_order(self.task, order) or self.order)
-        plan = sched.action(np.arange(n))
+        noise = np.zeros((n, 16))
         if self.noise > 0:
             # ACT's option: uniform position noise on both mocap targets at every step.
             rng = np.random.default_rng([int(seed), 7])
             for off in (0, 8):
-                plan[:, off:off + 3] += rng.uniform(-self.noise, self.noise, size=(n, 3))
+                noise[:, off:off + 3] = rng.uniform(-self.noise, self.noise, size=(n, 3))
+        plan = sched.action(np.arange(n)) + noise
+        replan = CONVEYOR_PICK_TIMES["plan"] if self.task == "conveyor" else None
         qpos, ctrl, rewards = [obs["qpos"]], [obs["gripper_ctrl"]], np.zeros(n, dtype=np.int64)
         for t in range(n):
+            if t == replan:  # the conveyor's right arm plans its pick from where the box is now
+                sched = conveyor_pick(sched, obs["object_poses"], t, self.ee.belt_speed)
+                plan[t:] = sched.action(np.arange(t, n)) + noise[t:]
             obs, rewards[t] = self.ee.step(plan[t])
             qpos.append(obs["qpos"])
             ctrl.append(obs["gripper_ctrl"])

@@ -1,4 +1,8 @@
-"""ACT's two ALOHA simulation tasks, Transfer Cube and Insertion (paper Sec. 5.1, Fig. 4).
+"""The ALOHA simulation tasks: ACT's Transfer Cube and Insertion (paper Sec. 5.1, Fig. 4) and a
+simulated version of the paper's real-world conveyor task (Sec. 5.2, Table 2).
+
+The conveyor scene is Transfer Cube's plus a belt along x (:func:`_add_belt`), moving at
+74 mm/s toward the right arm: the left arm puts the box on it, the right arm picks it off.
 
 The physics comes from the MJCF assets shipped by the installed ``gym-aloha`` package
 (loaded from the package folder, never copied). Each task exists in two variants:
@@ -20,6 +24,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import math
 import importlib.resources
 from dataclasses import dataclass
 from pathlib import Path
@@ -62,11 +67,16 @@ _XML = {
     ("transfer_cube", True): "bimanual_viperx_end_effector_transfer_cube.xml",
     ("insertion", False): "bimanual_viperx_insertion.xml",
     ("insertion", True): "bimanual_viperx_end_effector_insertion.xml",
+    # the conveyor scene is Transfer Cube's (same box) plus the belt of _add_belt
+    ("conveyor", False): "bimanual_viperx_transfer_cube.xml",
+    ("conveyor", True): "bimanual_viperx_end_effector_transfer_cube.xml",
 }
 # Object pose sampling ranges (ACT): low/high of x, y, z; identity orientation always.
 _CUBE_RANGE = np.array([[0.0, 0.4, 0.05], [0.2, 0.6, 0.05]])
 _PEG_RANGE = np.array([[0.1, 0.4, 0.05], [0.2, 0.6, 0.05]])
 _SOCKET_RANGE = np.array([[-0.2, 0.4, 0.05], [-0.1, 0.6, 0.05]])
+# The conveyor's box starts in front of the left arm (the socket's x range, nearer the robot in y).
+_BOX_RANGE = np.array([[-0.2, 0.38, 0.05], [-0.1, 0.48, 0.05]])
 _IDENTITY_QUAT = np.array([1.0, 0.0, 0.0, 0.0])
 _BAD_STATE_WARNINGS = ("mjWARN_BADQPOS", "mjWARN_BADQVEL", "mjWARN_BADQACC", "mjWARN_BADCTRL")
 from ..aloha import MAX_JOINT_ABS  # noqa: E402
@@ -84,6 +94,48 @@ mujoco.set_mju_user_warning(_mujoco_warning)
 
 WELD_TORQUESCALE = 5.0
 """Torque scale of the mocap welds (see the NOTE in :func:`load_model`)."""
+
+BELT_Y = 0.62
+"""World y of the conveyor belt's centre line (m); it runs along x, from the left arm toward the right."""
+BELT_HALF_WIDTH = 0.04
+"""Half the belt's width in y (m)."""
+BELT_TOP = 0.02
+"""World z of the belt's top surface (m): a 2 cm slab lying on the table."""
+BELT_HALF_LENGTH = 1.5
+"""Half the belt's length (m): long enough to cover the table for a whole episode while it moves."""
+BELT_STRIPE_SPACING = 0.1
+"""Spacing (m) of the painted stripes that make the belt's motion visible in pictures."""
+BELT_DAMPING = 1000.0
+"""Damping (N s/m) of the belt's slide joint; the drive pushes with ``BELT_DAMPING * speed``, so the
+belt settles at the set speed within milliseconds and loads of a few newtons slow it by mm/s."""
+
+
+def _add_belt(spec) -> None:
+    """Add the conveyor belt to a Transfer Cube ``mujoco.MjSpec`` (in place).
+
+    The belt is a long slab on a slide joint along +x, driven by a motor against the joint's
+    damping: at steady state the joint moves at ``ctrl / BELT_DAMPING`` m/s (the damping is
+    integrated implicitly by MuJoCo's Euler integrator, so any stiffness is stable). The slab
+    collides with the box only (contact bits 2), not with the table or the arms, so the belt
+    carries the box by friction and nothing else drags it. Its body comes after the box, so
+    ``qpos[23]`` and ``qvel[22]`` are the belt's position and speed.
+    """
+    for key in list(spec.keys):  # Transfer Cube's keyframe has no entry for the new joint
+        spec.delete(key)
+    box = spec.geom("red_box")
+    box.contype, box.conaffinity = 3, 3  # bit 1: table and arms, bit 2: the belt
+    belt = spec.worldbody.add_body(name="belt", pos=[0.0, BELT_Y, BELT_TOP - 0.01], mass=1.0,
+                                   inertia=[0.1, 0.1, 0.1])
+    belt.add_joint(name="belt_joint", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[1, 0, 0], damping=BELT_DAMPING)
+    belt.add_geom(name="belt", type=mujoco.mjtGeom.mjGEOM_BOX, size=[BELT_HALF_LENGTH, BELT_HALF_WIDTH, 0.01],
+                  rgba=[0.12, 0.12, 0.14, 1], contype=2, conaffinity=2, friction=[1.0, 0.005, 0.0001])
+    n = int(BELT_HALF_LENGTH / BELT_STRIPE_SPACING)
+    for i in range(-n, n + 1):
+        belt.add_geom(name=f"belt_stripe_{i + n}", type=mujoco.mjtGeom.mjGEOM_BOX,
+                      pos=[i * BELT_STRIPE_SPACING, 0, 0.0101], size=[0.006, BELT_HALF_WIDTH, 0.0001],
+                      rgba=[0.75, 0.75, 0.7, 1], contype=0, conaffinity=0)
+    spec.add_actuator(name="belt_drive", target="belt_joint", trntype=mujoco.mjtTrn.mjTRN_JOINT,
+                      gainprm=[1.0] + [0.0] * 9, ctrllimited=False)
 
 
 # ----------------------------------------------------------------------------- gripper
@@ -141,7 +193,13 @@ def asset_dir() -> Path:
 
 @functools.lru_cache(maxsize=None)
 def _compiled(name: str, mocap: bool) -> mujoco.MjModel:
-    model = mujoco.MjModel.from_xml_path(str(asset_dir() / _XML[(name, mocap)]))
+    path = str(asset_dir() / _XML[(name, mocap)])
+    if name == "conveyor":
+        spec = mujoco.MjSpec.from_file(path)
+        _add_belt(spec)
+        model = spec.compile()
+    else:
+        model = mujoco.MjModel.from_xml_path(path)
     # NOTE(bikc): multi-CCD (on by default from MuJoCo 3.8) is disabled: with it, ACT's joint-space insertion replay fails about half the time.
     model.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_MULTICCD)
     if mocap:
@@ -162,8 +220,8 @@ def load_model(name: str, mocap: bool = False) -> mujoco.MjModel:
 def sample_object_poses(name: str, seed: int) -> np.ndarray:
     """Object pose(s) of an episode, drawn from ``seed`` alone in ACT's ranges.
 
-    Returns ``(7,)`` (cube xyz + quat wxyz) for transfer_cube and ``(14,)`` (peg, then
-    socket) for insertion. Orientation is always the identity.
+    Returns ``(7,)`` (cube xyz + quat wxyz) for transfer_cube, ``(14,)`` (peg, then
+    socket) for insertion and ``(7,)`` (box) for conveyor. Orientation is always the identity.
     """
     # NOTE(bikc): seeded reset (ACT draws from the global RNG): RandomState(seed).uniform in gym-aloha's order, so seeds match LeRobot's envs.
     _check_task(name)
@@ -172,6 +230,8 @@ def sample_object_poses(name: str, seed: int) -> np.ndarray:
     rng = np.random.RandomState(int(seed))
     if name == "transfer_cube":
         return np.concatenate([rng.uniform(_CUBE_RANGE[0], _CUBE_RANGE[1]), _IDENTITY_QUAT])
+    if name == "conveyor":
+        return np.concatenate([rng.uniform(_BOX_RANGE[0], _BOX_RANGE[1]), _IDENTITY_QUAT])
     peg = rng.uniform(_PEG_RANGE[0], _PEG_RANGE[1])
     socket = rng.uniform(_SOCKET_RANGE[0], _SOCKET_RANGE[1])
     return np.concatenate([peg, _IDENTITY_QUAT, socket, _IDENTITY_QUAT])
@@ -192,14 +252,15 @@ class AlohaTask:
     Use :func:`make_task`. Attributes: ``name``, ``mocap``, ``model``, ``data``,
     ``physics``, ``stage_names``, ``stage_rewards``, ``max_reward`` (4), ``episode_len``
     (400), ``dt`` (0.02 s), ``n_substeps`` (10), ``action_dim`` (14 or 16),
-    ``object_dim`` (7 or 14), ``cameras`` (images put into every observation) and
-    ``image_size`` ((H, W) of those images).
+    ``object_dim`` (7 or 14), ``cameras`` (images put into every observation),
+    ``image_size`` ((H, W) of those images) and ``belt_speed`` (m/s; 0 without a belt).
     """
 
     def __init__(self, name: str, *, mocap: bool = False, cameras: Sequence[str] = (),
                  image_size: tuple[int, int] = (240, 320), shadows: bool = False,
-                 multisample: bool = False):
+                 multisample: bool = False, belt_speed: float | None = None):
         self.name = _check_task(name)
+        self.belt_speed = _check_belt_speed(name, belt_speed)
         self.mocap = bool(mocap)
         self.model = load_model(name, self.mocap)
         self.data = mujoco.MjData(self.model)
@@ -228,8 +289,15 @@ class AlohaTask:
         self._g_left = np.array([gid("vx300s_left/10_left_gripper_finger")])
         self._g_right = np.array([gid("vx300s_right/10_right_gripper_finger")])
         self._g_table = np.array([gid("table")])
+        self._n_robot_ctrl = 4 if self.mocap else 16  # the belt's drive, when there is one, comes after
+        self._belt_seen = False
         if name == "transfer_cube":
             self._g_cube = np.array([gid("red_box")])
+        elif name == "conveyor":
+            self._g_box = np.array([gid("red_box")])
+            self._g_belt = np.array([gid("belt")])
+            self._belt_qpos = int(m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "belt_joint")])
+            self._belt_qvel = int(m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "belt_joint")])
         else:
             self._g_peg = np.array([gid("red_peg")])
             self._g_socket = np.array([gid(f"socket-{i}") for i in range(1, 5)])
@@ -272,9 +340,13 @@ class AlohaTask:
             mujoco.mj_kinematics(m, d)
             d.mocap_pos[:] = d.xpos[self._gripper_links]
             d.mocap_quat[:] = _IDENTITY_QUAT
-            d.ctrl[:] = [GRIPPER_POSITION_CLOSE, -GRIPPER_POSITION_CLOSE] * 2
+            d.ctrl[:4] = [GRIPPER_POSITION_CLOSE, -GRIPPER_POSITION_CLOSE] * 2
         else:
-            d.ctrl[:] = START_ARM_POSE
+            d.ctrl[:16] = START_ARM_POSE
+        if self.name == "conveyor":  # the belt runs at its speed from the first step
+            d.qvel[self._belt_qvel] = self.belt_speed
+            d.ctrl[self._n_robot_ctrl] = BELT_DAMPING * self.belt_speed
+        self._belt_seen = False
         mujoco.mj_forward(m, d)
         self._seed = int(seed)
         self.steps = 0
@@ -289,9 +361,9 @@ class AlohaTask:
                 d.mocap_pos[arm] = a[off:off + 3]
                 d.mocap_quat[arm] = a[off + 3:off + 7]
             gl, gr = unnormalize_gripper_position(a[7]), unnormalize_gripper_position(a[15])
-            d.ctrl[:] = [gl, -gl, gr, -gr]
+            d.ctrl[:4] = [gl, -gl, gr, -gr]
         else:
-            d.ctrl[:] = qpos_raw_from14(a)
+            d.ctrl[:16] = qpos_raw_from14(a)
 
     def step(self, action: np.ndarray, *, images: bool = True) -> tuple[dict, int]:
         """Apply ``action`` for one control step (10 substeps); return ``(obs, reward)``.
@@ -373,7 +445,7 @@ class AlohaTask:
         }
         if self.mocap:
             obs["mocap_pose"] = np.concatenate([d.mocap_pos, d.mocap_quat], axis=1)
-            obs["gripper_ctrl"] = d.ctrl.copy()
+            obs["gripper_ctrl"] = d.ctrl[:4].copy()
         cams = self.cameras if cameras is None else tuple(cameras)
         if cams:
             h, w = self.image_size
@@ -392,6 +464,11 @@ class AlohaTask:
             return {"left_finger_cube": touch(self._g_left, self._g_cube),
                     "right_finger_cube": touch(self._g_right, self._g_cube),
                     "cube_table": touch(self._g_cube, self._g_table)}
+        if self.name == "conveyor":
+            return {"left_finger_box": touch(self._g_left, self._g_box),
+                    "right_finger_box": touch(self._g_right, self._g_box),
+                    "box_table": touch(self._g_box, self._g_table),
+                    "box_belt": touch(self._g_box, self._g_belt)}
         return {"left_finger_socket": touch(self._g_left, self._g_socket),
                 "right_finger_peg": touch(self._g_right, self._g_peg),
                 "peg_table": touch(self._g_peg, self._g_table),
@@ -400,8 +477,32 @@ class AlohaTask:
                 "peg_pin": touch(self._g_peg, self._g_pin)}
 
     def reward(self) -> int:
-        """Staged reward 0..4 of the current state (ACT's definition, see :data:`REWARD_LABELS`)."""
-        return staged_reward(self.name, self.contacts())
+        """Staged reward 0..4 of the current state (ACT's definition, see :data:`REWARD_LABELS`).
+
+        Conveyor: the reward also remembers whether the box has rested on the belt since the
+        reset (level 3 reached), since the pick counts only for a box taken off the belt.
+        """
+        c = self.contacts()
+        if self.name == "conveyor":
+            c["was_on_belt"] = self._belt_seen
+            r = staged_reward(self.name, c)
+            self._belt_seen = self._belt_seen or r == 3
+            return r
+        return staged_reward(self.name, c)
+
+    @property
+    def belt_position(self) -> float:
+        """How far (m) the belt has moved along +x since the reset (conveyor only)."""
+        if self.name != "conveyor":
+            raise ValueError(f"task {self.name!r} has no conveyor belt")
+        return float(self.data.qpos[self._belt_qpos])
+
+    @property
+    def belt_velocity(self) -> float:
+        """The belt's current speed (m/s) along +x (conveyor only)."""
+        if self.name != "conveyor":
+            raise ValueError(f"task {self.name!r} has no conveyor belt")
+        return float(self.data.qvel[self._belt_qvel])
 
     # -- rendering ----------------------------------------------------------------
     def render(self, camera: str = "top", height: int | None = None, width: int | None = None) -> np.ndarray:
@@ -469,9 +570,21 @@ def staged_reward(name: str, c: dict[str, bool]) -> int:
     Transfer: 1 right finger-cube; 2 that and cube off the table; 3 left finger-cube;
     4 that and cube off the table. Insertion: 1 left finger-socket and right finger-peg;
     2 that and neither object on the table; 3 peg-socket with neither on the table;
-    4 peg-pin. Later conditions override earlier ones (they are checked in order).
+    4 peg-pin. Conveyor: 1 left finger-box; 2 that and the box off the table and the belt;
+    3 the box on the belt, touching neither the table nor a finger; 4 right finger-box with the
+    box off the table and the belt, the left finger away, after a level 3 earlier in the
+    episode (``c['was_on_belt']``). Later conditions override earlier ones (they are checked in order).
     """
     r = 0
+    if name == "conveyor":
+        free = not c["box_table"] and not c["box_belt"]
+        if c["left_finger_box"]:
+            r = 2 if free else 1
+        if c["box_belt"] and not c["box_table"] and not c["left_finger_box"] and not c["right_finger_box"]:
+            r = 3
+        if c["right_finger_box"] and free and not c["left_finger_box"] and c.get("was_on_belt", False):
+            r = 4
+        return r
     if name == "transfer_cube":
         if c["right_finger_cube"]:
             r = 1 if c["cube_table"] else 2
@@ -496,15 +609,35 @@ def stage_success(name: str, max_reward: int) -> dict[str, bool]:
 
 def make_task(name: str, *, mocap: bool = False, cameras: Sequence[str] = (),
               image_size: tuple[int, int] = (240, 320), shadows: bool = False,
-              multisample: bool = False) -> AlohaTask:
-    """Build task ``name`` ('transfer_cube' or 'insertion').
+              multisample: bool = False, belt_speed: float | None = None) -> AlohaTask:
+    """Build task ``name`` ('transfer_cube', 'insertion' or 'conveyor').
 
     ``mocap=True`` gives the end-effector variant. ``cameras`` are rendered into every
     observation at ``image_size`` (H, W); none by default (state only, fast).
     ``shadows``/``multisample`` restore ACT's render quality at a large CPU cost.
+    ``belt_speed`` (m/s, conveyor only): the belt's speed; None = the task's default (0.074).
     """
     return AlohaTask(name, mocap=mocap, cameras=cameras, image_size=image_size,
-                     shadows=shadows, multisample=multisample)
+                     shadows=shadows, multisample=multisample, belt_speed=belt_speed)
+
+
+MAX_BELT_SPEED = 0.5
+"""Fastest belt (m/s) a conveyor task accepts; beyond it the box leaves the table within a second."""
+
+
+def _check_belt_speed(name: str, speed) -> float:
+    default = _SPECS[name].belt_speed
+    if speed is None:
+        return float(default)
+    if not default:
+        raise ValueError(f"task {name!r} has no conveyor belt; belt_speed applies to 'conveyor' only")
+    try:
+        v = float(speed)
+    except (TypeError, ValueError):
+        raise ValueError(f"belt_speed must be a number of m/s, got {speed!r}") from None
+    if not (math.isfinite(v) and 0 <= v <= MAX_BELT_SPEED):
+        raise ValueError(f"belt_speed must be between 0 and {MAX_BELT_SPEED} m/s, got {speed!r}")
+    return v
 
 
 # ----------------------------------------------------------------------------- kinematics
@@ -582,8 +715,9 @@ def _check_size(size) -> tuple[int, int]:
 def spaces_table(name: str = "transfer_cube") -> str:
     """A Markdown table of the action and observation spaces of task ``name`` (for notebooks)."""
     _check_task(name)
-    objs = "cube xyz + quat wxyz" if name == "transfer_cube" else "peg xyz + quat, socket xyz + quat"
-    dim = 7 if name == "transfer_cube" else 14
+    objs = {"transfer_cube": "cube xyz + quat wxyz", "insertion": "peg xyz + quat, socket xyz + quat",
+            "conveyor": "box xyz + quat wxyz"}[name]
+    dim = _SPECS[name].object_dim
     rows = [
         ("action (joint space)", "(14,)", "[left 6 joint angles (rad), left gripper, right 6, right gripper]; "
          "absolute position targets, gripper 0 = closed .. 1 = open", "policies"),
