@@ -90,6 +90,8 @@ class Rollout:
     """Video frames (H, W, 3) when recorded."""
     object_poses: np.ndarray | None = None
     """(T, D) object poses observed at each step (xyz + quat wxyz per object)."""
+    keypose_calls: list = field(default_factory=list)
+    """Per entry of ``latencies_ms``: whether that inference also predicted a keypose (BiKC)."""
     realtime: dict | None = None
     """Real-time execution only (:class:`bikc_lite.realtime.RealTimePolicy`): delays per request, idle steps, dropped actions."""
 
@@ -136,8 +138,11 @@ def rollout(policy, task, seed: int, steps: int, *, record: bool = False, camera
         frames = list(label_frames(np.stack(frames), f"seed {seed}: {mark} (max reward {best})"
                                    + ("  ghost = target keypose" if ghost is not None else "")))
     stats = policy.episode_stats() if hasattr(policy, "episode_stats") else None
-    return Rollout(seed, rewards, list(getattr(policy, "latencies_ms", [])), duration, np.asarray(qpos),
-                   events, frames, np.asarray(poses), stats)
+    lat = list(getattr(policy, "latencies_ms", []))
+    calls = list(getattr(policy, "keypose_calls", []))
+    calls = calls if len(calls) == len(lat) else [False] * len(lat)
+    return Rollout(seed, rewards, lat, duration, np.asarray(qpos), events, frames, np.asarray(poses),
+                   calls, stats)
 
 
 def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfig.seed, *,
@@ -175,7 +180,9 @@ def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfi
             bar.set_postfix(success=f"{ok}/{len(rollouts)}")
     max_rewards = [r.max_reward for r in rollouts]
     cond, cum, overall = stage_rates(max_rewards, spec.stage_rewards, spec.stage_names)
+    # the first call of the first episode is a warm-up (lazy initialisation, caches) and is left out
     lat = [ms for r in rollouts for ms in r.latencies_ms][1:]
+    with_kp = [k for r in rollouts for k in r.keypose_calls][1:]
     report = {
         "task": task_name, "episodes": episodes, "seed": seed, "steps": steps, "obs": obs_mode,
         "stage_names": list(spec.stage_names),
@@ -183,6 +190,8 @@ def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfi
         "stage_success": cond, "stage_success_cumulative": cum, "overall_success": overall,
         "max_reward_per_episode": max_rewards,
         "latency_ms": _stats(lat),
+        "latency_ms_by_call": {"with_keypose": _stats([x for x, k in zip(lat, with_kp) if k]),
+                               "without_keypose": _stats([x for x, k in zip(lat, with_kp) if not k])},
         "chunks_per_episode": float(np.mean([len(r.latencies_ms) for r in rollouts])),
         "latency_ms_per_step": float(np.mean([sum(r.latencies_ms) / max(1, len(r.rewards)) for r in rollouts])),
         "duration_s": {"mean": float(np.mean([r.duration_s for r in rollouts]))},
@@ -215,9 +224,11 @@ def json_report(report: dict, policy, checkpoint: str) -> dict:
 
 
 def _stats(x: list[float]) -> dict:
+    """``{"n", "mean", "p50", "p95", "max"}`` of latencies in ms (None values when there are none)."""
     if not x:
-        return {"mean": None, "p50": None, "p95": None}
-    return {"mean": float(np.mean(x)), "p50": float(statistics.median(x)), "p95": float(np.percentile(x, 95))}
+        return {"n": 0, "mean": None, "p50": None, "p95": None, "max": None}
+    return {"n": len(x), "mean": float(np.mean(x)), "p50": float(statistics.median(x)),
+            "p95": float(np.percentile(x, 95)), "max": float(np.max(x))}
 
 
 def demo_seeds_of(checkpoint_meta: dict) -> set[int]:
@@ -294,9 +305,20 @@ def summary_lines(report: dict) -> list[str]:
     rates = ", ".join(f"{n} {100 * report['stage_success'][n]:.0f}%" if report["stage_success"][n] is not None
                       else f"{n} -" for n in names)
     lat = report["latency_ms"]
-    ms = "-" if lat["mean"] is None else f"mean {lat['mean']:.2f} ms, p95 {lat['p95']:.2f} ms"
+    ms = "-" if lat["mean"] is None else (f"p50 {lat['p50']:.2f} ms, p95 {lat['p95']:.2f} ms, max {lat['max']:.2f} ms, "
+                                          f"mean {lat['mean']:.2f} ms")
+    kp = (report.get("latency_ms_by_call") or {}).get("with_keypose") or {}
+    if kp.get("n"):
+        ms += f" (the {kp['n']} calls that also predicted a keypose: p50 {kp['p50']:.2f} ms, max {kp['max']:.2f} ms)"
     overall = f"overall {100 * report['overall_success']:.0f}% of {report['episodes']}"
     lines = [f"{report['policy']} on {report['task']}: {rates}; {overall}", f"latency per chunk: {ms}"]
+    if "realtime" in report:
+        rt = report["realtime"]
+        lines.append(f"real time ({'measured' if rt['latency_ms'] == 'measured' else str(rt['latency_ms']) + ' ms'} "
+                     f"latency, lead {rt['lead']}): delay mean {rt['delay_steps']['mean']:.2f} / max "
+                     f"{rt['delay_steps']['max']} steps, {rt['idle_steps_per_episode']:.1f} idle steps and "
+                     f"{rt['dropped_actions_per_episode']:.1f} dropped actions per episode, "
+                     f"episode {report['duration_s']['mean']:.1f} s of wall time")
     if "modes" in report:
         h, won = report["modes"]["histogram"], report["modes"]["success_by_mode"]
         lines.append("grasp order (bikc_lite/modes.py): " + ", ".join(f"{m} {h[m]} ({won[m]} successful)" for m in h))

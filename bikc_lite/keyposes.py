@@ -236,8 +236,9 @@ def contact_mode_keyposes(position: np.ndarray, command: np.ndarray | None = Non
     otherwise. Returns ``{"open_onset": steps, "close_end": steps}`` (sorted int arrays):
 
     - open_onset: the first step of each opening (the gripper begins to open); with a
-      ``command``, only while the command is at/above ``closed_command`` (fingers pushed
-      apart by a held object while commanded closed do not open);
+      ``command``, not while the command stays below ``closed_command`` without rising
+      within ``window`` steps (fingers pushed apart by a held object while commanded
+      closed do not open);
     - close_end: the first step, after a closing began, at which the gripper is still
       again and (when ``command`` is given) the command is below ``closed_command``
       (the gripper finishes closing). If the command never gets there before the next
@@ -257,8 +258,9 @@ def contact_mode_keyposes(position: np.ndarray, command: np.ndarray | None = Non
     state, stood_still = "still", None
     for t in range(len(r)):
         up, down = r[t] > rate_threshold, r[t] < -rate_threshold
-        if up and command is not None and command[t] < closed_command:
-            # NOTE(bikc): fingers pushed apart while the command says closed (a held box squeezing them open, ~0.2/s) are not an opening; the official code reads the position rate alone.
+        if up and command is not None and command[t] < closed_command and \
+                command[min(t + window, len(r) - 1)] <= command[t]:
+            # NOTE(bikc): fingers pushed apart while the command stays closed (a held box squeezing them open, ~0.2/s) are not an opening; the official code reads the position rate alone.
             up = False
         if state == "still":
             if up:

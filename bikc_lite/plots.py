@@ -258,3 +258,53 @@ def plot_merge_timeline(result: KeyposeResult, min_gap: int | None = None, *, ti
     ax.set_title(title or "bimanual keypose merging", fontsize=10, loc="right")
     fig.tight_layout()
     return fig
+
+
+def plot_realtime_timeline(tl: dict, chunk_len: int, title: str = "", ax=None):
+    """The chunks of a real-time rollout against control steps (:func:`bikc_lite.realtime.timeline`).
+
+    One row per request k: a grey bar from the request to the chunk's arrival (inference; the
+    world moves on meanwhile), red crosses on the first d actions of the chunk (they were meant
+    for steps that have passed and are dropped), filled cells on the actions that ran, and
+    hollow cells on the chunk's actions that a newer chunk replaced. The bottom row marks idle
+    steps (nothing left to execute: the arm holds still). Returns the figure.
+    """
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
+
+    req, ex = tl["requests"], tl["executed"]
+    if ax is None:
+        fig, ax = plt.subplots(figsize=(11, 0.45 * len(req) + 1.4))
+    else:
+        fig = ax.figure
+    ran = {(e[0], e[1]) for e in ex if e is not None}
+    colors = plt.get_cmap("tab10")
+    steps = len(ex)
+    for k, (t0, t1) in enumerate(req):
+        y = len(req) - k
+        if t1 > t0:
+            ax.add_patch(Rectangle((t0, y - 0.35), t1 - t0, 0.7, color="0.8", hatch="///", lw=0))
+        for i in range(chunk_len):
+            t = t0 + i
+            if t >= steps:
+                break
+            if t < t1:
+                ax.plot(t + 0.5, y, "x", color="tab:red", ms=5)
+            elif (k, i) in ran:
+                ax.add_patch(Rectangle((t + 0.08, y - 0.3), 0.84, 0.6, color=colors(k % 10)))
+            else:
+                ax.add_patch(Rectangle((t + 0.08, y - 0.3), 0.84, 0.6, fill=False, ec=colors(k % 10), lw=0.6))
+        ax.text(-0.6, y, f"chunk {k}", ha="right", va="center", fontsize=8)
+    for t, e in enumerate(ex):
+        if e is None:
+            ax.add_patch(Rectangle((t + 0.08, -0.3), 0.84, 0.6, color="tab:red", alpha=0.6))
+    ax.text(-0.6, 0, "idle", ha="right", va="center", fontsize=8)
+    ax.set_xlim(-0.5, steps + 0.5)
+    ax.set_ylim(-0.8, len(req) + 0.8)
+    ax.set_yticks([])
+    ax.set_xlabel("control step (20 ms each)")
+    d = [b - a for a, b in req]
+    ax.set_title(title or f"delays {sorted(set(d))} steps: {sum(tl['dropped'])} actions dropped, "
+                          f"{tl['idle_steps']} idle steps in {steps}", fontsize=10)
+    fig.tight_layout()
+    return fig

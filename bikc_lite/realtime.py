@@ -15,6 +15,9 @@ inference, so a slow policy loses nothing. :class:`RealTimePolicy` wraps a
 - the next chunk is requested ``H_a - lead`` steps after the previous request (``lead`` = 0
   and zero latency give exactly the paused schedule), never while one is still being computed.
 
+:func:`timeline` replays the same bookkeeping for given delays (no policy), for pictures and
+exercises.
+
 The latency is the measured wall time of each inference call, or a fixed model (e.g. the
 paper's GPU latencies: BiKC 26 ms, CP 23 ms, DP 114 ms, ACT 26 ms), so that machines of
 different speed give comparable results.
@@ -105,3 +108,51 @@ class RealTimePolicy:
     def episode_stats(self) -> dict:
         """``{"delays": [d per request], "idle_steps", "dropped_actions"}`` of the episode so far."""
         return {"delays": list(self.delays), "idle_steps": self.idle_steps, "dropped_actions": self.dropped}
+
+
+def timeline(delays, period: int, chunk_len: int, steps: int) -> dict:
+    """The bookkeeping of :class:`RealTimePolicy` without a policy: what runs at each control step.
+
+    delays: the delay ``d`` (control steps) of each request in order, an int for all of them, or
+    a sequence (its last value repeats when there are more requests); period: steps between
+    requests (``H_a - lead``); chunk_len: ``H``, actions per chunk; steps: episode length.
+    Same rules as the class: request k is made at ``t_k`` from the observation of ``t_k``, arrives
+    at ``t_k + d_k`` (at once when ``d_k`` = 0), and from then on step t executes its action
+    ``t - t_k`` while that index is ``< H``; the next request comes ``period`` steps after the
+    previous one but never while one is in flight; with nothing to execute the robot holds its
+    last action (idle).
+
+    Returns ``{"executed": [(k, i) or None per step], "requests": [(t_k, t_k + d_k)],
+    "dropped": [actions of each chunk never executed because they were in the past on arrival],
+    "idle_steps": int}``.
+    """
+    if isinstance(delays, (int, np.integer)):
+        delays = [int(delays)]
+    delays = [int(d) for d in delays]
+    if not delays or min(delays) < 0:
+        raise ValueError(f"delays must be control steps >= 0, got {delays!r}")
+    if period < 1 or chunk_len < 1 or steps < 0:
+        raise ValueError(f"need period >= 1, chunk_len >= 1 and steps >= 0, got {period}, {chunk_len}, {steps}")
+    executed, requests, dropped = [], [], []
+    current = None  # (k, t_k) of the chunk being executed
+    pending = None  # (k, t_k, arrival)
+    next_request, idle = 0, 0
+    for t in range(steps):
+        if pending is not None and t >= pending[2]:
+            current, pending = (pending[0], pending[1]), None
+        if pending is None and t >= next_request:
+            k = len(requests)
+            d = delays[min(k, len(delays) - 1)]
+            requests.append((t, t + d))
+            dropped.append(min(d, chunk_len))
+            next_request = t + period
+            if d == 0:
+                current = (k, t)
+            else:
+                pending = (k, t, t + d)
+        if current is not None and t - current[1] < chunk_len:
+            executed.append((current[0], t - current[1]))
+        else:
+            executed.append(None)
+            idle += 1
+    return {"executed": executed, "requests": requests, "dropped": dropped, "idle_steps": idle}

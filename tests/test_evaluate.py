@@ -92,7 +92,15 @@ def test_eval_command_schema(smoke_checkpoint, tmp_path):
                 "duration_s", "mujoco_version", "torch_version", "device"):
         assert key in r, key
     assert r["policy"] == "bikc" and r["episodes"] == 2 and len(r["max_reward_per_episode"]) == 2
-    assert set(r["latency_ms"]) == {"mean", "p50", "p95"} and r["latency_ms"]["mean"] > 0
+    lat = r["latency_ms"]
+    assert set(lat) == {"n", "mean", "p50", "p95", "max"} and lat["mean"] > 0
+    assert lat["p50"] <= lat["p95"] <= lat["max"]
+    # every call after the warm-up is counted once, either with or without a keypose prediction
+    by = r["latency_ms_by_call"]
+    calls = 2 * 24 // get_preset("smoke").policy.action_horizon
+    assert lat["n"] == by["with_keypose"]["n"] + by["without_keypose"]["n"] == calls - 1
+    # BiKC predicts a keypose at each episode's first call (the first, a warm-up, is left out) and at each switch
+    assert by["with_keypose"]["n"] >= 1
     assert set(r["stage_success"]) == set(STAGE_NAMES["transfer_cube"])
     assert r["chunks_per_episode"] == 24 / get_preset("smoke").policy.action_horizon
 

@@ -102,3 +102,70 @@ def test_eval_realtime_reports_delays(tmp_path, capsys):
     assert cli(["eval", "--task", "transfer_cube", "--checkpoint", str(tmp_path / "cp"), "--episodes", "1",
                 "--json", str(js), "--overwrite", "--lead", "2"]) == 2
     assert "--realtime" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("latency_ms,lead", [(0.0, 0), (30.0, 0), (50.0, 0), (100.0, 3), (170.0, 0), (250.0, 2)])
+def test_timeline_replays_the_policy_bookkeeping(latency_ms, lead):
+    """realtime.timeline (no policy) executes the same (chunk, index) at every step as RealTimePolicy."""
+    from bikc_lite.realtime import timeline
+
+    steps = 45
+    out, rt = _run(latency_ms, lead, steps)
+    horizon = get_preset("smoke").policy.horizon
+    tl = timeline(delay_steps(latency_ms), rt.period, horizon, steps)
+    # the numbered stand-in encodes chunk n, index i as 100 n + i; 'hold' before the first chunk arrives
+    want = [HOLD if e is None else 100 * e[0] + e[1] for e in tl["executed"]]
+    first = next(i for i, e in enumerate(tl["executed"]) if e is not None)
+    assert out[:first] == want[:first] == [HOLD] * first
+    # after that, an idle step repeats the last executed action, which the stand-in shows as that number
+    last = None
+    for o, e in zip(out[first:], tl["executed"][first:]):
+        last = 100 * e[0] + e[1] if e is not None else last
+        assert o == last
+    assert tl["idle_steps"] == rt.idle_steps and sum(tl["dropped"]) == rt.dropped
+    assert [d for _, d in [(a, b - a) for a, b in tl["requests"]]] == rt.delays
+
+
+def test_timeline_by_hand():
+    from bikc_lite.realtime import timeline
+
+    tl = timeline([0, 3], period=4, chunk_len=6, steps=10)
+    # request 0 at 0 (d = 0): indices 0..3; request 1 at 4 arrives at 7: chunk 0 goes on (4, 5, then it has
+    # only 6 actions, so step 6 is idle); from 7 chunk 1 from index 3; request 2 at 8 (d = 3) arrives at 11
+    assert tl["executed"] == [(0, 0), (0, 1), (0, 2), (0, 3), (0, 4), (0, 5), None, (1, 3), (1, 4), (1, 5)]
+    assert tl["requests"] == [(0, 0), (4, 7), (8, 11)] and tl["idle_steps"] == 1 and tl["dropped"] == [0, 3, 3]
+    with pytest.raises(ValueError, match="delays"):
+        timeline([-1], 4, 6, 10)
+
+
+def _from_arrival(delays, period, chunk_len, steps):
+    """A common mistake: the new chunk starts at its index 0 on arrival (nothing is dropped)."""
+    from bikc_lite.realtime import timeline
+
+    tl = timeline(list(delays), period, chunk_len, steps)
+    arrival = {k: b for k, (a, b) in enumerate(tl["requests"])}
+    out = []
+    for t, e in enumerate(tl["executed"]):
+        out.append(None if e is None else (e[0], t - arrival[e[0]]))
+    return out
+
+
+def _no_wait(delays, period, chunk_len, steps):
+    """Another: requests every `period` steps even while one is in flight (and the newest arrival wins)."""
+    out, cur = [], None
+    reqs = [(t, t + delays[min(k, len(delays) - 1)]) for k, t in enumerate(range(0, steps, period))]
+    for t in range(steps):
+        arrived = [k for k, (a, b) in enumerate(reqs) if b <= t]
+        if arrived:
+            cur = arrived[-1]
+        out.append(None if cur is None or t - reqs[cur][0] >= chunk_len else (cur, t - reqs[cur][0]))
+    return out
+
+
+@pytest.mark.parametrize("broken", [_from_arrival, _no_wait])
+def test_realtime_schedule_checker_contract(broken, capsys):
+    from checker_contract import assert_checker_contract
+
+    from bikc_lite import checks
+
+    assert_checker_contract(checks.check_realtime_schedule, checks.reference_realtime_schedule, broken, capsys)

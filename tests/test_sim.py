@@ -11,6 +11,9 @@ import pytest
 from bikc_lite import sim
 from bikc_lite.sim import scripted
 
+ACT_TASKS = ("transfer_cube", "insertion")
+"""The tasks gym-aloha also implements (the peer the comparisons below run against)."""
+
 
 @pytest.fixture(scope="module")
 def demos():
@@ -115,7 +118,7 @@ def _gym_task(name):
     return gsim.TransferCubeTask() if name == "transfer_cube" else gsim.InsertionTask()
 
 
-@pytest.mark.parametrize("name", sim.TASKS)
+@pytest.mark.parametrize("name", ACT_TASKS)
 def test_reward_equals_gym_aloha_on_same_states(name, demos):
     """For the same physics states, our staged reward equals gym-aloha's task classes' reward.
 
@@ -151,7 +154,7 @@ def test_reward_equals_gym_aloha_on_same_states(name, demos):
     assert seen == {0, 1, 2, 3, 4}, f"the states should cover every reward level, got {sorted(seen)}"
 
 
-@pytest.mark.parametrize("name", sim.TASKS)
+@pytest.mark.parametrize("name", ACT_TASKS)
 def test_joint_task_matches_gym_aloha_dynamics(name, demos):
     """Replaying the same actions through gym-aloha's task on dm_control gives the same qpos and rewards."""
     from gym_aloha.tasks import sim as gsim

@@ -107,6 +107,8 @@ class Policy:
         self.target_keypose: np.ndarray | None = None
         self.keypose_events: list[KeyposeEvent] = []
         self.latencies_ms: list[float] = []
+        self.keypose_calls: list[bool] = []
+        """Per entry of ``latencies_ms``: whether that call also ran the keypose predictor."""
         self._rng = torch.Generator().manual_seed(self.seed if seed is None else seed)
 
     def _tensor_obs(self, raw: dict) -> dict:
@@ -144,6 +146,7 @@ class Policy:
         becomes the last keypose and the predictor gives the next one.
         """
         t0 = time.perf_counter()
+        n_events = len(self.keypose_events)
         if obs is not None:
             self.observe(obs)
         if not self._history:
@@ -173,6 +176,7 @@ class Policy:
         actions = smooth_chunk(self.normalizer.unnormalize("action", chunk.cpu().double().numpy()),
                                self.action_smoothing)
         self.latencies_ms.append((time.perf_counter() - t0) * 1000)
+        self.keypose_calls.append(len(self.keypose_events) > n_events)
         return actions
 
     def _predict_target(self, cur: dict, deviation: float) -> None:
