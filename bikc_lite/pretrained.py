@@ -193,6 +193,25 @@ def half_precision_copy(src: Path, dst: Path) -> None:
         torch.save(half, tmp)
 
 
+def int8_copy(src: Path, dst: Path) -> None:
+    """Write the weights of ``src`` (a ``policy.pt``) to ``dst`` with the weight matrices and kernels in
+    int8, one scale per output channel (:func:`bikc_lite.policies.policy.quantize_state`), and the
+    rest in float16: about a quarter of the float32 size. Loading dequantizes them."""
+    import torch
+
+    from .policies.policy import quantize_state
+    from .utils import atomic_path
+
+    state = torch.load(src, map_location="cpu", weights_only=True)
+    with atomic_path(dst) as tmp:
+        torch.save(quantize_state(state), tmp)
+
+
+STORAGE = {"float32": "float32, as trained", "float16": "float16 (trained in float32)",
+           "int8": "int8 per output channel, float16 biases (trained in float32)"}
+"""How ``add`` can store the weights, and the manifest's description of each."""
+
+
 def train_command(report: dict, steps_flag: bool) -> list[str]:
     """The ``train`` argv that reproduces a run from its ``train.json`` (demos and out as placeholders)."""
     cmd = ["train", "--preset", report["preset"], "--task", report["task"], "--policy", report["policy"],
@@ -206,7 +225,7 @@ def train_command(report: dict, steps_flag: bool) -> list[str]:
 
 def add(run: Path, *, machine: str, commit: str | None = None, note: str | None = None, root: Path | None = None,
         episodes: int = 50, seed: int = 1000, second_seed: int | None = 5000, half: bool = False,
-        progress: bool = False) -> dict:
+        storage: str | None = None, progress: bool = False) -> dict:
     """Ship the trained run in ``run`` as ``data/pretrained/<task>/<policy>`` (replacing what was there).
 
     Copies ``policy.json`` and ``train.json`` and the weights (in half precision with ``half``:
@@ -214,12 +233,16 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
     measured on the lesson's Transfer BiKC, 42 instead of 45 successes of 50), evaluates
     the shipped copy on ``episodes`` seeds from ``seed`` (and from ``second_seed``) with its
     preset's evaluation settings, and writes the entry into the manifest. Returns the entry.
+    ``storage`` ('float32', 'float16', 'int8'; default float16 with ``half``, else float32)
+    chooses how the weights are stored (:data:`STORAGE`); the evaluation is always of the stored copy.
     """
     from .config import get_preset, preset_from_dict
     from .evaluate import evaluate_policy, json_report, rollout_steps
     from .policies import load_policy, read_checkpoint_meta
 
     run, root = Path(run), Path(root or ROOT)
+    storage = storage or ("float16" if half else "float32")
+    check_choice("storage", storage, tuple(STORAGE))
     meta = read_checkpoint_meta(run)
     report_path = run / "train.json"
     if not report_path.is_file():
@@ -240,8 +263,10 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
     for p in folder.iterdir():  # in place: the folder holds exactly the new files afterwards
         if p.name not in FILES:
             raise FileExistsError(f"{p} is not a file of a shipped policy; move it away before replacing {folder}")
-    if half:
+    if storage == "float16":
         half_precision_copy(run / "policy.pt", folder / "policy.pt")
+    elif storage == "int8":
+        int8_copy(run / "policy.pt", folder / "policy.pt")
     else:
         shutil.copyfile(run / "policy.pt", folder / "policy.pt")
     # The shipped copy is evaluated, and loads, with the evaluation settings of its preset as
@@ -273,7 +298,7 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
         "steps": {"generator": rep["generator"]["steps"],
                   "predictor": rep.get("predictor", {}).get("steps") if rep.get("predictor") else None},
         "train_seconds": rep["wall_seconds"], "machine": machine, "versions": rep.get("versions"),
-        "weights": "float16 (trained in float32)" if half else "float32, as trained",
+        "weights": STORAGE[storage],
         "eval_settings": {k: eval_settings[k] for k in ("keypose_threshold", "action_smoothing")},
         "results": {"seed": seed, "episodes": episodes, "overall_success": first["overall_success"],
                     "stage_names": list(spec.stage_names), "stage_success": first["stage_success"],
@@ -362,6 +387,9 @@ def add_arguments(p) -> None:
     a.add_argument("--machine", required=True, help="what it was trained on, e.g. '2-core CPU, 1 thread, beside one other job'")
     a.add_argument("--commit", default=None, help="the commit it was trained at (default: train.json's)")
     a.add_argument("--half", action="store_true", help="store the weights in float16 (half the size; the evaluation is of that copy)")
+    a.add_argument("--storage", default=None, choices=tuple(STORAGE),
+                   help="how to store the weights: float32, float16 (= --half) or int8 per output channel "
+                        "(a quarter of the size); the evaluation is of the stored copy")
     a.add_argument("--note", default=None, help="one line stored with the entry (e.g. why it is an interim policy)")
     a.add_argument("--no-progress", action="store_true")
 
@@ -384,7 +412,7 @@ def main(args) -> int:
         task_spec(args.task)
         return reproduce(args.task, args.policy, Path(args.out), demos=args.demos, order=args.order)
     e = add(Path(args.run), machine=args.machine, commit=args.commit, note=args.note, half=args.half,
-            progress=not args.no_progress)
+            storage=args.storage, progress=not args.no_progress)
     print(f"shipped {_name(_key(e))}: overall {100 * e['results']['overall_success']:.0f}% on seeds "
           f"{e['results']['seed']}..{e['results']['seed'] + e['results']['episodes'] - 1}")
     return 0

@@ -15,6 +15,11 @@ inference, so a slow policy loses nothing. :class:`RealTimePolicy` wraps a
 - the next chunk is requested ``H_a - lead`` steps after the previous request (``lead`` = 0
   and zero latency give exactly the paused schedule), never while one is still being computed.
 
+ACT with temporal ensembling asks for a chunk at every step. In real time it asks whenever no
+request is in flight (every step when d = 0, every d steps otherwise); each chunk joins the
+ensemble when it arrives, and the action of step t is ACT's weighted mean over every arrived chunk
+that covers t (w_i = exp(-m i), i = 0 the oldest). With d = 0 this is exactly the paused ACT.
+
 :func:`timeline` replays the same bookkeeping for given delays (no policy), for pictures and
 exercises.
 
@@ -51,11 +56,11 @@ class RealTimePolicy:
     """
 
     def __init__(self, policy, *, latency_ms: float | None = None, lead: int = 0, dt: float = DT):
-        if getattr(policy, "ensembling", False):
-            raise ValueError("real-time evaluation runs each chunk open-loop; turn ACT's temporal ensembling off "
-                             "(eval --no-ensemble)")
-        period = policy.steps_per_chunk
-        if not (isinstance(lead, int) and 0 <= lead < period):
+        self.ensembling = bool(getattr(policy, "ensembling", False))
+        period = 1 if self.ensembling else policy.steps_per_chunk
+        if self.ensembling and lead != 0:
+            raise ValueError("with temporal ensembling a chunk is requested at every step already; lead must be 0")
+        if not (isinstance(lead, int) and 0 <= lead < period) and not self.ensembling:
             raise ValueError(f"lead must be an integer in 0..{period - 1} (steps before the {period}-step cadence), got {lead!r}")
         if latency_ms is not None:
             delay_steps(latency_ms, dt)  # checks the value
@@ -74,6 +79,7 @@ class RealTimePolicy:
         self._pending: tuple[int, int, np.ndarray] | None = None  # (arrival step, request step, chunk)
         self._next_request = 0
         self._last: np.ndarray | None = None
+        self._ensemble: list[tuple[int, np.ndarray]] = []  # (request step, chunk) of every arrived chunk (ACT)
         self.delays: list[int] = []
         self.idle_steps = 0
         self.dropped = 0
@@ -84,6 +90,7 @@ class RealTimePolicy:
         self.policy.observe(obs)
         if self._pending is not None and t >= self._pending[0]:
             _, self._t_chunk, self._chunk = self._pending
+            self._ensemble.append((self._t_chunk, self._chunk))
             self._pending = None
         if self._pending is None and t >= self._next_request:
             chunk = self.policy.predict_action_chunk()
@@ -94,9 +101,20 @@ class RealTimePolicy:
             self._next_request = t + self.period
             if d == 0:
                 self._chunk, self._t_chunk = chunk, t
+                self._ensemble.append((t, chunk))
             else:
                 self._pending = (t + d, t, chunk)
-        if self._chunk is not None and t - self._t_chunk < len(self._chunk):
+        if self.ensembling:
+            self._ensemble = [(s, c) for s, c in self._ensemble if t - s < len(c)]
+            if self._ensemble:
+                from .policies.act import ensemble_actions
+
+                preds = np.stack([c[t - s] for s, c in self._ensemble])
+                action = ensemble_actions(preds, self.policy.preset.eval.ensemble_m)
+            else:
+                self.idle_steps += 1
+                action = self._last if self._last is not None else np.asarray(obs["qpos"], dtype=np.float64)
+        elif self._chunk is not None and t - self._t_chunk < len(self._chunk):
             action = self._chunk[t - self._t_chunk]
         else:  # nothing to execute yet, or the chunk ran out: hold
             self.idle_steps += 1

@@ -65,6 +65,30 @@ def test_half_precision_copy_rounds_each_weight_and_loads_into_float32(tmp_path)
     assert lin.weight.dtype == torch.float32
 
 
+def test_int8_quantization_against_the_closed_form():
+    """q = round(w / s_c), s_c = max|w_c| / 127 per output channel; |q s_c - w| <= s_c / 2; zero channels stay zero."""
+    from bikc_lite.policies.policy import dequantize_state, quantize_state, quantize_tensor
+
+    g = torch.Generator().manual_seed(3)
+    w = torch.randn(6, 8, 8, generator=g) * torch.tensor([0.01, 1, 10, 100, 0.5, 0.0]).view(6, 1, 1)
+    q, s = quantize_tensor(w)
+    assert q.dtype == torch.int8 and s.shape == (6,)
+    brute = torch.stack([w[c].abs().max() / 127 for c in range(6)])
+    brute[5] = 1.0  # an all-zero channel gets scale 1 (nothing to divide by)
+    assert torch.allclose(s, brute)
+    assert int(q.abs().max()) == 127 and torch.all(q[5] == 0)
+    err = (q.float() * s.view(6, 1, 1) - w).abs()
+    assert torch.all(err <= s.view(6, 1, 1) / 2 * (1 + 1e-5))
+    state = {"generator": {"conv": w, "bias": torch.randn(6, generator=g), "steps": torch.tensor(7)}, "predictor": None}
+    packed = quantize_state(state)
+    assert packed["generator"]["conv"].dtype == torch.int8 and packed["generator"]["bias"].dtype == torch.float16
+    assert packed["generator"]["steps"].dtype == torch.int64 and packed["predictor"] is None
+    back = dequantize_state(packed)
+    assert set(back) == {"generator", "predictor"} and back["generator"]["conv"].dtype == torch.float32
+    assert torch.allclose(back["generator"]["conv"], q.float() * s.view(6, 1, 1))
+    assert dequantize_state(state) is state  # a float checkpoint passes through
+
+
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory):
     base = tmp_path_factory.mktemp("ship")
@@ -93,6 +117,16 @@ def test_add_then_verify_and_each_kind_of_damage_is_found(smoke_run, tmp_path):
     assert any("policy.pt has changed" in p for p in pretrained.verify(root))
     pretrained.add(smoke_run / "run", machine="test", root=root, episodes=2, second_seed=None)  # replaced in place
     assert pretrained.verify(root) == [] and len(pretrained.read_manifest(root)["policies"]) == 1
+    e8 = pretrained.add(smoke_run / "run", machine="test", root=root, episodes=2, second_seed=None, storage="int8")
+    assert e8["weights"].startswith("int8") and pretrained.verify(root) == []
+    ship8 = load_policy(root / "transfer_cube" / "cp")
+    for (name, a), b in zip(ship8.generator.named_parameters(), orig.generator.parameters()):
+        b = b.detach()
+        if b.dim() >= 2 and b.numel() >= 256:  # a weight matrix or kernel: within half a quantization step
+            step = b.abs().reshape(b.shape[0], -1).amax(1) / 127
+            assert torch.all((a - b).abs() <= step.view((-1,) + (1,) * (b.dim() - 1)) / 2 + 1e-6), name
+        else:
+            assert torch.equal(a, b.to(torch.float16).float()), name
     m = pretrained.read_manifest(root)
     m["policies"][0]["results"]["overall_success"] = 0.99
     pretrained.manifest_path(root).write_text(json.dumps(m))

@@ -169,3 +169,40 @@ def test_realtime_schedule_checker_contract(broken, capsys):
     from bikc_lite import checks
 
     assert_checker_contract(checks.check_realtime_schedule, checks.reference_realtime_schedule, broken, capsys)
+
+
+def _ensembling_policy():
+    pol = _policy()
+    pol.generator.open_loop_steps = pol.preset.policy.horizon  # an ACT-like generator: ensembling applies
+    pol.temporal_ensemble = True
+    assert pol.ensembling
+    return pol
+
+
+def test_ensembling_in_real_time_with_zero_delay_is_the_paused_ensemble():
+    paused, rt = _ensembling_policy(), RealTimePolicy(_ensembling_policy(), latency_ms=0.0)
+    obs = make_task("transfer_cube").reset(5)
+    paused.reset(5)
+    rt.reset(5)
+    for _ in range(30):
+        np.testing.assert_allclose(rt.select_action(obs), paused.select_action(obs), atol=1e-9)
+    assert rt.delays == [0] * 30 and rt.idle_steps == 0
+
+
+def test_ensembling_with_a_delay_averages_only_the_arrived_chunks():
+    """d = 2: requests at 0, 2, 4, ...; chunk n (value 100 n + i at index i) arrives at 2 n + 2."""
+    from bikc_lite.policies.act import ensemble_actions
+
+    rt = RealTimePolicy(_ensembling_policy(), latency_ms=40.0)
+    obs = make_task("transfer_cube").reset(5)
+    q0 = np.asarray(obs["qpos"])
+    m = rt.policy.preset.eval.ensemble_m
+    got = [rt.select_action(obs)[0] for _ in range(8)]
+    np.testing.assert_allclose(got[0], q0[0]) and np.testing.assert_allclose(got[1], q0[0])  # nothing has arrived
+    for t in range(2, 8):
+        arrived = [n for n in range(t) if 2 * n + 2 <= t]  # chunk n was requested at 2 n
+        preds = np.array([[(100 * n + (t - 2 * n)) / 1000] for n in arrived])
+        assert got[t] == pytest.approx(float(ensemble_actions(preds, m)[0]), abs=1e-6), t  # float32 chunks
+    assert rt.delays == [2, 2, 2, 2] and rt.idle_steps == 2
+    with pytest.raises(ValueError, match="lead must be 0"):
+        RealTimePolicy(_ensembling_policy(), latency_ms=0.0, lead=1)

@@ -305,7 +305,7 @@ def load_policy(folder, *, task: str | None = None, obs_mode: str | None = None,
     preset = preset_from_dict(meta["preset"])
     policy = build_policy(meta["kind"], meta["task"], meta["obs"], Normalizer.from_state_dict(meta["normalizer"]),
                           preset, device or default_device())
-    state = torch.load(folder / "policy.pt", map_location=policy.device, weights_only=True)
+    state = dequantize_state(torch.load(folder / "policy.pt", map_location=policy.device, weights_only=True))
     policy.generator.load_state_dict(state["generator"])
     if policy.predictor is not None:
         policy.predictor.load_state_dict(state["predictor"])
@@ -314,3 +314,59 @@ def load_policy(folder, *, task: str | None = None, obs_mode: str | None = None,
     if policy.predictor is not None:
         policy.predictor.eval()
     return policy
+
+
+INT8_SCALES = "int8_scales"
+"""Key of a ``policy.pt`` stored with int8 weights (:func:`quantize_state`): {part: {name: scales}}."""
+
+
+def quantize_tensor(w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Symmetric int8 quantization per output channel (dim 0) of a float tensor ``(C, ...)``.
+
+    s_c = max |w_c| / 127 (1 where a channel is all zero), q = round(w / s_c) in [-127, 127];
+    ``q * s_c`` is within s_c / 2 of w everywhere. Returns ``(q int8, s (C,) float32)``.
+    """
+    w = w.detach().float()
+    amax = w.abs().reshape(w.shape[0], -1).amax(dim=1)
+    scale = torch.where(amax > 0, amax / 127.0, torch.ones_like(amax))
+    shape = (-1,) + (1,) * (w.dim() - 1)
+    q = torch.round(w / scale.view(shape)).clamp(-127, 127).to(torch.int8)
+    return q, scale
+
+
+def quantize_state(state: dict, min_numel: int = 256) -> dict:
+    """A ``policy.pt`` state ({part: state_dict}) with every float tensor of at least 2 dims and
+    ``min_numel`` entries stored as int8 per output channel (:func:`quantize_tensor`) and the
+    other float tensors (biases, norms, small tables) as float16. :func:`dequantize_state` undoes it."""
+    out, scales = {}, {}
+    for part, sd in state.items():
+        if sd is None:
+            out[part] = None
+            continue
+        out[part], scales[part] = {}, {}
+        for k, v in sd.items():
+            if v.is_floating_point() and v.dim() >= 2 and v.numel() >= min_numel:
+                out[part][k], scales[part][k] = quantize_tensor(v)
+            else:
+                out[part][k] = v.half() if v.is_floating_point() else v
+    out[INT8_SCALES] = scales
+    return out
+
+
+def dequantize_state(state: dict) -> dict:
+    """Float tensors back from :func:`quantize_state` (a state without int8 weights is returned as is)."""
+    scales = state.get(INT8_SCALES)
+    if scales is None:
+        return state
+    out = {}
+    for part, sd in state.items():
+        if part == INT8_SCALES:
+            continue
+        if sd is None:
+            out[part] = None
+            continue
+        out[part] = {}
+        for k, v in sd.items():
+            s = scales.get(part, {}).get(k)
+            out[part][k] = v if s is None else v.float() * s.view((-1,) + (1,) * (v.dim() - 1))
+    return out
