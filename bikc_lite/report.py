@@ -36,6 +36,13 @@ PAPER_TABLE1 = {
 """Paper Table 1, success (%) of each sub-stage (Transfer: To grasp, Lifting, Transferring;
 Insertion: To grasp, To contact, To insert), averaged over 3 training seeds x 50 rollouts."""
 
+PAPER_TABLE2_CONVEYOR = {"ACT": {"Put": 95, "Pick": 0, "overall": 0.0, "latency_ms": 27.4, "duration_s": 29.3},
+                         "DP": {"Put": 100, "Pick": 10, "overall": 10.0, "latency_ms": 115.6, "duration_s": 25.5},
+                         "CP": {"Put": 100, "Pick": 100, "overall": 100.0, "latency_ms": 23.3, "duration_s": 18.4},
+                         "BiKC": {"Put": 100, "Pick": 100, "overall": 100.0, "latency_ms": 27.8, "duration_s": 19.7}}
+"""Paper Table 2, Placing and Picking on Conveyor (real robot, 20 rollouts each): success (%) of
+each sub-stage (conditional), overall, inference latency per chunk (ms) and total duration (s)."""
+
 PAPER_NAMES = {"bikc": "BiKC", "cp": "CP", "dp": "DP", "act": "ACT"}
 """Our policy kinds -> the column names of the paper's Table 1."""
 
