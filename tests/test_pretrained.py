@@ -79,9 +79,14 @@ def test_int8_quantization_against_the_closed_form():
     assert int(q.abs().max()) == 127 and torch.all(q[5] == 0)
     err = (q.float() * s.view(6, 1, 1) - w).abs()
     assert torch.all(err <= s.view(6, 1, 1) / 2 * (1 + 1e-5))
-    state = {"generator": {"conv": w, "bias": torch.randn(6, generator=g), "steps": torch.tensor(7)}, "predictor": None}
+    state = {"generator": {"conv": w, "bias": torch.randn(6, generator=g), "steps": torch.tensor(7),
+                           "head.weight": w.clone(), "unet.final.1.weight": w.clone()}, "predictor": None}
     packed = quantize_state(state)
     assert packed["generator"]["conv"].dtype == torch.int8 and packed["generator"]["bias"].dtype == torch.float16
+    # the output layers stay float16 (their rounding reaches the actions undamped)
+    assert packed["generator"]["head.weight"].dtype == torch.float16
+    assert packed["generator"]["unet.final.1.weight"].dtype == torch.float16
+    assert quantize_state(state, keep=())["generator"]["head.weight"].dtype == torch.int8
     assert packed["generator"]["steps"].dtype == torch.int64 and packed["predictor"] is None
     back = dequantize_state(packed)
     assert set(back) == {"generator", "predictor"} and back["generator"]["conv"].dtype == torch.float32
@@ -117,12 +122,14 @@ def test_add_then_verify_and_each_kind_of_damage_is_found(smoke_run, tmp_path):
     assert any("policy.pt has changed" in p for p in pretrained.verify(root))
     pretrained.add(smoke_run / "run", machine="test", root=root, episodes=2, second_seed=None)  # replaced in place
     assert pretrained.verify(root) == [] and len(pretrained.read_manifest(root)["policies"]) == 1
+    from bikc_lite.policies.policy import INT8_KEEP
+
     e8 = pretrained.add(smoke_run / "run", machine="test", root=root, episodes=2, second_seed=None, storage="int8")
     assert e8["weights"].startswith("int8") and pretrained.verify(root) == []
     ship8 = load_policy(root / "transfer_cube" / "cp")
     for (name, a), b in zip(ship8.generator.named_parameters(), orig.generator.parameters()):
         b = b.detach()
-        if b.dim() >= 2 and b.numel() >= 256:  # a weight matrix or kernel: within half a quantization step
+        if b.dim() >= 2 and b.numel() >= 256 and not name.startswith(INT8_KEEP):  # int8: within half a step
             step = b.abs().reshape(b.shape[0], -1).amax(1) / 127
             assert torch.all((a - b).abs() <= step.view((-1,) + (1,) * (b.dim() - 1)) / 2 + 1e-6), name
         else:

@@ -334,10 +334,19 @@ def quantize_tensor(w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return q, scale
 
 
-def quantize_state(state: dict, min_numel: int = 256) -> dict:
+INT8_KEEP = ("unet.final", "head")
+"""Tensors (name prefixes) that int8 storage keeps in float16: the layers that write the output
+(the UNet's final block, the predictor's and ACT's heads). Their rounding reaches the actions
+undamped: on the conveyor CP, quantizing ``unet.final`` alone moved the sampled chunk by 0.006
+(normalized units, mean), five times more than any other layer, and the closed loop fell from 44%
+to 10% with every layer in int8."""
+
+
+def quantize_state(state: dict, min_numel: int = 256, keep: tuple[str, ...] = INT8_KEEP) -> dict:
     """A ``policy.pt`` state ({part: state_dict}) with every float tensor of at least 2 dims and
-    ``min_numel`` entries stored as int8 per output channel (:func:`quantize_tensor`) and the
-    other float tensors (biases, norms, small tables) as float16. :func:`dequantize_state` undoes it."""
+    ``min_numel`` entries stored as int8 per output channel (:func:`quantize_tensor`), except
+    those whose name starts with one of ``keep``, and the other float tensors (biases, norms,
+    small tables, the kept layers) as float16. :func:`dequantize_state` undoes it."""
     out, scales = {}, {}
     for part, sd in state.items():
         if sd is None:
@@ -345,7 +354,7 @@ def quantize_state(state: dict, min_numel: int = 256) -> dict:
             continue
         out[part], scales[part] = {}, {}
         for k, v in sd.items():
-            if v.is_floating_point() and v.dim() >= 2 and v.numel() >= min_numel:
+            if v.is_floating_point() and v.dim() >= 2 and v.numel() >= min_numel and not k.startswith(keep):
                 out[part][k], scales[part][k] = quantize_tensor(v)
             else:
                 out[part][k] = v.half() if v.is_floating_point() else v
