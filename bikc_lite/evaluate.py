@@ -207,6 +207,7 @@ def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfi
         delays = [d for r in rollouts for d in r.realtime["delays"]]
         report["realtime"] = {
             "latency_ms": "measured" if policy.latency_ms is None else policy.latency_ms, "lead": policy.lead,
+            "execution": "blocking" if getattr(policy, "blocking", False) else "asynchronous",
             "delay_steps": {"mean": float(np.mean(delays)) if delays else None, "max": max(delays, default=None)},
             "idle_steps_per_episode": float(np.mean([r.realtime["idle_steps"] for r in rollouts])),
             "dropped_actions_per_episode": float(np.mean([r.realtime["dropped_actions"] for r in rollouts])),
@@ -271,6 +272,9 @@ def add_arguments(p) -> None:
                    help="with --realtime: each call's measured time, the paper's GPU latency of this policy "
                         "(BiKC 26, CP 23, DP 114, ACT 26 ms), or a fixed number of ms")
     p.add_argument("--lead", type=int, default=0, help="with --realtime: request each chunk this many steps early")
+    p.add_argument("--blocking", action="store_true",
+                   help="with --realtime: a synchronous loop, the arm holds still during each inference and then "
+                        "executes the chunk from its start (default: it goes on executing while the next chunk is computed)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an existing --json file and existing videos of the same seeds")
     p.add_argument("--no-progress", action="store_true")
@@ -314,7 +318,7 @@ def summary_lines(report: dict) -> list[str]:
     lines = [f"{report['policy']} on {report['task']}: {rates}; {overall}", f"latency per chunk: {ms}"]
     if "realtime" in report:
         rt = report["realtime"]
-        lines.append(f"real time ({'measured' if rt['latency_ms'] == 'measured' else str(rt['latency_ms']) + ' ms'} "
+        lines.append(f"real time, {rt.get('execution', 'asynchronous')} ({'measured' if rt['latency_ms'] == 'measured' else str(rt['latency_ms']) + ' ms'} "
                      f"latency, lead {rt['lead']}): delay mean {rt['delay_steps']['mean']:.2f} / max "
                      f"{rt['delay_steps']['max']} steps, {rt['idle_steps_per_episode']:.1f} idle steps and "
                      f"{rt['dropped_actions_per_episode']:.1f} dropped actions per episode, "
@@ -366,9 +370,16 @@ def main(args) -> int:
                 ms = float(lat)
             except ValueError:
                 raise ValueError(f"--latency must be 'measured', 'paper' or a number of ms, got {lat!r}") from None
-        policy = RealTimePolicy(policy, latency_ms=ms, lead=args.lead)
-    elif args.latency != "measured" or args.lead:
-        raise ValueError("--latency and --lead only apply with --realtime")
+        if args.blocking:
+            from .realtime import BlockingPolicy
+
+            if args.lead:
+                raise ValueError("--lead does not apply to --blocking (the arm waits for every chunk)")
+            policy = BlockingPolicy(policy, latency_ms=ms)
+        else:
+            policy = RealTimePolicy(policy, latency_ms=ms, lead=args.lead)
+    elif args.latency != "measured" or args.lead or args.blocking:
+        raise ValueError("--latency, --lead and --blocking only apply with --realtime")
     episodes = ec.episodes if args.episodes is None else args.episodes
     seed = ec.seed if args.seed is None else args.seed
     if episodes < 1:

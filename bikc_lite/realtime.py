@@ -20,6 +20,13 @@ request is in flight (every step when d = 0, every d steps otherwise); each chun
 ensemble when it arrives, and the action of step t is ACT's weighted mean over every arrived chunk
 that covers t (w_i = exp(-m i), i = 0 the oldest). With d = 0 this is exactly the paused ACT.
 
+:class:`BlockingPolicy` is the other way a robot can meet latency: a synchronous control loop
+that stops the arm while the network runs. The world still moves; the arm holds its last action
+for the ``d`` steps of each inference and then executes the chunk from its first action, as the
+policy planned it. A policy that calls its network every step (ACT with temporal ensembling)
+then holds ``d`` steps for every step it moves; one that calls it every ``H_a`` steps holds ``d``
+steps per ``H_a``.
+
 :func:`timeline` replays the same bookkeeping for given delays (no policy), for pictures and
 exercises.
 
@@ -174,3 +181,64 @@ def timeline(delays, period: int, chunk_len: int, steps: int) -> dict:
             executed.append(None)
             idle += 1
     return {"executed": executed, "requests": requests, "dropped": dropped, "idle_steps": idle}
+
+
+class BlockingPolicy:
+    """A policy in a synchronous control loop: the arm waits while each chunk is computed.
+
+    At a step where the wrapped policy runs its network (a new chunk, or every step for ACT's
+    temporal ensembling), the call's delay ``d`` (from ``latency_ms``, or the measured time
+    when None) is spent holding the last action for ``d`` control steps; then the action the
+    policy returned is executed, and so on. Nothing is dropped: the arm executes exactly the
+    paused policy's action sequence, stretched in time by the holds, while the world (the belt)
+    moves on. ``d`` = 0 is the paused policy. Per episode, :meth:`episode_stats` gives the delays,
+    the idle (holding) steps and 0 dropped actions.
+    """
+
+    def __init__(self, policy, *, latency_ms: float | None = None, dt: float = DT):
+        if latency_ms is not None:
+            delay_steps(latency_ms, dt)
+        self.policy, self.latency_ms, self.lead, self.dt = policy, latency_ms, 0, dt
+        self.blocking = True
+        self.reset()
+
+    def __getattr__(self, name):
+        return getattr(self.policy, name)
+
+    def reset(self, seed: int | None = None) -> None:
+        self.policy.reset(seed)
+        self._pending: np.ndarray | None = None
+        self._hold = 0
+        self._last: np.ndarray | None = None
+        self.delays: list[int] = []
+        self.idle_steps = 0
+
+    def select_action(self, obs: dict) -> np.ndarray:
+        """The action for this control step: a held one while an inference runs, else the policy's next."""
+        if self._pending is not None:
+            if self._hold > 0:
+                return self._idle(obs)
+            action, self._pending = self._pending, None
+        else:
+            calls = len(self.policy.latencies_ms)
+            action = np.asarray(self.policy.select_action(obs), dtype=np.float64)
+            if len(self.policy.latencies_ms) > calls:  # the network ran for this action
+                ms = self.policy.latencies_ms[-1] if self.latency_ms is None else self.latency_ms
+                d = delay_steps(ms, self.dt)
+                self.delays.append(d)
+                if d > 0:
+                    self._pending, self._hold = action, d
+                    return self._idle(obs)
+        self._last = action
+        return action
+
+    def _idle(self, obs: dict) -> np.ndarray:
+        self._hold -= 1
+        self.idle_steps += 1
+        if self._last is None:
+            self._last = np.asarray(obs["qpos"], dtype=np.float64)
+        return self._last
+
+    def episode_stats(self) -> dict:
+        """``{"delays": [d per network call], "idle_steps", "dropped_actions": 0}`` of the episode so far."""
+        return {"delays": list(self.delays), "idle_steps": self.idle_steps, "dropped_actions": 0}

@@ -206,3 +206,38 @@ def test_ensembling_with_a_delay_averages_only_the_arrived_chunks():
     assert rt.delays == [2, 2, 2, 2] and rt.idle_steps == 2
     with pytest.raises(ValueError, match="lead must be 0"):
         RealTimePolicy(_ensembling_policy(), latency_ms=0.0, lead=1)
+
+
+def _run_blocking(latency_ms, steps, ensembling=False):
+    from bikc_lite.realtime import BlockingPolicy
+
+    bp = BlockingPolicy(_ensembling_policy() if ensembling else _policy(), latency_ms=latency_ms)
+    obs = make_task("transfer_cube").reset(5)
+    q0 = np.asarray(obs["qpos"])
+    out = []
+    for _ in range(steps):
+        a = bp.select_action(obs)
+        out.append(HOLD if np.allclose(a, q0) else int(round(a[0] * 1000)))
+    return out, bp
+
+
+def test_blocking_holds_during_each_inference_and_drops_nothing():
+    # d = 2 (50 ms); H_a = 8: hold 2, run chunk 0's actions 0..7, hold 2 (repeating action 7), chunk 1's 0..7, ...
+    out, bp = _run_blocking(50.0, 24)
+    by_hand = [HOLD, HOLD] + list(range(8)) + [7, 7] + list(range(100, 108)) + [107, 107] + [200, 201]
+    assert out == by_hand
+    assert bp.delays == [2, 2, 2] and bp.idle_steps == 6 and bp.episode_stats()["dropped_actions"] == 0
+    paused, _ = _run_blocking(0.0, 24)  # d = 0 is the paused schedule
+    assert paused == list(range(8)) + list(range(100, 108)) + list(range(200, 208))
+
+
+def test_blocking_ensembling_holds_at_every_step():
+    """ACT's temporal ensembling calls the network every step, so with d = 1 the arm moves every other step."""
+    out, bp = _run_blocking(30.0, 10, ensembling=True)
+    assert out[0] == HOLD and bp.delays == [1] * 5 and bp.idle_steps == 5
+    moving = out[1::2]
+    paused = _ensembling_policy()
+    obs = make_task("transfer_cube").reset(5)
+    paused.reset(5)
+    want = [int(round(paused.select_action(obs)[0] * 1000)) for _ in range(5)]
+    assert moving == want and out[2::2] == moving[:4]  # each hold repeats the action before it
