@@ -107,6 +107,8 @@ def rollout(policy, task, seed: int, steps: int, *, record: bool = False, camera
     With ``record``, frames from ``camera`` are kept; with a ``ghost`` task (a second
     instance of the same task), BiKC's current target keypose is drawn over each frame as
     a translucent ghost of the arms, tinted green (left) and orange (right) (:func:`bikc_lite.viz.tint_ghost`).
+    A blocking policy (:class:`bikc_lite.realtime.BlockingPolicy`) runs until it has executed
+    ``steps`` actions, so its episode has ``steps`` + its idle steps world steps (at most 4 x steps).
     """
     from .viz import label_frames, tint_ghost
 
@@ -116,7 +118,11 @@ def rollout(policy, task, seed: int, steps: int, *, record: bool = False, camera
     rewards, qpos, poses, frames = [], [], [], []
     t0 = time.perf_counter()
     needs_images = getattr(policy, "obs_mode", "state") == "image"
-    for step in range(steps):
+    blocking = bool(getattr(policy, "blocking", False))
+    # a blocking loop runs until the policy has executed `steps` actions (at most 4x as many world steps)
+    for step in range(4 * steps if blocking else steps):
+        if blocking and policy.executed >= steps:
+            break
         qpos.append(np.asarray(obs["qpos"]).copy())
         poses.append(np.asarray(obs["object_poses"]).copy())
         action = policy.select_action(obs)
@@ -210,6 +216,7 @@ def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfi
             "execution": "blocking" if getattr(policy, "blocking", False) else "asynchronous",
             "delay_steps": {"mean": float(np.mean(delays)) if delays else None, "max": max(delays, default=None)},
             "idle_steps_per_episode": float(np.mean([r.realtime["idle_steps"] for r in rollouts])),
+            "world_steps_per_episode": float(np.mean([len(r.rewards) for r in rollouts])),
             "dropped_actions_per_episode": float(np.mean([r.realtime["dropped_actions"] for r in rollouts])),
             "delays_per_episode": [r.realtime["delays"] for r in rollouts]}
     return report, rollouts

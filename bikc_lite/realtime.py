@@ -191,8 +191,11 @@ class BlockingPolicy:
     when None) is spent holding the last action for ``d`` control steps; then the action the
     policy returned is executed, and so on. Nothing is dropped: the arm executes exactly the
     paused policy's action sequence, stretched in time by the holds, while the world (the belt)
-    moves on. ``d`` = 0 is the paused policy. Per episode, :meth:`episode_stats` gives the delays,
-    the idle (holding) steps and 0 dropped actions.
+    moves on. ``d`` = 0 is the paused policy. ``executed`` counts the policy's actions so far:
+    :func:`bikc_lite.evaluate.rollout` runs a blocking episode until it has executed the task's
+    number of steps (the paper's Table 2 measures the duration of a fixed number of policy steps),
+    so the holds lengthen the episode instead of cutting its end. Per episode,
+    :meth:`episode_stats` gives the delays, the idle (holding) steps and 0 dropped actions.
     """
 
     def __init__(self, policy, *, latency_ms: float | None = None, dt: float = DT):
@@ -212,6 +215,7 @@ class BlockingPolicy:
         self._last: np.ndarray | None = None
         self.delays: list[int] = []
         self.idle_steps = 0
+        self.executed = 0
 
     def select_action(self, obs: dict) -> np.ndarray:
         """The action for this control step: a held one while an inference runs, else the policy's next."""
@@ -230,6 +234,7 @@ class BlockingPolicy:
                     self._pending, self._hold = action, d
                     return self._idle(obs)
         self._last = action
+        self.executed += 1
         return action
 
     def _idle(self, obs: dict) -> np.ndarray:

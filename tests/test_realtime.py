@@ -241,3 +241,15 @@ def test_blocking_ensembling_holds_at_every_step():
     paused.reset(5)
     want = [int(round(paused.select_action(obs)[0] * 1000)) for _ in range(5)]
     assert moving == want and out[2::2] == moving[:4]  # each hold repeats the action before it
+
+
+def test_a_blocking_rollout_executes_the_task_steps_and_lasts_longer():
+    """d = 2 per call, a call every 8 actions: 24 actions take 24 + 3 x 2 = 30 world steps."""
+    from bikc_lite.evaluate import rollout
+    from bikc_lite.realtime import BlockingPolicy
+
+    bp = BlockingPolicy(_policy(), latency_ms=50.0)
+    r = rollout(bp, make_task("transfer_cube"), 5, 24)
+    assert len(r.rewards) == 30 and bp.executed == 24 and r.realtime["idle_steps"] == 6
+    r0 = rollout(BlockingPolicy(_policy(), latency_ms=0.0), make_task("transfer_cube"), 5, 24)
+    assert len(r0.rewards) == 24
