@@ -176,35 +176,35 @@ def verify(root: Path | None = None) -> list[str]:
 
 # --------------------------------------------------------------------------- add
 
+def _converted_copy(src: Path, dst: Path, convert) -> None:
+    """Write ``convert(state)`` of the ``policy.pt`` ``src`` to ``dst`` atomically."""
+    import torch
+
+    from .utils import atomic_path
+
+    state = torch.load(src, map_location="cpu", weights_only=True)
+    with atomic_path(dst) as tmp:
+        torch.save(convert(state), tmp)
+
+
 def half_precision_copy(src: Path, dst: Path) -> None:
     """Write the weights of ``src`` (a ``policy.pt``) to ``dst`` with every floating tensor as float16.
 
     Loading copies them back into the float32 networks (``load_state_dict`` converts), so the
     only change is the rounding of each weight to 11 significant bits.
     """
-    import torch
-
-    from .utils import atomic_path
-
-    state = torch.load(src, map_location="cpu", weights_only=True)
-    half = {part: (None if sd is None else {k: v.half() if v.is_floating_point() else v for k, v in sd.items()})
-            for part, sd in state.items()}
-    with atomic_path(dst) as tmp:
-        torch.save(half, tmp)
+    _converted_copy(src, dst, lambda state: {
+        part: (None if sd is None else {k: v.half() if v.is_floating_point() else v for k, v in sd.items()})
+        for part, sd in state.items()})
 
 
 def int8_copy(src: Path, dst: Path) -> None:
     """Write the weights of ``src`` (a ``policy.pt``) to ``dst`` with the weight matrices and kernels in
     int8, one scale per output channel (:func:`bikc_lite.policies.policy.quantize_state`), and the
     rest in float16: about a quarter of the float32 size. Loading dequantizes them."""
-    import torch
-
     from .policies.policy import quantize_state
-    from .utils import atomic_path
 
-    state = torch.load(src, map_location="cpu", weights_only=True)
-    with atomic_path(dst) as tmp:
-        torch.save(quantize_state(state), tmp)
+    _converted_copy(src, dst, quantize_state)
 
 
 STORAGE = {"float32": "float32, as trained", "float16": "float16 (trained in float32)",

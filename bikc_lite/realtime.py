@@ -65,9 +65,10 @@ class RealTimePolicy:
     def __init__(self, policy, *, latency_ms: float | None = None, lead: int = 0, dt: float = DT):
         self.ensembling = bool(getattr(policy, "ensembling", False))
         period = 1 if self.ensembling else policy.steps_per_chunk
-        if self.ensembling and lead != 0:
-            raise ValueError("with temporal ensembling a chunk is requested at every step already; lead must be 0")
-        if not (isinstance(lead, int) and 0 <= lead < period) and not self.ensembling:
+        if self.ensembling:
+            if lead != 0:
+                raise ValueError("with temporal ensembling a chunk is requested at every step already; lead must be 0")
+        elif not (isinstance(lead, int) and 0 <= lead < period):
             raise ValueError(f"lead must be an integer in 0..{period - 1} (steps before the {period}-step cadence), got {lead!r}")
         if latency_ms is not None:
             delay_steps(latency_ms, dt)  # checks the value
@@ -119,16 +120,19 @@ class RealTimePolicy:
                 preds = np.stack([c[t - s] for s, c in self._ensemble])
                 action = ensemble_actions(preds, self.policy.preset.eval.ensemble_m)
             else:
-                self.idle_steps += 1
-                action = self._last if self._last is not None else np.asarray(obs["qpos"], dtype=np.float64)
+                action = self._hold(obs)
         elif self._chunk is not None and t - self._t_chunk < len(self._chunk):
             action = self._chunk[t - self._t_chunk]
         else:  # nothing to execute yet, or the chunk ran out: hold
-            self.idle_steps += 1
-            action = self._last if self._last is not None else np.asarray(obs["qpos"], dtype=np.float64)
+            action = self._hold(obs)
         self._last = np.asarray(action)
         self._step += 1
         return self._last
+
+    def _hold(self, obs: dict) -> np.ndarray:
+        """An idle step: the last action again (the observed joints before the first one)."""
+        self.idle_steps += 1
+        return self._last if self._last is not None else np.asarray(obs["qpos"], dtype=np.float64)
 
     def episode_stats(self) -> dict:
         """``{"delays": [d per request], "idle_steps", "dropped_actions"}`` of the episode so far."""

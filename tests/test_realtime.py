@@ -45,15 +45,19 @@ def _policy():
 HOLD = "hold"
 
 
-def _run(latency_ms, lead, steps):
-    rt = RealTimePolicy(_policy(), latency_ms=latency_ms, lead=lead)
+def _drive(wrapper, steps):
+    """Step ``wrapper`` on a fixed observation; each action as the stand-in's number, or HOLD for the start pose."""
     obs = make_task("transfer_cube").reset(5)
     q0 = np.asarray(obs["qpos"])
     out = []
     for _ in range(steps):
-        a = rt.select_action(obs)
+        a = wrapper.select_action(obs)
         out.append(HOLD if np.allclose(a, q0) else int(round(a[0] * 1000)))
-    return out, rt
+    return out, wrapper
+
+
+def _run(latency_ms, lead, steps):
+    return _drive(RealTimePolicy(_policy(), latency_ms=latency_ms, lead=lead), steps)
 
 
 def test_zero_latency_is_the_paused_schedule():
@@ -211,14 +215,7 @@ def test_ensembling_with_a_delay_averages_only_the_arrived_chunks():
 def _run_blocking(latency_ms, steps, ensembling=False):
     from bikc_lite.realtime import BlockingPolicy
 
-    bp = BlockingPolicy(_ensembling_policy() if ensembling else _policy(), latency_ms=latency_ms)
-    obs = make_task("transfer_cube").reset(5)
-    q0 = np.asarray(obs["qpos"])
-    out = []
-    for _ in range(steps):
-        a = bp.select_action(obs)
-        out.append(HOLD if np.allclose(a, q0) else int(round(a[0] * 1000)))
-    return out, bp
+    return _drive(BlockingPolicy(_ensembling_policy() if ensembling else _policy(), latency_ms=latency_ms), steps)
 
 
 def test_blocking_holds_during_each_inference_and_drops_nothing():
