@@ -84,12 +84,16 @@ def sample_chunks(generator, batch: dict, n_samples: int = 1, seed: int = 0, *, 
     """``n_samples`` chunks per window: ``(n_samples, B, H, 14)``, normalized, in [-1, 1].
 
     ``target`` replaces the batch's ``target_keypose`` (normalized ``(B, 14)``), e.g. a keypose
-    changed by hand; ignored by CP and DP. The same ``seed`` gives the same noise.
+    changed by hand; ignored by CP and DP. The same ``seed`` gives the same noise (drawn on the
+    CPU, whatever the generator's device). The batch is moved to the generator's device and the
+    chunks come back on the CPU.
     """
+    dev = next(generator.parameters()).device
     rng = torch.Generator().manual_seed(seed)
     tk = batch.get("target_keypose") if target is None else target
-    tk = tk if generator.uses_keypose else None
-    return torch.stack([generator.sample(batch["obs"], tk, rng=rng, steps=steps) for _ in range(n_samples)])
+    tk = tk.to(dev) if generator.uses_keypose else None
+    obs = {k: v.to(dev) for k, v in batch["obs"].items()}
+    return torch.stack([generator.sample(obs, tk, rng=rng, steps=steps).cpu() for _ in range(n_samples)])
 
 
 @torch.no_grad()

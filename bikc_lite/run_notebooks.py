@@ -5,6 +5,13 @@ a fresh kernel with ``BIKC_LITE_PRESET`` set, from the ``notebooks/`` folder (as
 Jupyter would run it); the executed copy (and an HTML page) is written under
 ``data/build/notebooks/<preset>/``; the source notebooks are never modified. A failing
 cell stops the run with a message naming the notebook, the cell and the error.
+
+With ``--jobs N`` (default: 2 on a machine with at least 2 cores) N notebooks run at once,
+each in its own process and kernel with ``cpu_count // N`` math threads, in lesson order:
+a worker that finishes takes the next notebook. Every notebook makes (or reuses) the demos it
+needs itself, and :func:`bikc_lite.sim.demos.ensure_demos` holds a lock on the folder while it
+fills it, so two notebooks that need the same demos never write them at once (the second one
+waits, then reuses them).
 """
 
 from __future__ import annotations
@@ -12,6 +19,7 @@ from __future__ import annotations
 import os
 import sys
 import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -125,9 +133,39 @@ def _short(text: str, limit: int = 3000) -> str:
     return text if len(text) <= limit else text[:limit] + "\n..."
 
 
+THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
+"""Environment variables that set a kernel's math threads (torch reads them when it starts)."""
+
+
+def default_jobs() -> int:
+    """Notebooks run at once by default: 2 where the machine has at least 2 cores, else 1."""
+    return 2 if (os.cpu_count() or 1) >= 2 else 1
+
+
+def _run_one(path: Path, preset: str, out_dir: Path, html: bool, timeout: int, threads: int | None) -> float:
+    """Worker process of :func:`run_all`: execute one notebook; return its seconds.
+
+    ``threads``: math threads of this notebook's kernel (set in this process's environment,
+    which the kernel inherits), unless the user has set ``OMP_NUM_THREADS`` themselves.
+    """
+    if threads is not None and not os.environ.get("OMP_NUM_THREADS"):
+        for k in THREAD_VARS:
+            os.environ[k] = str(threads)
+    t0 = time.perf_counter()
+    execute_notebook(path, preset, out_dir=out_dir, html=html, timeout=timeout)
+    return time.perf_counter() - t0
+
+
 def run_all(preset: str, *, only: list[str] | None = None, out_dir: Path | None = None,
-            html: bool = True, timeout: int = 1800) -> list[NotebookRun]:
-    """Execute the notebooks in order (those whose name starts with an entry of ``only``)."""
+            html: bool = True, timeout: int = 1800, jobs: int | None = None) -> list[NotebookRun]:
+    """Execute the notebooks (those whose name starts with an entry of ``only``), ``jobs`` at a time.
+
+    ``jobs`` (default :func:`default_jobs`): how many notebooks run at once, each in its own
+    process with ``cpu_count // jobs`` math threads; they start in lesson order. With one job
+    (or one notebook) they run in this process, one after another. A failure stops the run:
+    notebooks not yet started are skipped, those running are let finish, and the first
+    failure is raised.
+    """
     paths = notebook_paths()
     if only is not None:
         if not only:
@@ -137,23 +175,66 @@ def run_all(preset: str, *, only: list[str] | None = None, out_dir: Path | None 
         if not chosen:
             raise ValueError(f"--only {only} matches no notebook; have: {', '.join(p.name for p in paths)}")
         paths = chosen
+    jobs = default_jobs() if jobs is None else int(jobs)
+    if jobs < 1:
+        raise ValueError(f"--jobs must be at least 1, got {jobs}")
     out_dir = Path(out_dir) if out_dir else data_root() / "build" / "notebooks" / preset
     check_out_dir(out_dir, notebook_paths())  # every source notebook, not only the chosen ones
-    runs = []
+    workers = min(jobs, len(paths))
+    n = len(paths)
+    runs: dict[Path, NotebookRun] = {}
     total0 = time.perf_counter()
-    for i, path in enumerate(paths, 1):
-        print(f"[{i}/{len(paths)}] {path.name} ({preset}) ...", flush=True)
-        t0 = time.perf_counter()
-        execute_notebook(path, preset, out_dir=out_dir, html=html, timeout=timeout)
-        dt = time.perf_counter() - t0
-        runs.append(NotebookRun(path, dt, out_dir / path.name))
-        print(f"[{i}/{len(paths)}] {path.name} done in {dt:.1f} s", flush=True)
+    if workers == 1:
+        for i, path in enumerate(paths, 1):
+            print(f"[{i}/{n}] {path.name} ({preset}) ...", flush=True)
+            t0 = time.perf_counter()
+            execute_notebook(path, preset, out_dir=out_dir, html=html, timeout=timeout)
+            runs[path] = NotebookRun(path, time.perf_counter() - t0, out_dir / path.name)
+            print(f"[{i}/{n}] {path.name} done in {runs[path].seconds:.1f} s", flush=True)
+    else:
+        import multiprocessing
+
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        print(f"running {n} notebooks, {workers} at a time ({threads} math thread(s) each)", flush=True)
+        queue = list(enumerate(paths, 1))
+        failure: BaseException | None = None
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            running = {}
+
+            def start_next():
+                i, path = queue.pop(0)
+                print(f"[{i}/{n}] {path.name} ({preset}) ...", flush=True)
+                running[pool.submit(_run_one, path, preset, out_dir, html, timeout, threads)] = (i, path)
+
+            while queue and len(running) < workers:
+                start_next()
+            while running:
+                done, _ = wait(running, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    i, path = running.pop(fut)
+                    try:
+                        sec = fut.result()
+                    except BaseException as exc:  # the first failure is reported; the others are printed
+                        print(f"[{i}/{n}] {path.name} failed", flush=True)
+                        if failure is None:
+                            failure = exc
+                        continue
+                    runs[path] = NotebookRun(path, sec, out_dir / path.name)
+                    print(f"[{i}/{n}] {path.name} done in {sec:.1f} s", flush=True)
+                while failure is None and queue and len(running) < workers:
+                    start_next()
+        if failure is not None:
+            skipped = [p.name for _, p in queue]
+            if skipped:
+                print(f"not run after the failure: {', '.join(skipped)}", flush=True)
+            raise failure
     total = time.perf_counter() - total0
-    write_json(out_dir / "times.json", {"preset": preset, "total_seconds": round(total, 1),
-                                        "notebooks": {r.path.name: round(r.seconds, 1) for r in runs},
+    ordered = [runs[p] for p in paths]
+    write_json(out_dir / "times.json", {"preset": preset, "total_seconds": round(total, 1), "jobs": workers,
+                                        "notebooks": {r.path.name: round(r.seconds, 1) for r in ordered},
                                         "versions": versions()})
-    print(f"all {len(runs)} notebooks ran in {total / 60:.1f} min; executed copies in {out_dir}")
-    return runs
+    print(f"all {n} notebooks ran in {total / 60:.1f} min ({workers} at a time); executed copies in {out_dir}")
+    return ordered
 
 
 def add_arguments(p) -> None:
@@ -162,13 +243,15 @@ def add_arguments(p) -> None:
     p.add_argument("--out", default=None, help="folder for executed copies (default data/build/notebooks/<preset>)")
     p.add_argument("--no-html", action="store_true", help="skip the HTML export")
     p.add_argument("--timeout", type=int, default=1800, help="seconds allowed per cell")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="notebooks run at once, each with cpu_count/jobs math threads (default: 2 on 2+ cores, else 1)")
 
 
 def main(args) -> int:
     preset = preset_name(args.preset)
     try:
         run_all(preset, only=args.only, out_dir=Path(args.out) if args.out else None,
-                html=not args.no_html, timeout=args.timeout)
+                html=not args.no_html, timeout=args.timeout, jobs=args.jobs)
     except NotebookFailed as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

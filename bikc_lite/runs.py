@@ -7,18 +7,68 @@
   one (``data/pretrained``, :mod:`bikc_lite.pretrained`), one trained at the preset, or a
   folder of the student's own runs;
 - :func:`heldout_sets`: the validation episodes of the split training used, as datasets
-  normalized with the checkpoint's own normalizer.
+  normalized with the checkpoint's own normalizer;
+- :func:`lesson_device`, :func:`lesson_obs`, :func:`lesson_demos`: where the lessons train and
+  run (a GPU when there is one), which observations they use (``$BIKC_LITE_OBS``), and the
+  demos of that observation mode.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 from typing import Sequence
 
 from .config import TRAINING_SECTIONS, Preset, get_preset, preset_from_dict
 from .utils import data_root
+
+
+OBS_ENV = "BIKC_LITE_OBS"
+"""Environment variable choosing the lessons' observations: 'state' (default) or 'image'."""
+
+
+def lesson_device() -> str:
+    """'cuda' when torch sees a GPU, else 'cpu': where the lessons train and where their policies act."""
+    from .policies.policy import default_device
+
+    return default_device()
+
+
+def lesson_obs() -> str:
+    """The lessons' observation mode: ``$BIKC_LITE_OBS`` ('state' or 'image'), 'state' when unset.
+
+    'image' is the paper's setting (the preset's camera, e.g. with ``BIKC_LITE_PRESET=paper`` on
+    a GPU); 'state' (joints and object poses) is what the lesson preset trains in minutes on a CPU.
+    """
+    from .policies.encoders import OBS_MODES
+
+    mode = os.environ.get(OBS_ENV, "").strip() or "state"
+    if mode not in OBS_MODES:
+        raise ValueError(f"${OBS_ENV}={mode!r}: expected one of {', '.join(OBS_MODES)}")
+    return mode
+
+
+def lesson_demos(task: str, preset: Preset, obs_mode: str = "state", *, order: str | None = None,
+                 progress: bool = False) -> Path:
+    """The folder of the preset's scripted demos of ``task`` for ``obs_mode``, generated when missing.
+
+    State demos live in ``data/demos/<task>``; image demos also store the preset's camera at
+    ``preset.demos.image_size`` (``data/demos/<task>_<camera>_<H>x<W>``), which is what a policy
+    with image observations trains on.
+    """
+    from .policies.encoders import OBS_MODES
+    from .sim.demos import default_demo_dir, ensure_demos
+
+    if obs_mode not in OBS_MODES:
+        raise ValueError(f"obs_mode {obs_mode!r}: expected one of {', '.join(OBS_MODES)}")
+    camera = preset.policy.camera if obs_mode == "image" else None
+    size = tuple(preset.demos.image_size) if camera else None
+    folder = default_demo_dir(task, camera, size, order=order)
+    ensure_demos(task, preset.demos.episodes, preset.demos.seed, folder, camera=camera, image_size=size,
+                 progress=progress, order=order)
+    return folder
 
 
 def run_folder(task: str, kind: str, order: str | None = None) -> Path:
@@ -60,15 +110,16 @@ def _train_report(folder: Path, policy) -> dict:
 
 
 def load_or_train(task: str, kind: str, demos, preset: Preset | None = None, *, obs_mode: str = "state",
-                  seed: int = 0, progress: bool = False, order: str | None = None):
+                  seed: int = 0, progress: bool = False, order: str | None = None, device: str | None = None):
     """A trained policy of ``kind`` for ``task``: loaded when a matching checkpoint exists, else trained.
 
     Looks in ``run_folder(task, kind)`` and then in ``<that>_<preset>`` for a checkpoint with
     the same preset (name and every setting), task, policy and observation mode. Otherwise trains one with
     :func:`bikc_lite.train.train_policy` on ``demos`` (preset-sized) and saves it in
     ``run_folder(task, kind)`` when that holds no policy yet, else in ``<that>_<preset>``
-    (so a checkpoint of another preset is never overwritten). Everything runs on the CPU
-    (the lessons' batches are CPU tensors).
+    (so a checkpoint of another preset is never overwritten). Training runs on
+    :func:`lesson_device` (a GPU when there is one); the policy is returned on ``device``
+    (default: the same).
 
     Returns ``(policy, report, message)``: the report is ``train.json`` (or the policy's
     stored training info) and the message says what happened.
@@ -81,7 +132,7 @@ def load_or_train(task: str, kind: str, demos, preset: Preset | None = None, *, 
     alt = main.with_name(f"{kind}_{preset.name}")
     for folder in (main, alt):
         if _matches(folder, task, kind, obs_mode, preset):
-            policy = load_policy(folder, task=task, obs_mode=obs_mode, kind=kind, device="cpu")
+            policy = load_policy(folder, task=task, obs_mode=obs_mode, kind=kind, device=device or lesson_device())
             policy.keypose_threshold = preset.eval.keypose_threshold  # this preset's evaluation rule
             policy.action_smoothing = preset.eval.action_smoothing
             return policy, _train_report(folder, policy), f"loaded {kind} ({preset.name} preset) from {folder}"
@@ -91,7 +142,9 @@ def load_or_train(task: str, kind: str, demos, preset: Preset | None = None, *, 
           f"({preset.train.generator_steps} generator steps) ...", flush=True)
     t0 = time.perf_counter()
     policy, report = train_policy(task, kind, demos, out, preset=preset, obs_mode=obs_mode, seed=seed,
-                                  progress=progress, overwrite=out == alt, device="cpu")
+                                  progress=progress, overwrite=out == alt, device=lesson_device())
+    if device is not None:
+        policy.to(device)
     return policy, report, (f"trained {kind} ({preset.name} preset) in {time.perf_counter() - t0:.1f} s; "
                             f"saved to {out}")
 
@@ -102,9 +155,10 @@ SHIPPED_PRESETS = ("lesson", "reference")
 """Presets whose notebooks load the shipped policies by default (they share every network size)."""
 
 
-def default_source(preset: Preset | None = None, order: str | None = None) -> str:
+def default_source(preset: Preset | None = None, order: str | None = None, obs_mode: str = "state") -> str:
     """``$BIKC_LITE_POLICIES`` when set, else 'pretrained' for the lesson and reference presets
-    when the project ships policies (of demos in ``order``, when given), else 'train'."""
+    with state observations when the project ships policies (of demos in ``order``, when given),
+    else 'train' (the shipped policies all see states)."""
     import os
 
     from . import pretrained
@@ -113,12 +167,17 @@ def default_source(preset: Preset | None = None, order: str | None = None) -> st
     if env:
         return env
     preset = preset or get_preset()
-    return "pretrained" if preset.name in SHIPPED_PRESETS and pretrained.available(order=order) else "train"
+    shipped = preset.name in SHIPPED_PRESETS and obs_mode == "state" and pretrained.available(order=order)
+    return "pretrained" if shipped else "train"
 
 
 def get_policy(task: str, kind: str, demos, preset: Preset | None = None, *, source: str = "train",
-               obs_mode: str = "state", seed: int = 0, progress: bool = False, order: str | None = None):
+               obs_mode: str = "state", seed: int = 0, progress: bool = False, order: str | None = None,
+               device: str | None = None):
     """The policy a lesson uses, from ``source``; returns ``(policy, report, message)`` like :func:`load_or_train`.
+
+    ``device``: where the returned policy's networks live (default :func:`lesson_device`, a GPU
+    when there is one; a notebook that feeds its own CPU batches to the networks asks for 'cpu').
 
     - ``'pretrained'``: the shipped policy of this task and kind (hashes checked; its own
       evaluation settings, so the notebook reproduces the manifest's numbers);
@@ -133,13 +192,14 @@ def get_policy(task: str, kind: str, demos, preset: Preset | None = None, *, sou
     from .policies import load_policy
 
     if source == "train":
-        return load_or_train(task, kind, demos, preset, obs_mode=obs_mode, seed=seed, progress=progress, order=order)
+        return load_or_train(task, kind, demos, preset, obs_mode=obs_mode, seed=seed, progress=progress, order=order,
+                             device=device)
     if source == "pretrained":
         e = pretrained.entry(task, kind, order=order)
         if e["obs"] != obs_mode:
             raise ValueError(f"the shipped {task}/{kind} policy sees {e['obs']!r} observations, not {obs_mode!r}; "
                              f"use source='train' for {obs_mode!r}")
-        policy, e = pretrained.load(task, kind, device="cpu", order=order)  # the lessons' batches are CPU tensors
+        policy, e = pretrained.load(task, kind, device=device or lesson_device(), order=order)
         folder = pretrained.policy_dir(task, kind, order=order)
         report = _train_report(folder, policy)
         r = e["results"]
@@ -154,7 +214,7 @@ def get_policy(task: str, kind: str, demos, preset: Preset | None = None, *, sou
         else:
             raise FileNotFoundError(f"policy source {source!r}: neither {folder} nor {root} holds a checkpoint "
                                     f"(expected 'pretrained', 'train' or a folder with <task>/<policy>/policy.json)")
-    policy = load_policy(folder, task=task, kind=kind, obs_mode=obs_mode, device="cpu")
+    policy = load_policy(folder, task=task, kind=kind, obs_mode=obs_mode, device=device or lesson_device())
     return policy, _train_report(folder, policy), f"loaded {kind} ({policy.preset.name} preset) from your folder {folder}"
 
 

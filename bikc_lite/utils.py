@@ -38,6 +38,36 @@ def atomic_path(path: str | os.PathLike, *, overwrite: bool = True, suffix: str 
         raise
 
 
+@contextlib.contextmanager
+def folder_lock(folder: str | os.PathLike):
+    """Hold an exclusive lock on ``folder`` (blocking) for the duration of the ``with`` block.
+
+    The lock is ``fcntl.flock`` on a hidden file ``.<name>.lock`` beside the folder (so the
+    folder itself stays untouched); the operating system releases it when the holder exits,
+    even after a crash. Two processes that fill the same folder (two notebooks making the
+    same demos) therefore take turns. Where ``fcntl`` does not exist (Windows), or the lock
+    file cannot be created (a read-only place), it does nothing.
+    """
+    folder = Path(folder)
+    try:
+        import fcntl
+    except ImportError:  # no advisory locks on this platform
+        yield
+        return
+    try:
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        fh = open(folder.parent / f".{folder.name}.lock", "a")
+    except OSError:  # a read-only place: nobody can fill the folder there, so there is nothing to serialize
+        yield
+        return
+    with fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)

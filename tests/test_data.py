@@ -135,3 +135,37 @@ def test_list_episodes_numeric_order_and_errors(tmp_path):
         list_episodes(empty)
     with pytest.raises(FileNotFoundError, match="does not exist"):
         list_episodes(tmp_path / "missing")
+
+
+def test_ensure_demos_waits_for_another_process_filling_the_folder(tmp_path):
+    """Two notebooks that need the same demos (run at once by `notebooks --jobs 2`) take turns:
+    the second waits for the folder's lock, then reuses what the first wrote. Without the lock it
+    would see a half-written folder (episodes, no summary yet) and refuse it."""
+    import json
+    import threading
+    import time
+
+    from bikc_lite.sim import demos as D
+    from bikc_lite.utils import folder_lock
+
+    out = tmp_path / "demos" / "transfer_cube"
+    result = {}
+    with folder_lock(out):  # "another process" is recording: one episode written, no summary yet
+        out.mkdir(parents=True)
+        (out / "episode_0.hdf5").write_bytes(b"recorded")
+
+        def second():
+            try:
+                result["paths"] = D.ensure_demos("transfer_cube", 1, 0, out, progress=False)
+            except Exception as exc:  # noqa: BLE001 - reported by the assertions below
+                result["error"] = exc
+
+        t = threading.Thread(target=second)
+        t.start()
+        time.sleep(1.0)
+        assert t.is_alive() and not result, f"ensure_demos did not wait for the lock: {result}"
+        summary = {**D._settings("transfer_cube", 0, None, (240, 320), 0.0), "episodes": 1}
+        (out / "summary.json").write_text(json.dumps(summary))
+    t.join(30)
+    assert result.get("paths") == [out / "episode_0.hdf5"], result
+    assert (out / "episode_0.hdf5").read_bytes() == b"recorded"  # reused, not re-recorded

@@ -256,3 +256,71 @@ def test_a_checkpoint_is_reused_under_other_evaluation_settings(demos, tmp_path,
     assert msg.startswith("loaded") and (again.action_smoothing, again.keypose_threshold) == (3, 0.3)
     retrain = P.replace(train=dataclasses.replace(P.train, lr=P.train.lr / 2))  # a training setting: not reused
     assert runs.load_or_train(TASK, "cp", demos, retrain)[2].startswith("trained")
+
+
+# ----------------------------------------------------------------------------- device and observations of the lessons
+
+def _devices(policy):
+    nets = [policy.generator] + ([policy.predictor] if policy.predictor is not None else [])
+    return {str(p.device) for n in nets for p in n.parameters()}
+
+
+def test_lesson_policies_follow_the_lesson_device(demos, tmp_path, monkeypatch):
+    """Nothing in the lessons pins the CPU: the policies load onto runs.lesson_device() (here a
+    stand-in 'meta' device, as a GPU would be), training is asked to run there, and a notebook that
+    feeds its own CPU batches can still ask for 'cpu'."""
+    from bikc_lite import train as train_mod
+
+    monkeypatch.setattr(runs, "lesson_device", lambda: "meta")
+    shipped, _, _ = runs.get_policy(TASK, "bikc", demos, P, source="pretrained")
+    assert shipped.device == "meta" and _devices(shipped) == {"meta"}
+    on_cpu, _, _ = runs.get_policy(TASK, "bikc", demos, P, source="pretrained", device="cpu")
+    assert on_cpu.device == "cpu" and _devices(on_cpu) == {"cpu"}
+    asked = {}
+
+    def fake_train(*args, device=None, **kwargs):
+        asked["device"] = device
+        raise RuntimeError("stop here")
+
+    monkeypatch.setenv("BIKC_LITE_DATA", str(tmp_path))
+    monkeypatch.setattr(train_mod, "train_policy", fake_train)
+    with pytest.raises(RuntimeError, match="stop here"):
+        runs.load_or_train(TASK, "cp", demos, P)
+    assert asked["device"] == "meta"
+
+
+def test_policy_to_moves_both_networks():
+    pol, _, _ = runs.get_policy(TASK, "bikc", None, P, source="pretrained", device="cpu")
+    assert pol.to("meta") is pol and pol.device == "meta" and _devices(pol) == {"meta"}
+
+
+def test_lesson_obs_reads_the_environment(monkeypatch):
+    monkeypatch.delenv(runs.OBS_ENV, raising=False)
+    assert runs.lesson_obs() == "state"
+    monkeypatch.setenv(runs.OBS_ENV, "image")
+    assert runs.lesson_obs() == "image"
+    monkeypatch.setenv(runs.OBS_ENV, "pixels")
+    with pytest.raises(ValueError, match=r"BIKC_LITE_OBS='pixels': expected one of state, image"):
+        runs.lesson_obs()
+
+
+def test_image_lessons_train_on_camera_demos(tmp_path, monkeypatch):
+    """With image observations the lessons use demos that store the preset's camera, and the
+    shipped (state) policies are not offered."""
+    from bikc_lite.sim import demos as D
+
+    asked = []
+    monkeypatch.setenv("BIKC_LITE_DATA", str(tmp_path))
+    monkeypatch.setattr(D, "ensure_demos", lambda *a, **kw: asked.append((a, kw)))
+    lesson = get_preset("lesson")
+    folder = runs.lesson_demos(TASK, lesson, "image")
+    h, w = lesson.demos.image_size
+    assert folder == tmp_path / "demos" / f"{TASK}_{lesson.policy.camera}_{h}x{w}"
+    assert asked[0][1]["camera"] == lesson.policy.camera and asked[0][1]["image_size"] == (h, w)
+    assert runs.lesson_demos(TASK, lesson, "state") == tmp_path / "demos" / TASK
+    assert asked[1][1]["camera"] is None
+    monkeypatch.delenv(runs.SOURCE_ENV, raising=False)
+    assert runs.default_source(lesson, obs_mode="state") == "pretrained"
+    assert runs.default_source(lesson, obs_mode="image") == "train"
+    with pytest.raises(ValueError, match="obs_mode 'rgb'"):
+        runs.lesson_demos(TASK, lesson, "rgb")

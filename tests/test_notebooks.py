@@ -49,3 +49,82 @@ def test_interactive_plot_draws_once_when_unattended(monkeypatch):
     out = viz.interactive_plot(lambda a, b: calls.append((a, b)),
                                {"a": widgets.IntSlider(value=3), "b": widgets.FloatSlider(value=0.5)})
     assert out is None and calls == [(3, 0.5)]
+
+
+def _tiny(folder, name, *sources):
+    import nbformat
+    from nbformat.v4 import new_code_cell, new_notebook
+
+    nbformat.write(new_notebook(cells=[new_code_cell(s) for s in sources]), folder / name)
+
+
+def _wait_for(marker):
+    """Cell source: create <this>.started, then wait (up to 60 s) until `marker` exists."""
+    return (f"import pathlib, time\nme = pathlib.Path({str(marker)!r}).parent\n"
+            f"deadline = time.time() + 60\n"
+            f"while not pathlib.Path({str(marker)!r}).exists():\n"
+            f"    assert time.time() < deadline, 'the other notebook never started'\n"
+            f"    time.sleep(0.1)\n")
+
+
+def test_two_jobs_run_two_notebooks_at_once(tmp_path, monkeypatch):
+    """With --jobs 2 the two notebooks run at the same time: each waits for the other's marker,
+    which run one after the other could never satisfy (the first would time out). Each kernel
+    gets cpu_count // 2 math threads."""
+    import os
+
+    from bikc_lite import run_notebooks as R
+
+    nbs, marks = tmp_path / "notebooks", tmp_path / "marks"
+    nbs.mkdir()
+    marks.mkdir()
+    for me, other in (("01", "02"), ("02", "01")):
+        _tiny(nbs, f"{me}_x.ipynb", f"open({str(marks / me)!r}, 'w').close()", _wait_for(marks / other),
+              f"import os\nopen({str(marks / (me + '.threads'))!r}, 'w').write(os.environ.get('OMP_NUM_THREADS', ''))")
+    monkeypatch.setattr(R, "REPO", tmp_path)
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    runs = R.run_all("smoke", out_dir=tmp_path / "out", html=False, timeout=120, jobs=2)
+    assert [r.path.name for r in runs] == ["01_x.ipynb", "02_x.ipynb"]
+    times = json.loads((tmp_path / "out" / "times.json").read_text())
+    assert times["jobs"] == 2 and set(times["notebooks"]) == {"01_x.ipynb", "02_x.ipynb"}
+    want = str(max(1, (os.cpu_count() or 1) // 2))
+    assert [(marks / f"{n}.threads").read_text() for n in ("01", "02")] == [want, want]
+
+
+def test_a_failure_with_two_jobs_stops_the_queue(tmp_path, monkeypatch):
+    """The first notebook fails at once; the one already running finishes; the third never starts."""
+    from bikc_lite import run_notebooks as R
+
+    nbs = tmp_path / "notebooks"
+    nbs.mkdir()
+    _tiny(nbs, "01_bad.ipynb", "raise ValueError('broken on purpose')")
+    _tiny(nbs, "02_slow.ipynb", "import time\ntime.sleep(3)")
+    _tiny(nbs, "03_late.ipynb", f"open({str(tmp_path / 'late_ran')!r}, 'w').close()")
+    monkeypatch.setattr(R, "REPO", tmp_path)
+    with pytest.raises(NotebookFailed, match=r"(?s)01_bad.ipynb: cell 0 failed.*broken on purpose"):
+        R.run_all("smoke", out_dir=tmp_path / "out", html=False, timeout=120, jobs=2)
+    assert not (tmp_path / "late_ran").exists()
+    assert (tmp_path / "out" / "02_slow.ipynb").exists()  # the running one was let finish
+    assert not (tmp_path / "out" / "times.json").exists()
+
+
+def test_jobs_below_one_is_an_error(tmp_path):
+    from bikc_lite import run_notebooks as R
+
+    with pytest.raises(ValueError, match="--jobs must be at least 1, got 0"):
+        R.run_all("smoke", out_dir=tmp_path / "out", jobs=0)
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["04_keypose_predictor.ipynb", "06_evaluation.ipynb"])
+def test_runs_with_image_observations(name, tmp_path, monkeypatch):
+    """BIKC_LITE_OBS=image (the paper's setting) is selectable from the notebooks: they make camera
+    demos, train image policies (nothing shipped sees images) and run through."""
+    monkeypatch.setenv("BIKC_LITE_OBS", "image")
+    monkeypatch.setenv("BIKC_LITE_DATA", str(tmp_path / "data"))
+    path = next(p for p in NOTEBOOKS if p.name == name)
+    nb = execute_notebook(path, "smoke", out_dir=tmp_path, html=False, timeout=600)
+    text = "".join(o.get("text", "") for c in nb.cells for o in c.get("outputs", []))
+    assert "image observations" in text
+    assert any(d.name.endswith("_top_120x160") for d in (tmp_path / "data" / "demos").iterdir())

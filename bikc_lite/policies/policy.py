@@ -90,6 +90,14 @@ class Policy:
             self.predictor.to(self.device).eval()
         self.reset()
 
+    def to(self, device: str) -> "Policy":
+        """Move the networks to ``device`` ('cpu', 'cuda', ...); observations follow them in :meth:`act`. Returns self."""
+        self.device = str(device)
+        self.generator.to(self.device)
+        if self.predictor is not None:
+            self.predictor.to(self.device)
+        return self
+
     @property
     def spec(self) -> ObsSpec:
         """The observation the networks were built for."""

@@ -167,9 +167,19 @@ def ensure_demos(task: str, episodes: int, seed: int, out_dir, *, camera: str | 
     is filled. Any other content (different settings, no summary) is never overwritten:
     FileExistsError says what is there. ``order``: see :func:`generate_demos`.
     """
+    from ..utils import folder_lock
+
     image_size = tuple(image_size) if image_size is not None else (240, 320)
     out = Path(out_dir)
     want = _settings(task, seed, camera, image_size, noise, check_demo_order(task, order))
+    with folder_lock(out):  # another process filling the same folder finishes first; then its demos are reused
+        return _ensure_locked(task, episodes, seed, out, want, camera=camera, image_size=image_size, noise=noise,
+                              progress=progress, order=order)
+
+
+def _ensure_locked(task: str, episodes: int, seed: int, out: Path, want: dict, *, camera, image_size, noise,
+                   progress, order) -> list[Path]:
+    """The body of :func:`ensure_demos`, run while holding the folder's lock."""
     have = read_summary(out)
     if have is None:
         if out.exists() and any(out.iterdir()):

@@ -454,11 +454,12 @@ class AlohaTask:
 
     def contacts(self) -> dict[str, bool]:
         """The contact predicates the staged reward is built from, for the current state."""
-        g = self.data.contact.geom[: self.data.ncon]
+        # the geom pairs in contact, each as (smaller id, larger id); a handful per step, so a set
+        # lookup per candidate pair is several times cheaper than array membership tests
+        pairs = set(map(tuple, np.sort(self.data.contact.geom[: self.data.ncon], axis=1).tolist()))
 
         def touch(a, b):
-            return bool(np.any((np.isin(g[:, 0], a) & np.isin(g[:, 1], b))
-                               | (np.isin(g[:, 0], b) & np.isin(g[:, 1], a))))
+            return any(((x, y) if x < y else (y, x)) in pairs for x in a.tolist() for y in b.tolist())
 
         if self.name == "transfer_cube":
             return {"left_finger_cube": touch(self._g_left, self._g_cube),
