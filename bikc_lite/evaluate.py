@@ -101,10 +101,12 @@ class Rollout:
 
 
 def rollout(policy, task, seed: int, steps: int, *, record: bool = False, camera: str = "top",
-            size: tuple[int, int] = (240, 320), ghost=None) -> Rollout:
+            size: tuple[int, int] = (240, 320), ghost=None, frame_stride: int = 1) -> Rollout:
     """Run ``policy`` (``reset()``, ``select_action(obs)``) in ``task`` from ``reset(seed)``.
 
-    With ``record``, frames from ``camera`` are kept; with a ``ghost`` task (a second
+    With ``record``, frames from ``camera`` are kept, one every ``frame_stride`` steps (steps
+    0, s, 2s, ...: a video shown at 1/s of the control rate then plays in real time, and each
+    skipped frame saves its renders); with a ``ghost`` task (a second
     instance of the same task), BiKC's current target keypose is drawn over each frame as
     a translucent ghost of the arms, tinted green (left) and orange (right) (:func:`bikc_lite.viz.tint_ghost`).
     A blocking policy (:class:`bikc_lite.realtime.BlockingPolicy`) runs until it has executed
@@ -112,6 +114,8 @@ def rollout(policy, task, seed: int, steps: int, *, record: bool = False, camera
     """
     from .viz import label_frames, tint_ghost
 
+    if int(frame_stride) != frame_stride or frame_stride < 1:
+        raise ValueError(f"frame_stride must be a whole number >= 1, got {frame_stride!r}")
     ghost_arms = ghost.arm_geoms() if ghost is not None else None
     obs = task.reset(seed)
     policy.reset(seed)
@@ -128,7 +132,7 @@ def rollout(policy, task, seed: int, steps: int, *, record: bool = False, camera
         action = policy.select_action(obs)
         obs, reward = task.step(action, images=needs_images)
         rewards.append(int(reward))
-        if record:
+        if record and step % frame_stride == 0:
             frame = task.render(camera, *size)
             target = getattr(policy, "target_keypose", None)
             if ghost is not None and target is not None:
@@ -154,8 +158,11 @@ def rollout(policy, task, seed: int, steps: int, *, record: bool = False, camera
 def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfig.seed, *,
                     steps: int | None = None, videos: int = 0, video_camera: str = "top",
                     video_size: tuple[int, int] = (240, 320), progress: bool = True,
-                    on_rollout: Callable[[Rollout], None] | None = None) -> tuple[dict, list[Rollout]]:
+                    on_rollout: Callable[[Rollout], None] | None = None,
+                    frame_stride: int = 1) -> tuple[dict, list[Rollout]]:
     """Evaluate ``policy`` on ``episodes`` seeds from ``seed``; return (report, rollouts).
+
+    The first ``videos`` rollouts keep frames, one every ``frame_stride`` steps (:func:`rollout`).
 
     The report has the ``eval --json`` schema minus the checkpoint/policy fields the
     command adds. The first chunk inference of the first episode is excluded from the
@@ -177,7 +184,7 @@ def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfi
     bar = progress_bar(range(episodes), "rollouts", progress)
     for i in bar:
         r = rollout(policy, task, seed + i, steps, record=i < videos, camera=video_camera, size=video_size,
-                    ghost=ghost)
+                    ghost=ghost, frame_stride=frame_stride)
         rollouts.append(r)
         if on_rollout:
             on_rollout(r)

@@ -71,6 +71,20 @@ def test_oracle_replay_reaches_success(transfer_demo):
     assert other["overall_success"] == 0.0
 
 
+def test_frame_stride_keeps_every_sth_frame(transfer_demo):
+    """frame_stride s records the frames of steps 0, s, 2s, ...: the same images a stride-1
+    recording has at those steps (the physics is deterministic), and nothing in between."""
+    ep = read_episode(transfer_demo[0], images=False)
+    run = lambda s: evaluate_policy(ReplayPolicy(ep.action), "transfer_cube", 1, seed=ep.seed, steps=13, videos=1,
+                                    video_size=(48, 64), frame_stride=s, progress=False)[1][0]
+    every, fourth = run(1), run(4)
+    assert len(every.frames) == 13 and len(fourth.frames) == 4  # steps 0, 4, 8, 12
+    assert all(np.array_equal(a, b) for a, b in zip(fourth.frames, every.frames[::4]))
+    assert fourth.rewards == every.rewards
+    with pytest.raises(ValueError, match="frame_stride must be a whole number >= 1, got 0"):
+        run(0)
+
+
 @pytest.fixture(scope="module")
 def smoke_checkpoint(transfer_demo, tmp_path_factory):
     from bikc_lite.train import train_policy
