@@ -341,7 +341,8 @@ def plot_rollout_keyposes(rollout, joints: Sequence[int] = (0, 6, 7, 13), *, eps
     fig, axes = plt.subplots(len(joints) + 1, 1, figsize=(10, 1.6 * (len(joints) + 1) + 0.6), sharex=True)
     for ax, j in zip(axes[:-1], joints):
         ax.plot(qpos[:, j], color="0.45", lw=1.3, label="actual joint q_t")
-        ax.step(np.arange(T), tg[:, j], where="post", color="tab:orange", lw=1.6, label="target keypose in force")
+        arm_colour = "tab:green" if j < qpos.shape[1] // 2 else "tab:orange"  # left arm green, right orange
+        ax.step(np.arange(T), tg[:, j], where="post", color=arm_colour, lw=1.6, label="target keypose in force")
         ax.set_ylabel(joint_names[j] if joint_names else f"joint {j}")
     axes[-1].plot(dev, color="tab:blue", lw=1.2, label="||q_t - target||")
     if action_horizon:
@@ -355,7 +356,7 @@ def plot_rollout_keyposes(rollout, joints: Sequence[int] = (0, 6, 7, 13), *, eps
             ax.axvline(s, color="tab:purple", ls="--", lw=0.8)
     axes[0].legend(fontsize=8, ncol=2, loc="upper center", bbox_to_anchor=(0.5, 1.55))
     axes[-1].legend(fontsize=8, ncol=3, loc="upper right")
-    axes[-1].set_xlabel("step t (dashed: keypose switches)")
+    axes[-1].set_xlabel("step t (dashed: keypose switches)" if switches else "step t (no keypose switch in this episode)")
     if title:
         fig.suptitle(title, y=1.0)
     fig.tight_layout()
@@ -443,7 +444,7 @@ def plot_table1(reports: Mapping[str, Mapping[str, Mapping]], kinds: Sequence[st
         ax.set_xticks(x, names + ["overall"])
         ax.set(ylim=(0, 105), ylabel="success (%)",
                title=f"{TASK_TITLES.get(task, task)}: conditional per stage, overall with 95% interval")
-        ax.legend(fontsize=7, loc="lower left")
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))  # beside the bars, never on them
     fig.tight_layout()
     return fig
 

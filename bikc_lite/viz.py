@@ -287,11 +287,13 @@ def plot_rewards(rewards: Mapping[str, np.ndarray], *, dt: float = DT, ax=None):
         a.set_yticks(range(5))
         spec = task_spec(task)
         a.set_yticklabels([f"{i}: {s}" for i, s in enumerate(spec.reward_labels)], fontsize=7)
-        for name, thr in zip(spec.stage_names, spec.stage_rewards):
+        for k, (name, thr) in enumerate(zip(spec.stage_names, spec.stage_rewards)):
             hit = np.flatnonzero(r >= thr)
             if hit.size:
                 a.axvline(t[hit[0]], ls="--", lw=1, color="gray")
-                a.text(t[hit[0]] + 0.04 * t[-1] / 8, 0.1, name, rotation=90, fontsize=7, va="bottom", color="dimgray")
+                # horizontal, one row per stage (stages can be reached a few steps apart), on a white box
+                a.text(t[hit[0]] + 0.01 * len(r), 0.15 + 0.6 * k, name, fontsize=7, va="bottom", color="dimgray",
+                       bbox=dict(facecolor="white", edgecolor="none", alpha=0.85, pad=1))
         a.set_ylim(-0.3, 4.3)
         a.set_xlabel(step_label(dt))
         a.set_title(task, fontsize=10)
