@@ -385,13 +385,18 @@ def plot_receding_horizon(rollout, action_horizon: int, horizon: int, delta: flo
         index[int(s_):] = j + 1
     starts = np.arange(0, T, action_horizon)
     fig, axes = plt.subplots(3, 1, figsize=(10, 3.6), sharex=True, gridspec_kw={"height_ratios": [1.3, 0.7, 1]})
+    labelled = False
     for n, s_ in enumerate(starts):
         if s_ + horizon < lo or s_ > hi:
             continue
         y = n % 2
-        axes[0].barh(y, horizon, left=s_, height=0.8, color="tab:blue", alpha=0.18)
-        axes[0].barh(y, min(action_horizon, T - s_), left=s_, height=0.8, color="tab:blue", alpha=0.75)
+        axes[0].barh(y, horizon, left=s_, height=0.8, color="tab:blue", alpha=0.18,
+                     label=None if labelled else f"predicted, not executed (last {horizon - action_horizon})")
+        axes[0].barh(y, min(action_horizon, T - s_), left=s_, height=0.8, color="tab:blue", alpha=0.75,
+                     label=None if labelled else f"executed (first {action_horizon})")
+        labelled = True
     axes[0].set_yticks([])
+    axes[0].legend(fontsize=7, ncol=2, loc="lower right", bbox_to_anchor=(1.0, 1.0), frameon=False)
     axes[0].set_ylabel("chunks", rotation=0, ha="right", va="center")
     checked = starts[starts > 0]
     # the test at step s compares q_s with the target in force *before* s; the recorded switches are
@@ -408,6 +413,9 @@ def plot_receding_horizon(rollout, action_horizon: int, horizon: int, delta: flo
         for ax in axes:
             ax.axvline(int(s_), color="tab:purple", ls="--", lw=0.8)
     axes[2].set_ylabel("target k_j", rotation=0, ha="right", va="center")
+    shown = index[lo:hi + 1] if len(index[lo:hi + 1]) else index
+    axes[2].set_yticks(range(int(np.nanmin(shown)), int(np.nanmax(shown)) + 1))  # targets are whole numbers
+    axes[2].set_ylim(np.nanmin(shown) - 0.5, np.nanmax(shown) + 0.5)
     axes[2].set_xlabel(f"step t (a chunk of {horizon} every {action_horizon} steps; dashed: a new target)")
     axes[2].set_xlim(lo, hi)
     if title:
