@@ -143,7 +143,7 @@ def default_jobs() -> int:
 
 
 def _run_one(path: Path, preset: str, out_dir: Path, html: bool, timeout: int, threads: int | None) -> float:
-    """Worker process of :func:`run_all`: execute one notebook; return its seconds.
+    """Execute one notebook for :func:`run_all` (in this process or a worker); return its seconds.
 
     ``threads``: math threads of this notebook's kernel (set in this process's environment,
     which the kernel inherits), unless the user has set ``OMP_NUM_THREADS`` themselves.
@@ -187,9 +187,7 @@ def run_all(preset: str, *, only: list[str] | None = None, out_dir: Path | None 
     if workers == 1:
         for i, path in enumerate(paths, 1):
             print(f"[{i}/{n}] {path.name} ({preset}) ...", flush=True)
-            t0 = time.perf_counter()
-            execute_notebook(path, preset, out_dir=out_dir, html=html, timeout=timeout)
-            runs[path] = NotebookRun(path, time.perf_counter() - t0, out_dir / path.name)
+            runs[path] = NotebookRun(path, _run_one(path, preset, out_dir, html, timeout, None), out_dir / path.name)
             print(f"[{i}/{n}] {path.name} done in {runs[path].seconds:.1f} s", flush=True)
     else:
         import multiprocessing
