@@ -260,6 +260,11 @@ def plot_merge_timeline(result: KeyposeResult, min_gap: int | None = None, *, ti
     return fig
 
 
+def _count(n: int, noun: str) -> str:
+    """'1 idle step', '3 idle steps', '0 actions'."""
+    return f"{n} {noun}" + ("" if n == 1 else "s")
+
+
 def plot_realtime_timeline(tl: dict, chunk_len: int, title: str = "", ax=None):
     """The chunks of a real-time rollout against control steps (:func:`bikc_lite.realtime.timeline`).
 
@@ -303,8 +308,10 @@ def plot_realtime_timeline(tl: dict, chunk_len: int, title: str = "", ax=None):
     ax.set_ylim(-0.8, len(req) + 0.8)
     ax.set_yticks([])
     ax.set_xlabel("control step (20 ms each)")
-    d = [b - a for a, b in req]
-    ax.set_title(title or f"delays {sorted(set(d))} steps: {sum(tl['dropped'])} actions dropped, "
-                          f"{tl['idle_steps']} idle steps in {steps}", fontsize=10)
+    d = sorted(set(b - a for a, b in req))
+    delays = ("delay " if len(d) == 1 else "delays ") + ", ".join(map(str, d))
+    ax.set_title(title or f"{delays} {'step' if d == [1] else 'steps'}: "
+                          f"{_count(sum(tl['dropped']), 'action')} dropped, "
+                          f"{_count(tl['idle_steps'], 'idle step')} in {steps}", fontsize=10)
     fig.tight_layout()
     return fig

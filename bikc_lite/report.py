@@ -278,8 +278,10 @@ def comparison_sentences(reports: Mapping[str, Mapping[str, Mapping]], kinds: Se
                 s = f"{title}: no BiKC episode attempted any stage."
             out.append(s)
         if "bikc" in by_kind and "cp" in by_kind:
-            d_ours = 100 * (ours["bikc"][0] - ours["cp"][0])
-            d_paper = 100 * (theirs["bikc"] - theirs["cp"])
+            # differences of the rounded percentages the sentences and tables display, so that a
+            # reader who subtracts the printed numbers gets the printed difference
+            d_ours = float(_pct(ours["bikc"][0])) - float(_pct(ours["cp"][0]))
+            d_paper = float(_pct(theirs["bikc"])) - float(_pct(theirs["cp"]))
             if round(d_ours) == 0:
                 tail = " — no difference here"
             elif (d_ours > 0) == (d_paper > 0):

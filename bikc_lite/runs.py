@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from .config import TRAINING_SECTIONS, Preset, get_preset, preset_from_dict
+from .config import PRESETS, TRAINING_SECTIONS, Preset, get_preset, preset_from_dict
 from .utils import data_root
 
 
@@ -101,6 +101,20 @@ def _matches(folder: Path, task: str, kind: str, obs_mode: str, preset: Preset) 
         return False
     same_settings = all(getattr(stored, s) == getattr(preset, s) for s in TRAINING_SECTIONS)
     return same_settings and (meta.get("task"), meta.get("kind"), meta.get("obs")) == (task, kind, obs_mode)
+
+
+def same_recipe(preset: Preset) -> str | None:
+    """The name of the built-in preset that trains exactly like ``preset``, or None.
+
+    Compares the sections that change what ``train`` produces (:data:`TRAINING_SECTIONS`), so a
+    policy trained as ``lesson`` with ``--steps 40000`` is recognised as the ``reference`` recipe.
+    Its own name wins when it still matches.
+    """
+    for name in [preset.name] + [n for n in PRESETS if n != preset.name]:
+        ref = PRESETS[name]() if name in PRESETS else None
+        if ref is not None and all(getattr(ref, s) == getattr(preset, s) for s in TRAINING_SECTIONS):
+            return name
+    return None
 
 
 def _train_report(folder: Path, policy) -> dict:
@@ -203,7 +217,9 @@ def get_policy(task: str, kind: str, demos, preset: Preset | None = None, *, sou
         folder = pretrained.policy_dir(task, kind, order=order)
         report = _train_report(folder, policy)
         r = e["results"]
-        return policy, report, (f"loaded the shipped {kind} ({e['preset']} preset, {e['steps']['generator']} generator "
+        recipe = same_recipe(policy.preset)
+        named = f"{e['preset']} preset" + (f" = the {recipe} recipe" if recipe and recipe != e["preset"] else "")
+        return policy, report, (f"loaded the shipped {kind} ({named}, {e['steps']['generator']} generator "
                                 f"steps, {100 * r['overall_success']:.0f}% on seeds {r['seed']}.."
                                 f"{r['seed'] + r['episodes'] - 1}) from {folder}")
     root = Path(source).expanduser()

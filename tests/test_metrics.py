@@ -324,3 +324,18 @@ def test_image_lessons_train_on_camera_demos(tmp_path, monkeypatch):
     assert runs.default_source(lesson, obs_mode="image") == "train"
     with pytest.raises(ValueError, match="obs_mode 'rgb'"):
         runs.lesson_demos(TASK, lesson, "rgb")
+
+
+def test_same_recipe_names_the_preset_a_policy_was_trained_like():
+    """A run stored as 'lesson' with the reference's step count is the reference recipe (what the
+    loader prints for the shipped Insertion BiKC); a step count no preset uses is none of them."""
+    import dataclasses
+    from bikc_lite.config import get_preset
+
+    lesson = get_preset("lesson")
+    longer = lesson.replace(train=dataclasses.replace(lesson.train, generator_steps=get_preset("reference").train.generator_steps))
+    assert runs.same_recipe(lesson) == "lesson"
+    assert longer.name == "lesson" and runs.same_recipe(longer) == "reference"
+    assert runs.same_recipe(lesson.replace(train=dataclasses.replace(lesson.train, generator_steps=12345))) is None
+    # the eval section does not change what training produces, so it does not change the recipe
+    assert runs.same_recipe(lesson.replace(eval=dataclasses.replace(lesson.eval, keypose_threshold=0.3))) == "lesson"

@@ -102,6 +102,11 @@ def test_sentences_follow_the_numbers():
     assert "below it for BiKC (0% vs 40%)" in text
     assert "DP-10's mean latency per chunk is 4.0x BiKC's" in text and "below the 4.4x" in text
     assert "'To grasp' here (conditional 0%)" in text and "opposite sign" in text
+    # the keypose's contribution is the difference of the displayed percentages: the paper's
+    # Insertion overall is 40.5% (BiKC) and 16.7% (CP), shown as 40 and 17, so +23, not +24
+    assert round(100 * report.paper_overall("insertion", "BiKC")) == 40
+    assert round(100 * report.paper_overall("insertion", "CP")) == 17
+    assert "+23 in the paper" in text and "+24" not in text
     # a tie at the top is called a tie
     tie = {"transfer_cube": {k: _report("transfer_cube", [4, 0]) for k in ("dp", "cp", "bikc")}}
     assert "a tie" in report.comparison_sentences(tie)[1]
