@@ -297,7 +297,7 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
         **({"note": note} if note else {}),
         "steps": {"generator": rep["generator"]["steps"],
                   "predictor": rep.get("predictor", {}).get("steps") if rep.get("predictor") else None},
-        "train_seconds": rep["wall_seconds"], "machine": machine, "versions": rep.get("versions"),
+        "train_seconds": rep.get("train_seconds", rep["wall_seconds"]), "machine": machine, "versions": rep.get("versions"),
         "weights": STORAGE[storage],
         "eval_settings": {k: eval_settings[k] for k in ("keypose_threshold", "action_smoothing")},
         "results": {"seed": seed, "episodes": episodes, "overall_success": first["overall_success"],

@@ -109,7 +109,10 @@ def fit(model: torch.nn.Module, loss_fn, train_set, val_batches, *, steps: int, 
     """Train ``model`` for ``steps`` steps of ``loss_fn(model, batch, step, steps)``.
 
     Returns {"losses": per-step list (every step), "val": [(step, loss)], "val_metric":
-    [(step, value)], "seconds", "steps_per_second"}. ``val_metric(model, batches)`` is an
+    [(step, value)], "seconds", "segment_seconds", "steps_per_second", "segments"}: ``seconds``
+    is the time spent in the training loop summed over every segment of a resumed run,
+    ``segment_seconds`` and ``steps_per_second`` are of the last segment, and ``segments``
+    lists the step each segment started at (``[0]`` for a run never interrupted). ``val_metric(model, batches)`` is an
     extra held-out measure (e.g. the action error of sampled chunks, which unlike the CT
     loss is comparable across curriculum stages).
 
@@ -126,6 +129,7 @@ def fit(model: torch.nn.Module, loss_fn, train_set, val_batches, *, steps: int, 
                         generator=g, num_workers=0)
     opt = adamw(model.parameters(), tc.lr, tc.weight_decay)
     start, losses, val, metric = 0, [], [], []
+    earlier, starts = 0.0, []   # loop seconds and start steps of the segments before this one
     resume = out / f"resume_{name}.pt" if out is not None else None
     state = _read_resume(resume, steps, fingerprint, name, device)
     if state is not None and state.get("done"):
@@ -141,6 +145,7 @@ def fit(model: torch.nn.Module, loss_fn, train_set, val_batches, *, steps: int, 
         for grp in opt.param_groups:  # the saved groups carry the writer's fused/foreach flags
             grp.update({k: opt.defaults[k] for k in ("fused", "foreach") if k in opt.defaults})
         start, losses, val, metric = state["step"], state["losses"], state["val"], state.get("metric", [])
+        earlier, starts = float(state.get("seconds", 0.0)), list(state.get("starts", [0]))
         torch.set_rng_state(state["rng"])
         batches.restore(state.get("data", {}))
         print(f"resuming {name} from step {start} ({resume})")
@@ -177,14 +182,16 @@ def fit(model: torch.nn.Module, loss_fn, train_set, val_batches, *, steps: int, 
                 torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": done, "steps": steps,
                             **({"ema": ema.shadow.state_dict()} if ema is not None else {}),
                             "losses": losses, "val": val, "metric": metric, "rng": torch.get_rng_state(),
-                            "data": batches.state(), "fingerprint": fingerprint}, tmp)
+                            "data": batches.state(), "fingerprint": fingerprint,
+                            "seconds": earlier + time.perf_counter() - t0, "starts": starts + [start]}, tmp)
     seconds = time.perf_counter() - t0
     if ema is not None:  # inference uses the averaged weights
         model.load_state_dict(ema.shadow.state_dict())
     model.eval()
     ran = steps - start
-    result = {"losses": losses, "val": val, "val_metric": metric, "seconds": seconds,
-              "steps_per_second": ran / seconds if seconds > 0 else float("nan")}
+    result = {"losses": losses, "val": val, "val_metric": metric, "seconds": earlier + seconds,
+              "segment_seconds": seconds, "steps_per_second": ran / seconds if seconds > 0 else float("nan"),
+              "segments": starts + [start]}
     if resume is not None:
         with atomic_path(resume) as tmp:
             torch.save({"done": True, "model": model.state_dict(), "result": result, "steps": steps,
@@ -303,6 +310,9 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
     report.setdefault("offline", {}).update(action_error(policy.generator, traj_val, norm,
                                                          action_horizon=pc.action_horizon, device=device))
     report["wall_seconds"] = round(time.perf_counter() - t_all, 1)
+    # the training loops' time over every segment of a resumed run (wall_seconds is this command's)
+    report["train_seconds"] = round(sum(report[k]["seconds"] for k in ("predictor", "generator")
+                                        if isinstance(report.get(k), dict) and "seconds" in report[k]), 1)
     policy.train_info = {k: v for k, v in report.items() if k not in ("versions",)}
     policy.save(out)
     write_json(out / "train.json", report)
@@ -334,7 +344,7 @@ def _summary(r: dict) -> dict:
     return {"steps": len(losses), "final_loss": float(np.mean(tail)), "val": r["val"],
             "final_val_loss": r["val"][-1][1] if r["val"] else None,
             "val_action_mse": r.get("val_metric", []), "seconds": round(r["seconds"], 1),
-            "steps_per_second": round(r["steps_per_second"], 2),
+            "steps_per_second": round(r["steps_per_second"], 2), "segments": r.get("segments", [0]),
             "loss_curve": [float(np.mean(losses[i:i + 50])) for i in range(0, len(losses), 50)]}
 
 

@@ -65,6 +65,9 @@ def test_set_changes_the_run_and_is_stored_with_it(image_demos, tmp_path, capsys
     assert pol.preset.consistency.s0 == get_preset("smoke").consistency.s0  # untouched fields stay
     rep = json.loads((out / "train.json").read_text())
     assert rep["overrides"] == ["consistency.sigma_max=7.5", "consistency.s1=20"]
+    # the manifest's train time: both training loops (summed over resumed segments), not this command's wall time
+    loops = rep["generator"]["seconds"] + (rep["predictor"]["seconds"] if rep.get("predictor") else 0.0)
+    assert rep["train_seconds"] == pytest.approx(loops, abs=0.11) and rep["train_seconds"] <= rep["wall_seconds"]
 
 
 def test_ema_schedule_and_average():
@@ -116,13 +119,15 @@ def test_fit_resumes_exactly_where_an_interrupted_run_stopped(tmp_path, capsys):
 
     crash_at = None
     ref = fresh()
-    fit(ref, loss_fn, data, [], steps=20, preset=preset, device="cpu", seed=0, name="m", progress=False)
+    whole = fit(ref, loss_fn, data, [], steps=20, preset=preset, device="cpu", seed=0, name="m", progress=False)
+    assert whole["segments"] == [0] and whole["seconds"] == whole["segment_seconds"]
     ref_batches, seen[:] = list(seen), []
     crash_at = 12
     with pytest.raises(RuntimeError, match="simulated crash"):
         fit(fresh(), loss_fn, data, [], steps=20, preset=preset, device="cpu", seed=0, name="m", out=tmp_path,
             progress=False, fingerprint={"seed": 0})
     assert (tmp_path / "resume_m.pt").is_file()  # written at step 10
+    before = torch.load(tmp_path / "resume_m.pt", weights_only=False)["seconds"]   # the first segment's loop time
     crash_at, seen[:] = None, []
     torch.manual_seed(999)  # whatever the caller's generator holds, the resumed run restores its own
     again = fresh()
@@ -130,6 +135,9 @@ def test_fit_resumes_exactly_where_an_interrupted_run_stopped(tmp_path, capsys):
             progress=False, fingerprint={"seed": 0})
     assert "resuming m from step 10" in capsys.readouterr().out
     assert seen == ref_batches[10:] and len(r["losses"]) == 20
+    # the reported time is the whole run's: the first segment's (up to its checkpoint) plus this one
+    assert before > 0 and r["segments"] == [0, 10]
+    assert r["seconds"] == pytest.approx(before + r["segment_seconds"]) and r["seconds"] > r["segment_seconds"]
     assert torch.equal(again.weight, ref.weight) and torch.equal(again.bias, ref.bias)
     # finished: the state is kept (train_policy removes it once the policy is saved) and reused as is
     seen[:] = []
