@@ -4,7 +4,9 @@ The main job of the project. Each notebook under ``notebooks/`` runs top to bott
 a fresh kernel with ``BIKC_LITE_PRESET`` set, from the ``notebooks/`` folder (as
 Jupyter would run it); the executed copy (and an HTML page) is written under
 ``data/build/notebooks/<preset>/``; the source notebooks are never modified. A failing
-cell stops the run with a message naming the notebook, the cell and the error.
+cell stops the run with a message naming the notebook, the cell and the error. The kernels
+import the package of the checkout the runner belongs to (its root goes first on
+``PYTHONPATH``), so a clone never runs another clone's installed code.
 
 With ``--jobs N`` (default: 2 on a machine with at least 2 cores) N notebooks run at once,
 each in its own process and kernel with ``cpu_count // N`` math threads, in lesson order:
@@ -66,8 +68,11 @@ def execute_notebook(path: Path, preset: str, *, out_dir: Path | None = None,
     if out_dir is not None:
         check_out_dir(out_dir, [path])
     nb = nbformat.read(path, as_version=4)
-    old = {k: os.environ.get(k) for k in (PRESET_ENV, "MUJOCO_GL", "PYDEVD_DISABLE_FILE_VALIDATION", HEADLESS_ENV)}
+    old = {k: os.environ.get(k) for k in (PRESET_ENV, "MUJOCO_GL", "PYDEVD_DISABLE_FILE_VALIDATION", HEADLESS_ENV,
+                                          "PYTHONPATH")}
     os.environ[PRESET_ENV] = preset
+    # the kernel imports this checkout's package, whatever else is installed (e.g. another clone, editable)
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(REPO)] + ([old["PYTHONPATH"]] if old["PYTHONPATH"] else []))
     os.environ[HEADLESS_ENV] = "1"  # widgets draw once, without live output areas (see viz.interactive_plot)
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ["PYDEVD_DISABLE_FILE_VALIDATION"] = "1"

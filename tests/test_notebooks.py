@@ -1,6 +1,7 @@
 """Every lesson notebook is stored without outputs and runs top to bottom in the smoke preset."""
 
 import json
+import os
 
 import pytest
 
@@ -37,6 +38,29 @@ def test_a_failing_cell_is_named(tmp_path):
     nbformat.write(nb, p)
     with pytest.raises(NotebookFailed, match=r"(?s)99_broken.ipynb: cell 1 failed.*boom here"):
         execute_notebook(p, "smoke", timeout=60)
+
+
+def test_kernels_import_this_checkout_not_another_package(tmp_path, monkeypatch):
+    """An unrelated `bikc_lite` on PYTHONPATH (another clone, say) would shadow the editable
+    install; the runner puts its own checkout first, so the kernel imports this one."""
+    import nbformat
+    from nbformat.v4 import new_code_cell, new_notebook
+
+    from bikc_lite import run_notebooks
+
+    fake = tmp_path / "elsewhere" / "bikc_lite"
+    fake.mkdir(parents=True)
+    (fake / "__init__.py").write_text("IMPOSTOR = True\n")
+    monkeypatch.setenv("PYTHONPATH", str(fake.parent))
+    repo = run_notebooks.REPO
+    nb = new_notebook(cells=[new_code_cell(
+        "import pathlib, bikc_lite\n"
+        f"assert not hasattr(bikc_lite, 'IMPOSTOR'), bikc_lite.__file__\n"
+        f"assert pathlib.Path(bikc_lite.__file__).resolve().parents[1] == pathlib.Path({str(repo)!r}), bikc_lite.__file__")])
+    p = tmp_path / "98_which.ipynb"
+    nbformat.write(nb, p)
+    execute_notebook(p, "smoke", timeout=60)
+    assert os.environ["PYTHONPATH"] == str(fake.parent)   # the runner's own environment is restored
 
 
 def test_interactive_plot_draws_once_when_unattended(monkeypatch):
