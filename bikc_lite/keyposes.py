@@ -154,7 +154,7 @@ class KeyposeConfig:
             # NOTE(bikc): merge gap 50 steps (1 s) instead of the official 5: with 5 the grippers' first opening from the start pose (~step 16) and, in Transfer, the right gripper's release onset (~273, 33 steps before the left grasp ends) stay as extra keyposes (6 instead of the paper's 4).
             base.update(merge_gap=50)
         if name == "insertion":
-            # NOTE(bikc): stall threshold 0.07 m/s held 10 steps instead of the official 0.05 m/s: by forward kinematics the socket arm's slow approach (steps ~290..340) moves at 0.045..0.061 m/s, straddling 0.05, which gives late or repeated stalls.
+            # NOTE(bikc): stall threshold 0.07 m/s held 10 steps instead of the official 0.05 m/s: by forward kinematics the socket arm's slow approach (steps ~290..340) moves at a median 0.042..0.049 m/s per demo, single steps 0.033..0.076, so it crosses 0.05 both ways, which gives late or repeated stalls.
             base.update(stall=True, stall_arms=("left",), stall_speed=0.07, stall_hold=10)
         if name == "conveyor":
             # NOTE(bikc): conveyor keyposes use only the left gripper's opening onsets and the right gripper's closing ends, so the left grasp of the box is not a boundary and the keyposes are the paper's start, put, pick, end.

@@ -110,9 +110,11 @@ def fit(model: torch.nn.Module, loss_fn, train_set, val_batches, *, steps: int, 
 
     Returns {"losses": per-step list (every step), "val": [(step, loss)], "val_metric":
     [(step, value)], "seconds", "segment_seconds", "steps_per_second", "segments"}: ``seconds``
-    is the time spent in the training loop summed over every segment of a resumed run,
-    ``segment_seconds`` and ``steps_per_second`` are of the last segment, and ``segments``
-    lists the step each segment started at (``[0]`` for a run never interrupted). ``val_metric(model, batches)`` is an
+    is the time spent in the training loop over the whole run: this segment's, plus each earlier
+    segment's up to its last checkpoint (steps lost after it, and a resume file written before
+    this was recorded, count 0); ``segment_seconds`` and ``steps_per_second`` are of the last
+    segment, and ``segments`` lists the step each segment started at (``[0]`` for a run never
+    interrupted). ``val_metric(model, batches)`` is an
     extra held-out measure (e.g. the action error of sampled chunks, which unlike the CT
     loss is comparable across curriculum stages).
 
@@ -146,6 +148,9 @@ def fit(model: torch.nn.Module, loss_fn, train_set, val_batches, *, steps: int, 
             grp.update({k: opt.defaults[k] for k in ("fused", "foreach") if k in opt.defaults})
         start, losses, val, metric = state["step"], state["losses"], state["val"], state.get("metric", [])
         earlier, starts = float(state.get("seconds", 0.0)), list(state.get("starts", [0]))
+        if "seconds" not in state:
+            print(f"note: {resume.name} does not record how long steps 0-{start} took; the reported "
+                  f"training time covers steps {start}-{steps} only")
         torch.set_rng_state(state["rng"])
         batches.restore(state.get("data", {}))
         print(f"resuming {name} from step {start} ({resume})")

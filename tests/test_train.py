@@ -29,6 +29,9 @@ def test_image_policy_trains_saves_and_acts(image_demos, tmp_path, capsys):
     rep = json.loads((out / "train.json").read_text())
     assert rep["obs"] == "image" and rep["generator"]["steps"] == get_preset("smoke").train.generator_steps
     assert "keypose_l2_raw_per_stage" in rep["offline"] and "action_mae_raw" in rep["offline"]
+    # BiKC's train time counts both of its training loops, the predictor's and the generator's
+    both = rep["predictor"]["seconds"] + rep["generator"]["seconds"]
+    assert rep["predictor"]["seconds"] > 0 and rep["train_seconds"] == pytest.approx(both, abs=1e-6)
     pol = load_policy(out, obs_mode="image")
     size = pol.preset.policy.image_size
     task = make_task("transfer_cube", cameras=("top",), image_size=size)
@@ -67,7 +70,7 @@ def test_set_changes_the_run_and_is_stored_with_it(image_demos, tmp_path, capsys
     assert rep["overrides"] == ["consistency.sigma_max=7.5", "consistency.s1=20"]
     # the manifest's train time: both training loops (summed over resumed segments), not this command's wall time
     loops = rep["generator"]["seconds"] + (rep["predictor"]["seconds"] if rep.get("predictor") else 0.0)
-    assert rep["train_seconds"] == pytest.approx(loops, abs=0.11) and rep["train_seconds"] <= rep["wall_seconds"]
+    assert rep["train_seconds"] == pytest.approx(loops, abs=0.11) and rep["train_seconds"] < rep["wall_seconds"]
 
 
 def test_ema_schedule_and_average():
