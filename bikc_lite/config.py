@@ -242,6 +242,8 @@ class EvalConfig:
     """Cap on the rollout length (None: 400 for Transfer, 500 for Insertion, as ACT)."""
     keypose_threshold: float = 0.15
     """epsilon of BiKC's online loop: switch to the next target when ||q - target||_2 (raw 14-D joints) < this (official: 0.25..0.35)."""
+    first_keypose_threshold: float | None = None
+    """epsilon for arriving at the first predicted target only (the grasp keypose), later targets use keypose_threshold; None: keypose_threshold for every target (the paper's single epsilon)."""
     keypose_joints: str = "all"
     """Which joints BiKC's arrival test compares: 'all' 14 (the paper's ||q - k||) or 'arms', the 12 arm joints without the grippers."""
     action_smoothing: int = 1

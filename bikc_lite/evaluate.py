@@ -234,7 +234,9 @@ def json_report(report: dict, policy, checkpoint: str) -> dict:
     checkpoint and the evaluation settings the policy ran with."""
     report = dict(report)
     return {"task": report.pop("task"), "policy": policy.kind, "checkpoint": checkpoint, **report,
-            "keypose_threshold": policy.keypose_threshold, "action_smoothing": policy.action_smoothing,
+            "keypose_threshold": policy.keypose_threshold,
+            "first_keypose_threshold": getattr(policy, "first_keypose_threshold", None),
+            "action_smoothing": policy.action_smoothing,
             "temporal_ensemble": policy.ensembling, "keypose_joints": policy.keypose_joints}
 
 
@@ -271,6 +273,9 @@ def add_arguments(p) -> None:
     p.add_argument("--video-dir", default=None, help="folder for the videos (default: beside --json)")
     p.add_argument("--epsilon", type=float, default=None,
                    help="BiKC keypose switching threshold (default: the checkpoint preset's eval.keypose_threshold)")
+    p.add_argument("--epsilon-first", type=float, default=None,
+                   help="BiKC: a separate threshold for arriving at the first predicted target only, e.g. 0.3 "
+                        "(default: the checkpoint preset's eval.first_keypose_threshold, unset: --epsilon for all)")
     p.add_argument("--action-smoothing", type=int, default=None, metavar="W",
                    help="moving-average window applied to each chunk before execution, odd, 1 = off "
                         "(default: the checkpoint preset's eval.action_smoothing)")
@@ -359,12 +364,16 @@ def main(args) -> int:
         raise ValueError(f"--steps must be a positive number of steps per rollout, got {args.steps}")
     if args.epsilon is not None and not (math.isfinite(args.epsilon) and args.epsilon > 0):
         raise ValueError(f"--epsilon must be a finite number > 0, got {args.epsilon}")
+    if args.epsilon_first is not None and not (math.isfinite(args.epsilon_first) and args.epsilon_first > 0):
+        raise ValueError(f"--epsilon-first must be a finite number > 0, got {args.epsilon_first}")
     if args.action_smoothing is not None:
         check_smoothing(args.action_smoothing)
     policy = load_policy(args.checkpoint, task=args.task)
     ec = policy.preset.eval
     if args.epsilon is not None:
         policy.keypose_threshold = float(args.epsilon)
+    if args.epsilon_first is not None:
+        policy.first_keypose_threshold = float(args.epsilon_first)
     if args.action_smoothing is not None:
         policy.action_smoothing = args.action_smoothing
     if args.no_ensemble:

@@ -146,8 +146,11 @@ def test_eval_bad_video_dir_refused_before_any_rollout(checkpoint, tmp_path, cap
     (["--episodes", "-2"], "--episodes"),
     (["--epsilon", "nan"], "--epsilon"),                            # E17
     (["--epsilon", "inf"], "--epsilon"),
+    (["--epsilon-first", "0"], "--epsilon-first"),
+    (["--epsilon-first", "nan"], "--epsilon-first"),
     (["--seed", str(2**32 - 1), "--episodes", "2"], "2**32 - 1"),   # the 2nd seed would not exist
-], ids=["steps0", "steps-5", "episodes0", "episodes-2", "eps_nan", "eps_inf", "seed_past_2^32"])
+], ids=["steps0", "steps-5", "episodes0", "episodes-2", "eps_nan", "eps_inf", "eps_first0", "eps_first_nan",
+        "seed_past_2^32"])
 def test_eval_bad_numbers_refused_before_any_rollout(checkpoint, tmp_path, capsys, no_rollouts, extra, needle):
     out = tmp_path / "e.json"
     assert cli(eval_argv(checkpoint, out, *extra, episodes=None, steps=None)) == 2

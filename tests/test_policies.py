@@ -1,5 +1,7 @@
 """Policy networks, the policy interface and checkpoints."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -192,6 +194,32 @@ def test_online_keypose_update_rule():
     pol.predict_action_chunk(near)
     assert pol.predictor.calls == 2 and np.allclose(pol.last_keypose, 0.5) and np.allclose(pol.target_keypose, -0.5)
     assert pol.keypose_events[1].deviation == pytest.approx(eps * np.sqrt(14) / 20, rel=1e-5)
+
+
+def test_first_target_threshold_applies_to_the_first_target_only():
+    """With first_keypose_threshold = 0.4 and epsilon = 0.15: a deviation of 0.3 from the first
+    target switches (0.3 < 0.4); the same 0.3 from the second target does not (0.3 > 0.15)."""
+    pol = build_policy("bikc", "transfer_cube", "state", _normalizer("transfer_cube"), P, "cpu")
+    targets = [np.full(14, 0.5), np.full(14, -0.5), np.zeros(14)]
+    pol.predictor = ScriptedPredictor(targets)
+    pol.keypose_threshold, pol.first_keypose_threshold = 0.15, 0.4
+    pol.reset()
+    off = 0.3 / np.sqrt(14)   # a deviation of exactly 0.3 in the 14-D norm
+    pol.predict_action_chunk({"qpos": np.zeros(14), "object_poses": np.zeros(7)})
+    assert pol.threshold_now() == 0.4
+    pol.predict_action_chunk({"qpos": np.full(14, 0.5 + off), "object_poses": np.zeros(7)})
+    assert pol.predictor.calls == 2 and np.allclose(pol.target_keypose, -0.5) and pol.threshold_now() == 0.15
+    pol.predict_action_chunk({"qpos": np.full(14, -0.5 + off), "object_poses": np.zeros(7)})
+    assert pol.predictor.calls == 2   # 0.3 > 0.15 from the second target: kept
+    # unset, every target uses epsilon: the same 0.3 from the first target does not switch
+    pol.first_keypose_threshold, pol.predictor = None, ScriptedPredictor(targets)
+    pol.reset()
+    pol.predict_action_chunk({"qpos": np.zeros(14), "object_poses": np.zeros(7)})
+    pol.predict_action_chunk({"qpos": np.full(14, 0.5 + off), "object_poses": np.zeros(7)})
+    assert pol.predictor.calls == 1 and np.allclose(pol.target_keypose, 0.5) and pol.threshold_now() == 0.15
+    with pytest.raises(ValueError, match="first_keypose_threshold must be > 0"):
+        build_policy("bikc", "transfer_cube", "state", _normalizer("transfer_cube"),
+                     P.replace(eval=dataclasses.replace(P.eval, first_keypose_threshold=-1.0)), "cpu")
 
 
 def test_select_action_executes_action_horizon_per_chunk():

@@ -65,6 +65,8 @@ class Policy:
     seed: int = 0
     keypose_threshold: float | None = None
     """epsilon of the online keypose update (raw joints); None: the preset's ``eval.keypose_threshold``."""
+    first_keypose_threshold: float | None = None
+    """epsilon for arriving at the first target only; None: the preset's ``eval.first_keypose_threshold`` (itself None: ``keypose_threshold``)."""
     action_smoothing: int | None = None
     """Moving-average window applied to each chunk before execution (1 = off); None: ``eval.action_smoothing``."""
     keypose_joints: str | None = None
@@ -77,6 +79,10 @@ class Policy:
             self.keypose_threshold = self.preset.eval.keypose_threshold
         if not self.keypose_threshold > 0:
             raise ValueError(f"keypose_threshold must be > 0, got {self.keypose_threshold}")
+        if self.first_keypose_threshold is None:
+            self.first_keypose_threshold = getattr(self.preset.eval, "first_keypose_threshold", None)
+        if self.first_keypose_threshold is not None and not self.first_keypose_threshold > 0:
+            raise ValueError(f"first_keypose_threshold must be > 0 or None, got {self.first_keypose_threshold}")
         if self.action_smoothing is None:
             self.action_smoothing = self.preset.eval.action_smoothing
         check_smoothing(self.action_smoothing)
@@ -175,7 +181,7 @@ class Policy:
                     # NOTE(bikc): eval.keypose_joints = 'arms' tests arrival on the 12 arm joints only (the paper: all 14, grippers included).
                     diff = diff[list(ARM_JOINTS)]
                 dev = float(np.linalg.norm(diff))
-                if dev < self.keypose_threshold:
+                if dev < self.threshold_now():
                     self.last_keypose = self.target_keypose
                     self._predict_target(cur, dev)
             target = torch.as_tensor(self.normalizer.normalize("qpos", self.target_keypose),
@@ -186,6 +192,14 @@ class Policy:
         self.latencies_ms.append((time.perf_counter() - t0) * 1000)
         self.keypose_calls.append(len(self.keypose_events) > n_events)
         return actions
+
+    def threshold_now(self) -> float:
+        """The epsilon the arrival test uses for the target in force: ``first_keypose_threshold``
+        while the first predicted target is in force (when set), else ``keypose_threshold``."""
+        # NOTE(bikc): eval.first_keypose_threshold (when set) relaxes epsilon for the first target only; the paper uses one epsilon for every target.
+        if self.first_keypose_threshold is not None and len(self.keypose_events) == 1:
+            return float(self.first_keypose_threshold)
+        return float(self.keypose_threshold)
 
     def _predict_target(self, cur: dict, deviation: float) -> None:
         obs = {k: v.unsqueeze(0).to(self.device) for k, v in cur.items()}
