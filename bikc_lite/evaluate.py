@@ -235,7 +235,7 @@ def json_report(report: dict, policy, checkpoint: str) -> dict:
     report = dict(report)
     return {"task": report.pop("task"), "policy": policy.kind, "checkpoint": checkpoint, **report,
             "keypose_threshold": policy.keypose_threshold,
-            "first_keypose_threshold": getattr(policy, "first_keypose_threshold", None),
+            "first_keypose_threshold": policy.first_keypose_threshold,
             "action_smoothing": policy.action_smoothing,
             "temporal_ensemble": policy.ensembling, "keypose_joints": policy.keypose_joints}
 

@@ -99,8 +99,12 @@ def _matches(folder: Path, task: str, kind: str, obs_mode: str, preset: Preset) 
         stored = preset_from_dict(meta["preset"])
     except (KeyError, TypeError, ValueError):
         return False
-    same_settings = all(getattr(stored, s) == getattr(preset, s) for s in TRAINING_SECTIONS)
-    return same_settings and (meta.get("task"), meta.get("kind"), meta.get("obs")) == (task, kind, obs_mode)
+    return _trains_alike(stored, preset) and (meta.get("task"), meta.get("kind"), meta.get("obs")) == (task, kind, obs_mode)
+
+
+def _trains_alike(a: Preset, b: Preset) -> bool:
+    """Whether ``a`` and ``b`` agree on every section that changes what ``train`` produces."""
+    return all(getattr(a, s) == getattr(b, s) for s in TRAINING_SECTIONS)
 
 
 def same_recipe(preset: Preset) -> str | None:
@@ -110,9 +114,8 @@ def same_recipe(preset: Preset) -> str | None:
     policy trained as ``lesson`` with ``--steps 40000`` is recognised as the ``reference`` recipe.
     Its own name wins when it still matches.
     """
-    for name in [preset.name] + [n for n in PRESETS if n != preset.name]:
-        ref = PRESETS[name]() if name in PRESETS else None
-        if ref is not None and all(getattr(ref, s) == getattr(preset, s) for s in TRAINING_SECTIONS):
+    for name in sorted(PRESETS, key=lambda n: n != preset.name):   # its own name first
+        if _trains_alike(PRESETS[name](), preset):
             return name
     return None
 

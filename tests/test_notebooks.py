@@ -55,7 +55,7 @@ def test_kernels_import_this_checkout_not_another_package(tmp_path, monkeypatch)
     repo = run_notebooks.REPO
     nb = new_notebook(cells=[new_code_cell(
         "import pathlib, bikc_lite\n"
-        f"assert not hasattr(bikc_lite, 'IMPOSTOR'), bikc_lite.__file__\n"
+        "assert not hasattr(bikc_lite, 'IMPOSTOR'), bikc_lite.__file__\n"
         f"assert pathlib.Path(bikc_lite.__file__).resolve().parents[1] == pathlib.Path({str(repo)!r}), bikc_lite.__file__")])
     p = tmp_path / "98_which.ipynb"
     nbformat.write(nb, p)

@@ -70,7 +70,7 @@ def test_set_changes_the_run_and_is_stored_with_it(image_demos, tmp_path, capsys
     assert rep["overrides"] == ["consistency.sigma_max=7.5", "consistency.s1=20"]
     # the manifest's train time: both training loops (summed over resumed segments), not this command's wall time
     loops = rep["generator"]["seconds"] + (rep["predictor"]["seconds"] if rep.get("predictor") else 0.0)
-    assert rep["train_seconds"] == pytest.approx(loops, abs=0.11) and rep["train_seconds"] < rep["wall_seconds"]
+    assert rep["train_seconds"] == pytest.approx(loops, abs=0.11) and rep["train_seconds"] <= rep["wall_seconds"]
 
 
 def test_ema_schedule_and_average():

@@ -80,7 +80,7 @@ class Policy:
         if not self.keypose_threshold > 0:
             raise ValueError(f"keypose_threshold must be > 0, got {self.keypose_threshold}")
         if self.first_keypose_threshold is None:
-            self.first_keypose_threshold = getattr(self.preset.eval, "first_keypose_threshold", None)
+            self.first_keypose_threshold = self.preset.eval.first_keypose_threshold
         if self.first_keypose_threshold is not None and not self.first_keypose_threshold > 0:
             raise ValueError(f"first_keypose_threshold must be > 0 or None, got {self.first_keypose_threshold}")
         if self.action_smoothing is None:
