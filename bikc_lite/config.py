@@ -54,7 +54,20 @@ class ConsistencyConfig:
     noise_input_scale: float = 250.0
     """The network's noise input is noise_input_scale * ln(sigma) (iCT: 1000 * 0.25)."""
     two_step_sigma: float = 0.821
-    """Intermediate noise level of two-step sampling (iCT's CIFAR-10 choice)."""
+    """Intermediate noise level of two-step sampling (iCT's CIFAR-10 choice); with training='ct' it is
+    snapped to the nearest level of the final training grid, the only levels the network was trained at."""
+    training: str = "ct"
+    """'ct': the paper's consistency training on the discrete Karras grid with the N(k) curriculum;
+    'ect': continuous-sigma consistency training whose gap t - r shrinks during training and that
+    starts as denoising (r = 0), as Easy Consistency Tuning (Geng et al. 2024)."""
+    ect_stages: int = 8
+    """'ect' only: the gap halves (q = 2) this many times over the run; stage 0 is pure denoising."""
+    ect_mean: float = -1.1
+    """'ect' only: ln t ~ N(ect_mean, ect_std^2), t clipped to [sigma_min, sigma_max] (ECT's P_mean)."""
+    ect_std: float = 2.0
+    """'ect' only: the std of ln t (ECT's P_std)."""
+    ect_top_fraction: float = 0.0
+    """'ect' only: the fraction of each batch trained at exactly t = sigma_max, the level one-step sampling starts from."""
 
 
 @dataclass(frozen=True)

@@ -200,6 +200,64 @@ def ct_pair_loss(net: Network, x: torch.Tensor, z: torch.Tensor, idx: torch.Tens
     return weight * pseudo_huber(student, target, huber_c(x[0].numel(), cfg.huber_c_scale))
 
 
+def ect_stage(k: int, total_steps: int, stages: int) -> int:
+    """The gap stage a = floor(k * stages / K) of continuous consistency training, 0 .. stages - 1.
+
+    Stage 0 trains the denoiser (r = 0); each later stage halves the gap t - r.
+    """
+    if total_steps < 1:
+        raise ValueError(f"total_steps (K) must be >= 1, got {total_steps}")
+    if stages < 1:
+        raise ValueError(f"consistency.ect_stages must be >= 1, got {stages}")
+    return min(stages - 1, (k * stages) // total_steps)
+
+
+def ect_r(t: torch.Tensor, stage: int, sigma_min: float = 0.002) -> torch.Tensor:
+    """The lower level r(t) of ECT's pairs at gap stage ``stage`` (q = 2), clipped below at sigma_min.
+
+    r / t = 1 - n(t) / 2^stage with n(t) = 1 + 8 sigmoid(-t) (Geng et al. 2024): at stage 0
+    r = sigma_min for every t (denoising: the target is the clean sample); the gap t - r then
+    halves stage by stage, smallest where t is large. Shapes follow ``t``.
+    """
+    n = 1.0 + 8.0 * torch.sigmoid(-t)
+    r = t * (1.0 - n / 2.0 ** stage)
+    return r.clamp(min=sigma_min)
+
+
+def ect_loss(net: Network, x: torch.Tensor, cond, k: int, total_steps: int,
+             cfg: ConsistencyConfig = ConsistencyConfig(), *,
+             rng: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
+    """Continuous-sigma consistency training with a shrinking gap (ECT), batch mean and info.
+
+    ln t ~ N(ect_mean, ect_std^2) clipped to [2 sigma_min, sigma_max] (a fraction ect_top_fraction
+    at exactly sigma_max), r = :func:`ect_r` (t, stage), one z shared by both points:
+    lambda d(f_theta(x + t z, t), stopgrad f_theta(x + r z, r)) with lambda = 1 / (t - r) and d
+    the pseudo-Huber distance of :func:`pseudo_huber`. Where r = sigma_min the target is
+    f(x + sigma_min z, sigma_min) = x + sigma_min z, the boundary condition, without a network call.
+    """
+    b = x.shape[0]
+    u = torch.randn(b, generator=rng, dtype=torch.float64)
+    t = torch.exp(cfg.ect_mean + cfg.ect_std * u).clamp(2 * cfg.sigma_min, cfg.sigma_max)
+    if cfg.ect_top_fraction > 0:
+        top = torch.rand(b, generator=rng, dtype=torch.float64) < cfg.ect_top_fraction
+        t = torch.where(top, torch.full_like(t, cfg.sigma_max), t)
+    z = torch.randn(x.shape, generator=rng, dtype=x.dtype).to(x.device)
+    stage = ect_stage(k, total_steps, cfg.ect_stages)
+    r = ect_r(t, stage, cfg.sigma_min)
+    t_, r_ = t.to(x.dtype).to(x.device), r.to(x.dtype).to(x.device)
+    student = denoise(net, x + _bcast(t_, x) * z, t_, cond, cfg)
+    target = x + _bcast(r_, x) * z  # f(., sigma_min) is the identity
+    inner = r_ > cfg.sigma_min
+    if bool(inner.any()):
+        with torch.no_grad():
+            ci = cond[inner] if isinstance(cond, torch.Tensor) else cond
+            target = target.clone()
+            target[inner] = denoise(net, target[inner], r_[inner], ci, cfg)
+    weight = 1.0 / (t_ - r_)
+    per = weight * pseudo_huber(student, target, huber_c(x[0].numel(), cfg.huber_c_scale))
+    return per.mean(), {"stage": stage, "mean_gap_ratio": float((r / t).mean())}
+
+
 @torch.no_grad()
 def sample_onestep(net: Network, shape: tuple, cond=None,
                    cfg: ConsistencyConfig = ConsistencyConfig(), *,
@@ -254,6 +312,36 @@ def sampling_sigmas(k: int, cfg: ConsistencyConfig = ConsistencyConfig()) -> lis
     if k == 1:
         return [cfg.sigma_max]
     if k == 2:
-        # NOTE(bikc): the paper samples in one step only; two-step sampling re-noises to 0.821 (iCT's choice).
-        return [cfg.sigma_max, cfg.two_step_sigma]
+        # NOTE(bikc): the paper samples in one step only; two-step sampling re-noises to two_step_sigma (iCT: 0.821), snapped to a training level under 'ct'.
+        return [cfg.sigma_max, two_step_level(cfg)]
     return karras_sigmas(k + 1, cfg.sigma_min, cfg.sigma_max, cfg.rho).tolist()[::-1][:k]
+
+
+def training_levels(cfg: ConsistencyConfig = ConsistencyConfig()) -> torch.Tensor | None:
+    """The noise levels the network is trained at by the end of a 'ct' run (the final curriculum
+    grid, N = s1 + 1 Karras points), or None for 'ect', which trains on continuous sigma."""
+    if cfg.training == "ect":
+        return None
+    check_training(cfg)
+    return karras_sigmas(cfg.s1 + 1, cfg.sigma_min, cfg.sigma_max, cfg.rho)
+
+
+def two_step_level(cfg: ConsistencyConfig = ConsistencyConfig()) -> float:
+    """The re-noise level of two-step sampling: ``two_step_sigma``, snapped (in ln sigma) to the nearest
+    interior level of the final 'ct' training grid; unchanged for 'ect' (continuous sigma)."""
+    levels = training_levels(cfg)
+    if levels is None:
+        return float(cfg.two_step_sigma)
+    inner = levels[1:-1] if len(levels) > 2 else levels
+    i = int(torch.argmin((torch.log(inner) - math.log(cfg.two_step_sigma)).abs()))
+    return float(inner[i])
+
+
+TRAININGS = ("ct", "ect")
+"""Valid values of ``consistency.training``."""
+
+
+def check_training(cfg: ConsistencyConfig) -> None:
+    """A ValueError naming the valid values when ``cfg.training`` is unknown."""
+    if cfg.training not in TRAININGS:
+        raise ValueError(f"unknown consistency.training {cfg.training!r}; valid: {', '.join(TRAININGS)}")

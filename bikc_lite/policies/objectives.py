@@ -30,10 +30,19 @@ class ConsistencyObjective:
     """One network call per chunk (the paper's one-step inference)."""
 
     def __init__(self, cfg: ConsistencyConfig):
+        cm.check_training(cfg)
         self.cfg = cfg
 
     def loss(self, net, x, cond, step: int, total_steps: int, rng: torch.Generator | None = None):
-        """lambda(sigma_n) d(f(x + sigma_{n+1} z), stopgrad f(x + sigma_n z)), batch mean; info {'n_points': N(k)}."""
+        """lambda d(f(x + sigma_hi z), stopgrad f(x + sigma_lo z)), batch mean, and an info dict.
+
+        ``consistency.training`` 'ct' (the paper's): pairs of neighbouring levels of the N(k)
+        grid, info {'n_points': N(k)}; 'ect': continuous t with a gap that shrinks from
+        denoising (:func:`~bikc_lite.consistency.ect_loss`), info {'stage', 'mean_gap_ratio'}.
+        """
+        if self.cfg.training == "ect":
+            # NOTE(bikc): training='ect' replaces the paper's discrete CT curriculum by ECT's continuous, shrinking-gap consistency training that starts as denoising.
+            return cm.ect_loss(net, x, cond, step, total_steps, self.cfg, rng=rng)
         loss, info = cm.ct_loss(net, x, cond, step, total_steps, self.cfg, rng=rng)
         return loss, {"n_points": info.n_points}
 
