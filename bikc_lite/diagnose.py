@@ -97,10 +97,43 @@ def taxonomy(outcomes: list[dict]) -> dict:
             "switches_by_max_reward": {str(k): dict(sorted(v.items())) for k, v in sorted(table.items())}}
 
 
+def offline_report(policy, demos, *, batches: int | None = None) -> dict:
+    """:func:`bikc_lite.metrics.generator_report` of ``policy``'s generator on the held-out windows of the
+    split its training used (``demos`` must be the demos it was trained on), printed and returned."""
+    from .datasets import fixed_batches
+    from .metrics import generator_report
+    from .runs import heldout_sets
+
+    if policy.kind == "act":
+        raise ValueError("--offline measures the 16-step chunk generators (bikc, cp, dp); ACT predicts "
+                         f"{policy.preset.act.chunk_size}-step chunks from other windows")
+    pre = policy.preset
+    held = heldout_sets(policy.task, demos, policy.generator.spec.keys, policy.normalizer, pre, policy.seed)
+    val = fixed_batches(held["traj"], batches or pre.train.val_batches, pre.train.batch_size, policy.seed)
+    rep = generator_report(policy.generator, val, policy.normalizer, action_horizon=pre.policy.action_horizon)
+    jit = rep.get("jitter", {})
+    print(f"offline, {len(held['files'])} held-out episodes: action error {rep['action_mae_raw']:.4f} rad, "
+          f"chunk jitter {jit.get('sampled_rad_per_step', float('nan')):.4f} rad/step against the demos' "
+          f"{jit.get('demo_rad_per_step', float('nan')):.4f} ({jit.get('ratio', float('nan')):.2f}x)")
+    for k, v in rep.get("by_steps", {}).items():
+        print(f"  {k}-step sampling: error {v['action_mae_raw']:.4f} rad, jitter {v['jitter_ratio']:.2f}x")
+    if "noise_dependence" in rep:
+        nd = rep["noise_dependence"]
+        print(f"  one-step chunk from z against -z: {nd['antithetic_mae_raw']:.4f} rad apart "
+              f"(error against the demo {nd['mae_raw']:.4f})")
+        print("  denoising error |f(x + sigma z, sigma) - x| (rad; * = a training level): " + ", ".join(
+            f"{r['sigma']:.3g}{'*' if r['on_grid'] else ''} {r['mae_raw']:.4f}" for r in rep["denoising_error"]))
+    return rep
+
+
 def add_arguments(p) -> None:
     p.add_argument("--task", required=True, help=" | ".join(TASK_NAMES))
     p.add_argument("--checkpoint", required=True, help="folder written by `train`")
-    p.add_argument("--seeds", required=True, help="first:count, e.g. 1000:50 (demonstration seeds allowed)")
+    p.add_argument("--seeds", default=None, help="first:count, e.g. 1000:50 (demonstration seeds allowed)")
+    p.add_argument("--offline", default=None, metavar="DEMOS",
+                   help="also (or, without --seeds, only) measure the generator on the held-out windows of the "
+                        "demos it was trained on: action error and chunk jitter by sampling steps, and for "
+                        "consistency generators the noise dependence and the denoising error across sigma")
     p.add_argument("--epsilon", type=float, default=None, help="BiKC switching threshold (default: the checkpoint's)")
     p.add_argument("--action-smoothing", type=int, default=None, metavar="W",
                    help="moving-average window applied to each chunk before execution (default: the checkpoint's)")
@@ -117,11 +150,22 @@ def main(args) -> int:
     from .utils import check_writable, write_json_or_print
 
     spec = task_spec(args.task)
+    if args.seeds is None and args.offline is None:
+        raise ValueError("diagnose needs --seeds FIRST:COUNT (closed-loop rollouts), --offline DEMOS, or both")
     first, _, count = str(args.seeds).partition(":")
-    if not (first.isdigit() and count.isdigit() and int(count) >= 1):
+    if args.seeds is not None and not (first.isdigit() and count.isdigit() and int(count) >= 1):
         raise ValueError(f"--seeds must look like FIRST:COUNT with COUNT >= 1, e.g. 1000:50; got {args.seeds!r}")
+    if args.offline is not None and not Path(args.offline).is_dir():
+        raise FileNotFoundError(f"--offline {args.offline} is not a folder of episodes")
     out = check_writable(args.json, overwrite=args.overwrite, what="--json") if args.json else None
     policy = load_policy(args.checkpoint, task=args.task)
+    offline = offline_report(policy, args.offline) if args.offline is not None else None
+    if args.seeds is None:
+        if out is not None:
+            write_json_or_print(out, {"task": args.task, "checkpoint": str(Path(args.checkpoint).resolve()),
+                                      "offline": offline})
+            print(f"wrote {out}")
+        return 0
     if args.epsilon is not None:
         if not (np.isfinite(args.epsilon) and args.epsilon > 0):
             raise ValueError(f"--epsilon must be a finite number > 0, got {args.epsilon}")
@@ -146,6 +190,6 @@ def main(args) -> int:
                                   "keypose_joints": policy.keypose_joints,
                                   "stage_names": list(spec.stage_names), "stage_success": report["stage_success"],
                                   "overall_success": report["overall_success"], "taxonomy": tax,
-                                  "outcomes": outcomes})
+                                  "outcomes": outcomes, **({"offline": offline} if offline is not None else {})})
         print(f"wrote {out}")
     return 0

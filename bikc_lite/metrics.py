@@ -96,6 +96,133 @@ def sample_chunks(generator, batch: dict, n_samples: int = 1, seed: int = 0, *, 
     return torch.stack([generator.sample(obs, tk, rng=rng, steps=steps).cpu() for _ in range(n_samples)])
 
 
+def _arm_steps(raw: np.ndarray) -> np.ndarray:
+    """Mean |a_{t+1} - a_t| over the 12 arm joints of raw chunks ``(B, H, 14)``, per chunk ``(B,)``."""
+    from .aloha import ARM_JOINTS
+
+    arms = raw[..., list(ARM_JOINTS)]
+    return np.abs(np.diff(arms, axis=1)).mean(axis=(1, 2))
+
+
+@torch.no_grad()
+def chunk_jitter(generator, batches: Iterable[dict], normalizer, *, steps: int | None = None,
+                 seed: int = 0, device=None) -> dict:
+    """How much sampled chunks move from step to step, against the demonstrated chunks of the same windows.
+
+    The step of a chunk is mean |a_{t+1} - a_t| over its 12 arm joints (raw radians, grippers
+    left out). Returns ``{"sampled_rad_per_step", "demo_rad_per_step", "ratio"}`` (ratio =
+    sampled / demo: 1 is as smooth as the demonstrations); ``{}`` without batches.
+    """
+    rng = torch.Generator().manual_seed(seed)
+    got, ref = [], []
+    for b in batches:
+        b = _to(b, device)
+        tk = b.get("target_keypose") if generator.uses_keypose else None
+        pred = generator.sample(b["obs"], tk, rng=rng, steps=steps)
+        got.append(_arm_steps(normalizer.unnormalize("action", _numpy(pred))))
+        ref.append(_arm_steps(normalizer.unnormalize("action", _numpy(b["action"]))))
+    if not got:
+        return {}
+    s, d = float(np.concatenate(got).mean()), float(np.concatenate(ref).mean())
+    return {"sampled_rad_per_step": s, "demo_rad_per_step": d, "ratio": s / d if d > 0 else float("nan")}
+
+
+def _consistency_parts(generator):
+    objective = getattr(generator, "objective", None)
+    if getattr(objective, "name", None) != "consistency":
+        raise ValueError(f"this measure needs a consistency generator (BiKC or CP); got "
+                         f"{type(generator).__name__} with objective {getattr(objective, 'name', objective)!r}")
+    return objective.cfg
+
+
+@torch.no_grad()
+def noise_dependence(generator, batches: Iterable[dict], normalizer, *, seed: int = 0, device=None) -> dict:
+    """How much a one-step chunk depends on its initial noise: f(sigma_max z) against f(-sigma_max z).
+
+    For a deterministic demonstrator the ideal one-step map ignores z. Returns
+    ``{"antithetic_mae_raw": mean |f(z) - f(-z)|, "mae_raw": mean |f(z) - demo|}`` (raw units,
+    all 14 joints), so the first can be read against the second.
+    """
+    from . import consistency as cm
+
+    cfg = _consistency_parts(generator)
+    rng = torch.Generator().manual_seed(seed)
+    anti, err = [], []
+    for b in batches:
+        b = _to(b, device)
+        tk = b.get("target_keypose") if generator.uses_keypose else None
+        cond = generator.condition(b["obs"], tk)
+        z = torch.randn(b["action"].shape, generator=rng).to(cond.device)
+        sig = torch.full((z.shape[0],), cfg.sigma_max, device=cond.device)
+        f_pos = cm.denoise(generator.unet, cfg.sigma_max * z, sig, cond, cfg).clamp(-1, 1)
+        f_neg = cm.denoise(generator.unet, -cfg.sigma_max * z, sig, cond, cfg).clamp(-1, 1)
+        raw = lambda x: normalizer.unnormalize("action", _numpy(x))  # noqa: E731
+        anti.append(np.abs(raw(f_pos) - raw(f_neg)).mean())
+        err.append(np.abs(raw(f_pos) - raw(b["action"])).mean())
+    if not anti:
+        return {}
+    return {"antithetic_mae_raw": float(np.mean(anti)), "mae_raw": float(np.mean(err))}
+
+
+@torch.no_grad()
+def denoising_error(generator, batches: Sequence[dict], normalizer, sigmas: Sequence[float] | None = None, *,
+                    seed: int = 0, device=None) -> list[dict]:
+    """The consistency function's error |f(x + sigma z, sigma) - x| at each noise level, on held-out windows.
+
+    ``sigmas`` default: 13 levels log-spaced over (sigma_min, sigma_max], which lie mostly off a
+    coarse training grid. Returns rows ``{"sigma", "mae_raw", "on_grid"}``, ``on_grid`` True where
+    sigma is (to 1e-6 relative) a level of the final 'ct' training grid (None under 'ect').
+    """
+    from . import consistency as cm
+
+    cfg = _consistency_parts(generator)
+    if sigmas is None:
+        sigmas = np.geomspace(cfg.sigma_min * 5, cfg.sigma_max, 13).tolist()
+    grid = cm.training_levels(cfg)
+    rows = []
+    for s in sigmas:
+        s = float(s)
+        if not cfg.sigma_min < s <= cfg.sigma_max * (1 + 1e-9):
+            raise ValueError(f"sigma {s} lies outside ({cfg.sigma_min}, {cfg.sigma_max}]")
+        rng = torch.Generator().manual_seed(seed)
+        errs = []
+        for b in batches:
+            b = _to(b, device)
+            tk = b.get("target_keypose") if generator.uses_keypose else None
+            cond = generator.condition(b["obs"], tk)
+            x = b["action"]
+            z = torch.randn(x.shape, generator=rng).to(x.device)
+            out = cm.denoise(generator.unet, x + s * z, torch.full((x.shape[0],), s, device=x.device), cond, cfg)
+            errs.append(np.abs(normalizer.unnormalize("action", _numpy(out.clamp(-1, 1)))
+                               - normalizer.unnormalize("action", _numpy(x))).mean())
+        on = None if grid is None else bool((torch.abs(grid / s - 1) < 1e-6).any())
+        rows.append({"sigma": s, "mae_raw": float(np.mean(errs)), "on_grid": on})
+    return rows
+
+
+def generator_report(generator, batches: Sequence[dict], normalizer, *, action_horizon: int = 8,
+                     device=None, steps_list: Sequence[int] = (1, 2)) -> dict:
+    """The offline measures of a trajectory generator in one dict (what ``train.json`` stores as "offline").
+
+    ``action_error`` and ``chunk_jitter`` at each number of sampling steps in ``steps_list``
+    (consistency) or at the objective's default (diffusion, ACT), and, for consistency
+    generators, ``noise_dependence`` and ``denoising_error``.
+    """
+    out = dict(action_error(generator, batches, normalizer, action_horizon=action_horizon, device=device))
+    if not out:
+        return out
+    out["jitter"] = chunk_jitter(generator, batches, normalizer, device=device)
+    if getattr(getattr(generator, "objective", None), "name", None) == "consistency":
+        out["by_steps"] = {str(k): {"action_mae_raw": action_error(generator, batches, normalizer, steps=k,
+                                                                   device=device)["action_mae_raw"],
+                                    "jitter_ratio": chunk_jitter(generator, batches, normalizer, steps=k,
+                                                                 device=device)["ratio"]}
+                           for k in steps_list}
+        out["noise_dependence"] = noise_dependence(generator, batches, normalizer, device=device)
+        out["denoising_error"] = denoising_error(generator, batches, normalizer, device=device)
+    return out
+
+
 @torch.no_grad()
 def keypose_sensitivity(generator, batches: Sequence[dict], normalizer, seed: int = 0) -> dict:
     """How much a BiKC chunk depends on the keypose input, against how much on the noise.

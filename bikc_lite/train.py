@@ -24,7 +24,7 @@ from .aloha import TASK_NAMES, check_choice, task_spec
 from .cli import override
 from .config import TRAINING_SECTIONS, Preset, get_preset, preset_name
 from .datasets import fixed_batches
-from .metrics import action_error, keypose_error
+from .metrics import action_error, generator_report, keypose_error
 from .policies import KINDS, OBS_MODES, POLICY_KINDS, Policy, build_policy, obs_spec
 from .utils import adamw, atomic_path, cosine_lr, file_digests, git_commit, seed_everything, versions, write_json
 from .utils import progress as progress_bar
@@ -84,7 +84,7 @@ def _read_resume(path: Path | None, steps: int, fingerprint: dict | None, name: 
     if path is None or not path.is_file():
         return None
     try:
-        state = torch.load(path, map_location=device, weights_only=False)
+        state = torch.load(path, map_location=device, weights_only=True)  # plain types and tensors only: a crafted file cannot run code
     except Exception as exc:  # a truncated or foreign file: never trust it
         print(f"not resuming {name}: {path} cannot be read ({exc}); starting from step 0")
         path.unlink()
@@ -312,8 +312,8 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
             fingerprint=fingerprint, val_metric=lambda m, batches: action_error(m, batches, norm, action_horizon=pc.action_horizon,
                                                        device=device)["action_mse_normalized"])
     report["generator"] = _summary(r)
-    report.setdefault("offline", {}).update(action_error(policy.generator, traj_val, norm,
-                                                         action_horizon=pc.action_horizon, device=device))
+    report.setdefault("offline", {}).update(generator_report(policy.generator, traj_val, norm,
+                                                             action_horizon=pc.action_horizon, device=device))
     report["wall_seconds"] = round(time.perf_counter() - t_all, 1)
     # the training loops' time over every segment of a resumed run (wall_seconds is this command's)
     report["train_seconds"] = round(sum(report[k]["seconds"] for k in ("predictor", "generator")
@@ -381,6 +381,10 @@ def main(args) -> int:
     parts = [f"{k} loss {rep[k]['final_loss']:.4f} (val {rep[k]['final_val_loss']})"
              for k in ("predictor", "generator") if k in rep]
     print(f"trained {args.policy} on {args.task} in {rep['wall_seconds'] / 60:.1f} min: " + "; ".join(parts))
-    print(f"offline: {rep['offline']}")
+    off = rep["offline"]
+    brief = {k: off[k] for k in ("action_mae_raw", "executed_action_mae_raw", "keypose_mae_raw") if k in off}
+    if "jitter" in off:
+        brief["jitter_ratio"] = off["jitter"].get("ratio")
+    print(f"offline (held-out windows; all measures in train.json): {brief}")
     print(f"checkpoint: {Path(args.out).resolve()} (train.json beside it)")
     return 0

@@ -321,3 +321,29 @@ def test_train_refuses_exploded_episodes_and_records_the_keypose_settings(pristi
     assert rc == 0 and "differ from transfer_cube's defaults in merge_gap" in printed
     kp = json.loads((tmp_path / "ck2" / "train.json").read_text())["keyposes"]
     assert [c["merge_gap"] for c in kp["configs"]] == [5] and kp["sources"] == {"stored": 2}
+
+
+class _Payload:
+    """Unpickling this runs ``touch <path>``: what a crafted resume file could do."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        import os
+
+        return (os.system, (f"touch {self.path}",))
+
+
+def test_a_crafted_resume_state_never_runs_code(pristine, tmp_path, capsys):
+    """Reliability review (bde19e7), high: a resume_*.pt in a shared or downloaded --out folder ran
+    code when train loaded it (weights_only=False). Now it is read as data only, refused by name and
+    training starts from step 0."""
+    demos = copy_of(pristine, "transfer_cube", tmp_path / "demos")
+    out, flag = tmp_path / "ck", tmp_path / "code_ran"
+    out.mkdir()
+    torch.save({"steps": 20, "fingerprint": None, "model": _Payload(flag)}, out / "resume_generator.pt")
+    rc, printed, _ = _train(demos, out, capsys, "--policy", "cp")
+    assert not flag.exists(), "unpickling the crafted resume state executed code"
+    assert rc == 0 and "not resuming generator" in printed and "cannot be read" in printed
+    assert (out / "policy.pt").is_file()

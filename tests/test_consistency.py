@@ -163,3 +163,82 @@ def test_multistep_shapes_clipping_and_validation():
         cm.sample_multistep(net, (7, 2), [0.5, 80.0])
     with pytest.raises(ValueError, match="lie in"):
         cm.sample_multistep(net, (7, 2), [100.0])
+
+
+# --------------------------------------------------------------------------- ECT and two-step sampling
+
+def test_ect_gap_schedule_closed_form():
+    t = torch.tensor([0.01, 0.5, 2.0, 10.0], dtype=torch.float64)
+    # stage 0: r/t = 1 - n(t) <= 0 everywhere, so r is clipped to sigma_min (pure denoising)
+    assert torch.equal(cm.ect_r(t, 0, 0.002), torch.full_like(t, 0.002))
+    for stage in (1, 3, 7):
+        n = 1 + 8 / (1 + torch.exp(t))  # 1 + 8 sigmoid(-t)
+        want = (t * (1 - n / 2 ** stage)).clamp(min=0.002)
+        assert torch.allclose(cm.ect_r(t, stage, 0.002), want, rtol=1e-12)
+    r3, r7 = cm.ect_r(t, 3, 0.002), cm.ect_r(t, 7, 0.002)
+    assert torch.all(r7 >= r3) and torch.all(r7 < t)  # the gap shrinks and stays positive
+    # K = 800, 8 stages: 100 steps each; the last step is in the last stage
+    assert [cm.ect_stage(k, 800, 8) for k in (0, 99, 100, 450, 799)] == [0, 0, 1, 4, 7]
+    with pytest.raises(ValueError, match="ect_stages"):
+        cm.ect_stage(0, 10, 0)
+
+
+def test_ect_stage_zero_is_the_denoising_loss():
+    # at stage 0 the target is x + sigma_min z: the loss equals lambda d(f(x + t z, t), x + sigma_min z)
+    torch.manual_seed(0)
+    net, x = _Tiny(), torch.randn(16, 2) * 0.5
+    cfg = ConsistencyConfig(training="ect", sigma_max=10.0)
+    loss, info = cm.ect_loss(net, x, None, 0, 100, cfg, rng=torch.Generator().manual_seed(3))
+    g = torch.Generator().manual_seed(3)
+    t = torch.exp(cfg.ect_mean + cfg.ect_std * torch.randn(16, generator=g, dtype=torch.float64)).clamp(0.004, 10.0)
+    z = torch.randn(x.shape, generator=g)
+    tf = t.float()
+    student = cm.denoise(net, x + tf[:, None] * z, tf, None, cfg)
+    d = cm.pseudo_huber(student, x + cfg.sigma_min * z, cm.huber_c(2, cfg.huber_c_scale))
+    assert info["stage"] == 0
+    assert loss.item() == pytest.approx((d / (tf - cfg.sigma_min)).mean().item(), rel=1e-5)
+
+
+def test_ect_later_stage_uses_a_stopgrad_target_and_top_fraction():
+    torch.manual_seed(0)
+    net, x = _Tiny(), torch.randn(64, 2) * 0.5
+    cfg = ConsistencyConfig(training="ect", sigma_max=10.0, ect_top_fraction=1.0)
+    loss, info = cm.ect_loss(net, x, None, 99, 100, cfg, rng=torch.Generator().manual_seed(1))
+    assert info["stage"] == cfg.ect_stages - 1
+    # every t is sigma_max: r/t = 1 - n(10)/2^7 for all of them
+    n = 1 + 8 / (1 + math.exp(10.0))
+    assert info["mean_gap_ratio"] == pytest.approx(1 - n / 2 ** 7, rel=1e-9)
+    loss.backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in net.parameters())
+
+
+def test_ect_learns_the_modes_in_one_step():
+    torch.manual_seed(0)
+    cfg = ConsistencyConfig(training="ect", sigma_max=10.0, ect_stages=4)
+    data = torch.cat([torch.randn(256, 2) * 0.05 + 0.6, torch.randn(256, 2) * 0.05 - 0.6])
+    net = ToyDenoiser(2, hidden=64, blocks=2, emb_dim=32)
+    near_before = _near_modes(net, cfg)
+    opt = torch.optim.Adam(net.parameters(), lr=2e-3)
+    g = torch.Generator().manual_seed(1)
+    for k in range(600):
+        loss, _ = cm.ect_loss(net, data[torch.randint(0, 512, (128,), generator=g)], None, k, 600, cfg, rng=g)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert near_before < 0.2 and _near_modes(net, cfg) > 0.5
+
+
+def test_two_step_level_lies_on_the_training_grid():
+    lesson = ConsistencyConfig(s0=10, s1=10, sigma_max=10.0)
+    grid = cm.karras_sigmas(11, 0.002, 10.0, 7.0)
+    level = cm.two_step_level(lesson)
+    assert (torch.abs(grid / level - 1) < 1e-9).any()  # one of the 11 trained levels ...
+    nearest = min(grid.tolist()[1:-1], key=lambda g: abs(math.log(g) - math.log(0.821)))  # brute force
+    assert level == pytest.approx(nearest) and level == pytest.approx(0.988, abs=1e-3)
+    assert cm.sampling_sigmas(2, lesson) == [10.0, level]
+    paper = ConsistencyConfig()  # 161 levels up to 80: the nearest one is within a few percent
+    assert abs(math.log(cm.two_step_level(paper) / 0.821)) < 0.05
+    ect = ConsistencyConfig(training="ect")
+    assert cm.two_step_level(ect) == 0.821 and cm.training_levels(ect) is None
+    with pytest.raises(ValueError, match="consistency.training"):
+        cm.two_step_level(ConsistencyConfig(training="bogus"))

@@ -339,3 +339,53 @@ def test_same_recipe_names_the_preset_a_policy_was_trained_like():
     assert runs.same_recipe(lesson.replace(train=dataclasses.replace(lesson.train, generator_steps=12345))) is None
     # the eval section does not change what training produces, so it does not change the recipe
     assert runs.same_recipe(lesson.replace(eval=dataclasses.replace(lesson.eval, keypose_threshold=0.3))) == "lesson"
+
+
+def test_chunk_jitter_of_the_demo_and_of_a_zigzag(held):
+    data, h = held
+    norm = data["normalizer"]
+    batches = fixed_batches(h["traj"], 2, 8, seed=3)
+    same = metrics.chunk_jitter(_Replay(batches, 0.0, False), batches, norm)
+    assert same["ratio"] == pytest.approx(1.0) and same["demo_rad_per_step"] > 0
+    # a +-c zigzag along time on top of the demo adds about 2c/scale per step where the demo moves less
+
+    class _Zig(_Replay):
+        def sample(self, obs, target_keypose=None, *, rng=None, steps=None):
+            a = super().sample(obs, target_keypose)
+            sign = (-1.0) ** torch.arange(a.shape[1], dtype=a.dtype)
+            return a + 0.05 * sign[None, :, None]
+
+    zig = metrics.chunk_jitter(_Zig(batches, 0.0, False), batches, norm)
+    assert zig["ratio"] > 1.5
+    assert metrics.chunk_jitter(_Replay(batches, 0.0, False), [], norm) == {}
+
+
+def test_noise_dependence_and_denoising_error_of_a_consistency_generator(held):
+    from bikc_lite import consistency as cm
+    from bikc_lite.config import ConsistencyConfig
+    from bikc_lite.policies import ConsistencyObjective, build_generator
+
+    data, h = held
+    norm = data["normalizer"]
+    batches = fixed_batches(h["traj"], 1, 8, seed=3)
+    cfg = ConsistencyConfig(s0=10, s1=10, sigma_max=10.0)
+    torch.manual_seed(0)
+    gen = build_generator(obs_spec(TASK, "state", P.policy), P.policy, ConsistencyObjective(cfg), with_keypose=False)
+    # a network that outputs zeros: f = c_skip x, so f(z) - f(-z) = 2 c_skip sigma_max z exactly
+    for p in gen.unet.parameters():
+        torch.nn.init.zeros_(p)
+    nd = metrics.noise_dependence(gen, batches, norm, seed=4)
+    z = torch.randn(batches[0]["action"].shape, generator=torch.Generator().manual_seed(4))
+    c_skip = cm.scalings(torch.tensor(10.0), 0.5, 0.002)[0]
+    f = lambda s: (c_skip * s * 10.0 * z).clamp(-1, 1).double().numpy()  # noqa: E731
+    want = np.abs(norm.unnormalize("action", f(1)) - norm.unnormalize("action", f(-1))).mean()
+    assert nd["antithetic_mae_raw"] == pytest.approx(want, rel=1e-5) and want > 0
+    rows = metrics.denoising_error(gen, batches, norm, [0.002 * 1.0001, 0.99, 10.0])
+    grid = cm.karras_sigmas(11, 0.002, 10.0, 7.0)
+    assert [r["on_grid"] for r in rows] == [False, False, True]
+    assert (torch.abs(grid - 0.99) > 1e-3).all()
+    assert rows[0]["mae_raw"] < 1e-3 < rows[2]["mae_raw"]  # near sigma_min f is the identity
+    with pytest.raises(ValueError, match="outside"):
+        metrics.denoising_error(gen, batches, norm, [20.0])
+    with pytest.raises(ValueError, match="consistency generator"):
+        metrics.noise_dependence(_Replay(batches, 0.0, False), batches, norm)

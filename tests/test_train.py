@@ -130,7 +130,7 @@ def test_fit_resumes_exactly_where_an_interrupted_run_stopped(tmp_path, capsys):
         fit(fresh(), loss_fn, data, [], steps=20, preset=preset, device="cpu", seed=0, name="m", out=tmp_path,
             progress=False, fingerprint={"seed": 0})
     assert (tmp_path / "resume_m.pt").is_file()  # written at step 10
-    before = torch.load(tmp_path / "resume_m.pt", weights_only=False)["seconds"]   # the first segment's loop time
+    before = torch.load(tmp_path / "resume_m.pt", weights_only=True)["seconds"]   # the first segment's loop time
     crash_at, seen[:] = None, []
     torch.manual_seed(999)  # whatever the caller's generator holds, the resumed run restores its own
     again = fresh()
