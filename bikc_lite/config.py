@@ -9,7 +9,7 @@ One switch picks every size in the project: the environment variable
   coarser consistency-training noise grid (11 points up to sigma 10) that learns faster there.
 - ``reference``: the lesson's networks, noise grid and evaluation, trained 8x longer
   (40 000 generator steps, about an hour per policy on one CPU core): the CPU recipe whose
-  results the README's Table 1 reports and whose policies ship in ``data/pretrained``.
+  results Table 1 in docs/results.md reports and whose policies ship in ``data/pretrained``.
 - ``paper``: the paper's sizes (Appendix B), meant for a GPU.
 
 Numbers live here, never as literals scattered through notebooks; :func:`bikc_lite.cli.override`
@@ -320,7 +320,7 @@ def _smoke() -> Preset:
 
 def _lesson() -> Preset:
     # NOTE(bikc): lesson policies are CPU-sized (UNet 32-64-128, 2-layer d=128 predictor, 5000 steps at lr 1e-3); the paper trains 500 epochs at lr 1e-4.
-    # NOTE(bikc): lesson CT keeps N = 11 points all run (s0 = s1 = 10) and sigma_max = 10 (paper: 10 -> 160, 80): at 5000 steps it fits 2.4x closer (README).
+    # NOTE(bikc): lesson CT keeps N = 11 points all run (s0 = s1 = 10) and sigma_max = 10 (paper: 10 -> 160, 80): at 5000 steps it fits 2.4x closer (docs/results.md).
     return Preset(
         name="lesson",
         consistency=ConsistencyConfig(s0=10, s1=10, sigma_max=10.0),
@@ -335,7 +335,7 @@ def _lesson() -> Preset:
         # NOTE(bikc): lesson ACT is CPU-sized (chunk 50, d = 128, 2 encoder layers, batch 16, lr 1e-4) so that a step costs about a BiKC generator step; ACT's sim settings are the 'paper' preset's.
         act=ACTConfig(chunk_size=50, hidden=128, ffn=512, heads=4, enc_layers=2, dec_layers=1, latent_dim=32,
                       kl_weight=10.0, dropout=0.1, lr=1e-4, batch_size=16),
-        # NOTE(bikc): lesson policies execute each chunk smoothed by a 9-step moving average (paper: as sampled): Transfer BiKC 50% -> 90% on seeds 1000-1049 with the same checkpoint (README).
+        # NOTE(bikc): lesson policies execute each chunk smoothed by a 9-step moving average (paper: as sampled): Transfer BiKC 50% -> 90% on seeds 1000-1049 with the same checkpoint (docs/results.md).
         eval=EvalConfig(action_smoothing=9),
     )
 
@@ -347,7 +347,7 @@ def _reference() -> Preset:
     (32-64-128), predictor (2 layers, d = 128, 3000 steps), fixed CT grid (N = 11, sigma_max
     = 10), lr 1e-3 cosine with 200 warm-up steps, batch 64, EMA, switching threshold 0.15
     and the 9-step smoothing of executed chunks. The longer run is what Insertion needs:
-    with the same sizes its BiKC reaches 25% at 15 000 steps and 45% at 40 000 (README).
+    with the same sizes its BiKC reaches 25% at 15 000 steps and 45% at 40 000 (docs/results.md).
     """
     # NOTE(bikc): the reference recipe trains 40 000 generator steps at batch 64 (142 epochs of the 45 training demos' windows); the paper trains 500 epochs at lr 1e-4 with its larger networks.
     lesson = _lesson()

@@ -175,7 +175,7 @@ class Policy:
                 self.last_keypose = q.copy()
                 self._predict_target(cur, np.inf)
             else:
-                # NOTE(bikc): epsilon 0.15 instead of the official 0.25..0.35: at 0.3 lesson policies switch before the grasp closes (sweep in README).
+                # NOTE(bikc): epsilon 0.15 instead of the official 0.25..0.35: at 0.3 lesson policies switch before the grasp closes (sweep in docs/results.md).
                 diff = q - self.target_keypose
                 if self.keypose_joints == "arms":
                     # NOTE(bikc): eval.keypose_joints = 'arms' tests arrival on the 12 arm joints only (the paper: all 14, grippers included).
@@ -285,7 +285,7 @@ def smooth_chunk(actions: np.ndarray, window: int) -> np.ndarray:
     check_smoothing(window)
     if window == 1:
         return actions
-    # NOTE(bikc): each generated chunk may be smoothed along time before execution (eval.action_smoothing; the paper executes it as sampled): the CPU-sized generators' chunks jitter 2-3x the demos' from step to step (README).
+    # NOTE(bikc): each generated chunk may be smoothed along time before execution (eval.action_smoothing; the paper executes it as sampled): the CPU-sized generators' chunks jitter 2-3x the demos' from step to step (docs/diagnosis.md).
     half = window // 2
     padded = np.concatenate([np.repeat(actions[:1], half, 0), actions, np.repeat(actions[-1:], half, 0)])
     csum = np.concatenate([np.zeros((1, actions.shape[1])), np.cumsum(padded, axis=0)])
