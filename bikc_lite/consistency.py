@@ -27,6 +27,7 @@ from typing import Callable
 import torch
 
 from .config import ConsistencyConfig
+from .utils import randn
 
 Network = Callable[[torch.Tensor, torch.Tensor, object], torch.Tensor]
 
@@ -285,14 +286,14 @@ def sample_multistep(net: Network, shape: tuple, sigmas, cond=None,
         raise ValueError(f"sigmas must be a non-empty strictly descending list, got {sigmas}")
     if any(s <= cfg.sigma_min or s > cfg.sigma_max for s in sigmas):
         raise ValueError(f"every sigma must lie in ({cfg.sigma_min}, {cfg.sigma_max}], got {sigmas}")
-    x = torch.randn(shape, generator=rng) * sigmas[0]
+    x = randn(shape, rng) * sigmas[0]  # rng: a generator, or one per row (batched rollouts)
     if device is not None:
         x = x.to(device)
     path = []
     x0 = denoise(net, x, torch.full((shape[0],), sigmas[0], device=x.device), cond, cfg)
     path.append((x, x0))
     for s in sigmas[1:]:
-        z = torch.randn(shape, generator=rng).to(x0.device)
+        z = randn(shape, rng).to(x0.device)
         x = x0 + math.sqrt(s * s - cfg.sigma_min ** 2) * z
         x0 = denoise(net, x, torch.full((shape[0],), s, device=x.device), cond, cfg)
         path.append((x, x0))

@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 
 from .config import DiffusionConfig
+from .utils import randn
 
 Network = Callable[[torch.Tensor, torch.Tensor, object], torch.Tensor]
 
@@ -116,7 +117,7 @@ class DDPM:
         if steps is None:
             steps = self.num_steps if sampler == "ddpm" else self.cfg.eval_steps
         ts = self.timesteps(steps)
-        x = torch.randn(shape, generator=rng)
+        x = randn(shape, rng)  # rng: a generator, or one per row (batched rollouts)
         if device is not None:
             x = x.to(device)
         path = [x]
@@ -133,7 +134,7 @@ class DDPM:
             else:
                 x = math.sqrt(ab_prev) * x0 + math.sqrt(max(1 - ab_prev - sig ** 2, 0.0)) * eps
                 if sig > 0:
-                    x = x + sig * torch.randn(shape, generator=rng).to(x.device)
+                    x = x + sig * randn(shape, rng).to(x.device)
             path.append(x)
         if self.cfg.clip_sample:
             x = x.clamp(-1.0, 1.0)

@@ -155,14 +155,99 @@ def rollout(policy, task, seed: int, steps: int, *, record: bool = False, camera
                    calls, stats)
 
 
+def rollout_batch(policy, tasks: Sequence, seeds: Sequence[int], steps: int, *, videos: int = 0,
+                  camera: str = "top", size: tuple[int, int] = (240, 320), ghost=None,
+                  frame_stride: int = 1) -> list[Rollout]:
+    """:func:`rollout` of ``len(seeds)`` episodes stepped in lockstep, one task instance each.
+
+    At every control step the episodes whose chunk is due (every step for ACT with temporal
+    ensembling) are served by one batched generator call; each keeps its own history, action
+    queue, keypose target (BiKC's arrival test and predictor run per episode) and torch
+    generator, seeded as :meth:`Policy.reset` seeds it alone, so every episode draws the noise
+    it would draw alone. The first ``videos`` episodes keep frames (with the ghost, as
+    :func:`rollout`). Latencies are the wall times of the batched calls an episode took part
+    in (not one robot's latency). Real-time wrappers are refused: their timing is one robot's.
+    """
+    import copy
+
+    import torch
+
+    from .viz import label_frames, tint_ghost
+
+    if _is_realtime(policy) or not hasattr(policy, "chunk_inputs"):
+        raise ValueError("batched rollouts need a paused Policy; real-time execution runs one episode at a time "
+                         "(a batched call's time is not one robot's latency): use batch 1")
+    if len(tasks) != len(seeds):
+        raise ValueError(f"{len(tasks)} tasks for {len(seeds)} seeds")
+    needs_images = getattr(policy, "obs_mode", "state") == "image"
+    ghost_arms = ghost.arm_geoms() if ghost is not None else None
+    pols = []
+    for seed in seeds:
+        p = copy.copy(policy)  # shares the networks and settings; reset gives it its own episode state
+        p.reset(seed)
+        pols.append(p)
+    obs = [t.reset(s) for t, s in zip(tasks, seeds)]
+    n = len(seeds)
+    rewards, qpos, poses, frames = ([[] for _ in range(n)] for _ in range(4))
+    t0 = time.perf_counter()
+    for step in range(steps):
+        chunks: dict[int, np.ndarray] = {}
+        due = []
+        for i in range(n):
+            qpos[i].append(np.asarray(obs[i]["qpos"]).copy())
+            poses[i].append(np.asarray(obs[i]["object_poses"]).copy())
+            pols[i].observe(obs[i])
+            if pols[i].needs_chunk:
+                due.append(i)
+        if due:
+            tc = time.perf_counter()
+            n_events = [len(pols[i].keypose_events) for i in due]
+            inputs = [pols[i].chunk_inputs() for i in due]
+            hist = {k: torch.cat([h[k] for h, _ in inputs]) for k in inputs[0][0]}
+            target = torch.cat([t for _, t in inputs]) if inputs[0][1] is not None else None
+            out = policy.generator.sample(hist, target, rng=[pols[i]._rng for i in due])
+            ms = (time.perf_counter() - tc) * 1000
+            for j, i in enumerate(due):
+                chunks[i] = pols[i].finish_chunk(out[j])
+                pols[i].latencies_ms.append(ms)
+                pols[i].keypose_calls.append(len(pols[i].keypose_events) > n_events[j])
+        for i in range(n):
+            action = pols[i].next_action(chunks.get(i))
+            obs[i], reward = tasks[i].step(action, images=needs_images)
+            rewards[i].append(int(reward))
+            if i < videos and step % frame_stride == 0:
+                frame = tasks[i].render(camera, *size)
+                target = pols[i].target_keypose
+                if ghost is not None and target is not None:
+                    ghost.set_kinematic_state(target, tasks[i].object_poses)
+                    frame = tint_ghost(frame, ghost.render(camera, *size), ghost.render_segmentation(camera, *size),
+                                       ghost_arms)
+                frames[i].append(frame)
+    duration = (time.perf_counter() - t0) / n
+    result = []
+    for i, seed in enumerate(seeds):
+        fr = frames[i]
+        if fr:
+            best = max(rewards[i])
+            mark = "SUCCESS" if best >= tasks[i].stage_rewards[-1] else "fail"
+            fr = list(label_frames(np.stack(fr), f"seed {seed}: {mark} (max reward {best})"
+                                   + ("  ghost = target keypose" if ghost is not None else "")))
+        events = [(e.step, e.target, e.deviation) for e in pols[i].keypose_events]
+        result.append(Rollout(seed, rewards[i], list(pols[i].latencies_ms), duration, np.asarray(qpos[i]), events,
+                              fr, np.asarray(poses[i]), list(pols[i].keypose_calls), None))
+    return result
+
+
 def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfig.seed, *,
                     steps: int | None = None, videos: int = 0, video_camera: str = "top",
                     video_size: tuple[int, int] = (240, 320), progress: bool = True,
                     on_rollout: Callable[[Rollout], None] | None = None,
-                    frame_stride: int = 1) -> tuple[dict, list[Rollout]]:
+                    frame_stride: int = 1, batch: int = 1) -> tuple[dict, list[Rollout]]:
     """Evaluate ``policy`` on ``episodes`` seeds from ``seed``; return (report, rollouts).
 
     The first ``videos`` rollouts keep frames, one every ``frame_stride`` steps (:func:`rollout`).
+    ``batch`` > 1 steps that many episodes in lockstep with one batched generator call
+    (:func:`rollout_batch`); the episodes are the same, the latencies become those of batched calls.
 
     The report has the ``eval --json`` schema minus the checkpoint/policy fields the
     command adds. The first chunk inference of the first episode is excluded from the
@@ -181,16 +266,31 @@ def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfi
     task = make_task(task_name, cameras=cams, image_size=size)
     ghost = make_task(task_name) if videos and getattr(policy, "predictor", None) is not None else None
     rollouts: list[Rollout] = []
-    bar = progress_bar(range(episodes), "rollouts", progress)
-    for i in bar:
-        r = rollout(policy, task, seed + i, steps, record=i < videos, camera=video_camera, size=video_size,
-                    ghost=ghost, frame_stride=frame_stride)
-        rollouts.append(r)
-        if on_rollout:
-            on_rollout(r)
-        ok = sum(x.max_reward >= spec.stage_rewards[-1] for x in rollouts)
-        if progress:
-            bar.set_postfix(success=f"{ok}/{len(rollouts)}")
+    batch = check_batch(batch, policy)
+    if batch > 1:
+        tasks = [task] + [make_task(task_name, cameras=cams, image_size=size) for _ in range(min(batch, episodes) - 1)]
+        bar = progress_bar(range(0, episodes, batch), f"rollouts ({batch} at a time)", progress)
+        for first in bar:
+            seeds = list(range(seed + first, seed + min(episodes, first + batch)))
+            got = rollout_batch(policy, tasks[:len(seeds)], seeds, steps, videos=max(0, videos - first),
+                                camera=video_camera, size=video_size, ghost=ghost, frame_stride=frame_stride)
+            for r in got:
+                rollouts.append(r)
+                if on_rollout:
+                    on_rollout(r)
+            if progress:
+                bar.set_postfix(success=f"{sum(x.max_reward >= spec.stage_rewards[-1] for x in rollouts)}/{len(rollouts)}")
+    else:
+        bar = progress_bar(range(episodes), "rollouts", progress)
+        for i in bar:
+            r = rollout(policy, task, seed + i, steps, record=i < videos, camera=video_camera, size=video_size,
+                        ghost=ghost, frame_stride=frame_stride)
+            rollouts.append(r)
+            if on_rollout:
+                on_rollout(r)
+            ok = sum(x.max_reward >= spec.stage_rewards[-1] for x in rollouts)
+            if progress:
+                bar.set_postfix(success=f"{ok}/{len(rollouts)}")
     max_rewards = [r.max_reward for r in rollouts]
     cond, cum, overall = stage_rates(max_rewards, spec.stage_rewards, spec.stage_names)
     # the first call of the first episode is a warm-up (lazy initialisation, caches) and is left out
@@ -210,7 +310,11 @@ def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfi
         "duration_s": {"mean": float(np.mean([r.duration_s for r in rollouts]))},
         "mujoco_version": versions()["mujoco"], "torch_version": versions()["torch"],
         "device": getattr(policy, "device", "cpu"),
+        "batch": batch,
     }
+    if batch > 1:
+        report["latency_note"] = (f"batched rollouts ({batch} episodes at a time): each latency is the wall time of "
+                                  f"one batched call, not one robot's; evaluate with batch 1 for per-chunk latency")
     if spec.arm_objects is not None:
         from .modes import classify_mode, mode_report
 
@@ -227,6 +331,22 @@ def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfi
             "dropped_actions_per_episode": float(np.mean([r.realtime["dropped_actions"] for r in rollouts])),
             "delays_per_episode": [r.realtime["delays"] for r in rollouts]}
     return report, rollouts
+
+
+def _is_realtime(policy) -> bool:
+    from .realtime import BlockingPolicy, RealTimePolicy
+
+    return isinstance(policy, (RealTimePolicy, BlockingPolicy))
+
+
+def check_batch(batch, policy=None) -> int:
+    """A valid rollout batch: an integer >= 1, and 1 for real-time execution (one robot's latency)."""
+    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+        raise ValueError(f"--batch must be a whole number of episodes >= 1, got {batch!r}")
+    if batch > 1 and policy is not None and _is_realtime(policy):
+        raise ValueError("--batch applies to paused evaluation only: real-time execution (--realtime) measures "
+                         "one robot's latency per call, which a batched call does not have; drop --batch")
+    return batch
 
 
 def json_report(report: dict, policy, checkpoint: str) -> dict:
@@ -294,6 +414,9 @@ def add_arguments(p) -> None:
     p.add_argument("--blocking", action="store_true",
                    help="with --realtime: a synchronous loop, the arm holds still during each inference and then "
                         "executes the chunk from its start (default: it goes on executing while the next chunk is computed)")
+    p.add_argument("--batch", type=int, default=1, metavar="N",
+                   help="step N episodes in lockstep with one batched generator call (paused evaluation only; "
+                        "the same episodes, each with its own noise; latencies become those of batched calls)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an existing --json file and existing videos of the same seeds")
     p.add_argument("--no-progress", action="store_true")
@@ -403,6 +526,7 @@ def main(args) -> int:
             policy = RealTimePolicy(policy, latency_ms=ms, lead=args.lead)
     elif args.latency != "measured" or args.lead or args.blocking:
         raise ValueError("--latency, --lead and --blocking only apply with --realtime")
+    check_batch(args.batch, policy)
     episodes = ec.episodes if args.episodes is None else args.episodes
     seed = ec.seed if args.seed is None else args.seed
     if episodes < 1:
@@ -428,7 +552,7 @@ def main(args) -> int:
         _ensure_ffmpeg()  # a missing encoder is said now, not after the rollouts
 
     report, rollouts = evaluate_policy(policy, args.task, episodes, seed, steps=steps,
-                                       videos=args.videos, progress=not args.no_progress)
+                                       videos=args.videos, progress=not args.no_progress, batch=args.batch)
     report = json_report(report, policy, str(Path(args.checkpoint).resolve()))
     recorded = [(vdir / f"rollout_seed{r.seed}.mp4", r.frames) for r in rollouts if r.frames]
     if args.videos:

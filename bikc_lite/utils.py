@@ -260,3 +260,21 @@ def git_commit(path: Path | None = None) -> str | None:
     except (OSError, subprocess.CalledProcessError):
         return None
     return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+
+
+def randn(shape, rng=None):
+    """Standard normal noise of ``shape`` (on the CPU), from one torch generator or one per batch row.
+
+    ``rng`` a list of generators (one per row of ``shape[0]``): row i is drawn from ``rng[i]`` as
+    ``torch.randn((1, *shape[1:]), generator=rng[i])`` would draw it, so a batched rollout gives each
+    episode the noise it would get alone. Otherwise ``torch.randn(shape, generator=rng)``.
+    """
+    if isinstance(rng, (list, tuple)):
+        if len(rng) != shape[0]:
+            raise ValueError(f"{len(rng)} generators for a batch of {shape[0]} rows")
+        import torch
+
+        return torch.cat([torch.randn((1, *shape[1:]), generator=g) for g in rng])
+    import torch
+
+    return torch.randn(shape, generator=rng)

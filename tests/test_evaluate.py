@@ -128,3 +128,54 @@ def test_eval_refuses_wrong_task_and_demo_seeds(smoke_checkpoint, tmp_path, caps
                 "--seed", "6", "--json", str(out)]) == 2
     assert "demonstration seeds" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_per_row_generators_draw_what_each_would_draw_alone():
+    import torch
+
+    from bikc_lite.utils import randn
+
+    rows = randn((3, 4, 2), [torch.Generator().manual_seed(s) for s in (5, 6, 7)])
+    for i, s in enumerate((5, 6, 7)):
+        assert torch.equal(rows[i:i + 1], torch.randn((1, 4, 2), generator=torch.Generator().manual_seed(s)))
+    assert torch.equal(randn((2, 3), torch.Generator().manual_seed(1)),
+                       torch.randn((2, 3), generator=torch.Generator().manual_seed(1)))
+    with pytest.raises(ValueError, match="2 generators for a batch of 3"):
+        randn((3, 2), [torch.Generator(), torch.Generator()])
+
+
+@pytest.mark.parametrize("kind", ["bikc", "dp"])
+def test_batched_rollouts_match_one_at_a_time(kind, transfer_demo, tmp_path):
+    """Batched episodes see the same noise, targets and switches as unbatched ones; the chunks of a
+    batched call agree with batch-1 calls to float rounding, so over a short rollout the joint
+    trajectories agree to well under a millimetre-scale joint error."""
+    from bikc_lite.policies import load_policy
+    from bikc_lite.train import train_policy
+
+    more = ensure_demos("transfer_cube", 2, 7, transfer_demo[0].parent, progress=False)
+    out = tmp_path / kind
+    train_policy("transfer_cube", kind, more[0].parent, out, preset=get_preset("smoke"), progress=False)
+    pol = load_policy(out)
+    one, r1 = evaluate_policy(pol, "transfer_cube", 3, seed=1000, steps=30, progress=False)
+    bat, rb = evaluate_policy(pol, "transfer_cube", 3, seed=1000, steps=30, progress=False, batch=2, videos=1)
+    assert [r.seed for r in rb] == [1000, 1001, 1002] and bat["batch"] == 2 and "latency_note" in bat
+    for a, b in zip(r1, rb):
+        assert len(a.rewards) == len(b.rewards) == 30
+        assert len(a.latencies_ms) == len(b.latencies_ms)  # a chunk at the same steps
+        assert np.abs(a.qpos - b.qpos).max() < 1e-3
+        assert [s for s, _, _ in a.targets] == [s for s, _, _ in b.targets]
+    assert len(rb[0].frames) == 30 and not rb[1].frames  # videos=1: the first episode only
+    # the episodes differ from each other, so agreeing with their unbatched selves is not trivial
+    if kind == "bikc":
+        assert np.abs(r1[1].qpos - r1[2].qpos).max() > 1e-3
+
+
+def test_batched_eval_refuses_realtime(smoke_checkpoint, tmp_path, capsys):
+    out = tmp_path / "rt.json"
+    rc = cli(["eval", "--task", "transfer_cube", "--checkpoint", str(smoke_checkpoint), "--episodes", "2",
+              "--steps", "16", "--json", str(out), "--realtime", "--batch", "2", "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--batch applies to paused evaluation only" in err and not out.exists()
+    rc = cli(["eval", "--task", "transfer_cube", "--checkpoint", str(smoke_checkpoint), "--episodes", "2",
+              "--steps", "16", "--json", str(out), "--batch", "0", "--no-progress"])
+    assert rc == 2 and "--batch must be a whole number of episodes >= 1" in capsys.readouterr().err

@@ -161,6 +161,23 @@ class Policy:
         """
         t0 = time.perf_counter()
         n_events = len(self.keypose_events)
+        hist, target = self.chunk_inputs(obs)
+        chunk = self.generator.sample(hist, target, rng=self._rng)[0]
+        actions = self.finish_chunk(chunk)
+        self.latencies_ms.append((time.perf_counter() - t0) * 1000)
+        self.keypose_calls.append(len(self.keypose_events) > n_events)
+        return actions
+
+    def finish_chunk(self, chunk: torch.Tensor) -> np.ndarray:
+        """A sampled normalized chunk ``(H, 14)`` -> the raw actions to execute, smoothed over ``action_smoothing``."""
+        return smooth_chunk(self.normalizer.unnormalize("action", chunk.cpu().double().numpy()),
+                            self.action_smoothing)
+
+    @torch.no_grad()
+    def chunk_inputs(self, obs: dict | None = None) -> tuple[dict, torch.Tensor | None]:
+        """What the generator is called with for the next chunk: the observation history as a batch
+        of one and, for BiKC, the normalized target keypose ``(1, 14)`` (else None), after the
+        arrival test of :meth:`predict_action_chunk` has updated the target."""
         if obs is not None:
             self.observe(obs)
         if not self._history:
@@ -186,12 +203,7 @@ class Policy:
                     self._predict_target(cur, dev)
             target = torch.as_tensor(self.normalizer.normalize("qpos", self.target_keypose),
                                      dtype=torch.float32).unsqueeze(0).to(self.device)
-        chunk = self.generator.sample(self._batch(hist), target, rng=self._rng)[0]
-        actions = smooth_chunk(self.normalizer.unnormalize("action", chunk.cpu().double().numpy()),
-                               self.action_smoothing)
-        self.latencies_ms.append((time.perf_counter() - t0) * 1000)
-        self.keypose_calls.append(len(self.keypose_events) > n_events)
-        return actions
+        return self._batch(hist), target
 
     def threshold_now(self) -> float:
         """The epsilon the arrival test uses for the target in force: ``first_keypose_threshold``
@@ -215,16 +227,26 @@ class Policy:
         Every observation enters the history, so the generator sees o_{t-1}, o_t as in training.
         """
         self.observe(obs)
+        return self.next_action()
+
+    @property
+    def needs_chunk(self) -> bool:
+        """Whether the next :meth:`next_action` generates a chunk (every step with ensembling)."""
+        return self.ensembling or not self._queue
+
+    def next_action(self, chunk: np.ndarray | None = None) -> np.ndarray:
+        """The next raw action once the observation is in the history; ``chunk`` (raw, from
+        :meth:`finish_chunk`) is used instead of generating one when :attr:`needs_chunk` (batched rollouts)."""
         if self.ensembling:
             # ACT: a new chunk at every step; the action is the weighted mean of what every chunk
             # still covering this step predicts for it, oldest first
-            self._chunks.append((self._step, self.predict_action_chunk()))
+            self._chunks.append((self._step, chunk if chunk is not None else self.predict_action_chunk()))
             self._chunks = [(s, c) for s, c in self._chunks if s + len(c) > self._step]
             preds = np.stack([c[self._step - s] for s, c in self._chunks])
             self._step += 1
             return ensemble_actions(preds, self.preset.eval.ensemble_m)
         if not self._queue:
-            chunk = self.predict_action_chunk()
+            chunk = chunk if chunk is not None else self.predict_action_chunk()
             self._queue = list(chunk[: self.steps_per_chunk])
         self._step += 1
         return self._queue.pop(0)
