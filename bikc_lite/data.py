@@ -398,7 +398,7 @@ _HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 
 def recognise(path) -> str | None:
     """What the project makes of an existing file: 'an episode file', 'a demo summary', 'a policy
-    checkpoint' (or another HDF5 file), or None for anything else (or no file)."""
+    checkpoint' (or another HDF5 file), a manifest, a training report, or None for anything else (or no file)."""
     path = Path(path)
     if not path.is_file():
         return None
@@ -417,4 +417,8 @@ def recognise(path) -> str | None:
             return "a demo summary (summary.json)"
         if isinstance(obj, dict) and "normalizer" in obj and "preset" in obj:
             return "a policy checkpoint (policy.json)"
+        if isinstance(obj, dict) and "policies" in obj and "format" in obj:
+            return "a manifest of shipped policies (MANIFEST.json)"
+        if isinstance(obj, dict) and "train_episodes" in obj and "generator" in obj:
+            return "a training report (train.json)"
     return None

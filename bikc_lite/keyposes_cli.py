@@ -18,7 +18,7 @@ import numpy as np
 
 from .aloha import canonical_task
 from .cli import override_fields
-from .data import KEYPOSE_GROUP, check_task, episode_task, list_episodes, read_episode, recognise, recorded_task, write_keyposes
+from .data import KEYPOSE_GROUP, check_task, episode_task, list_episodes, read_episode, recorded_task, write_keyposes
 from .keyposes import KeyposeConfig, KeyposeResult, count_histogram, find_keyposes
 from .utils import check_writable, versions, write_json
 
@@ -97,12 +97,7 @@ def keyposes_for_folder(demos: str | Path, task: str | None = None, cfg: Keypose
 def check_json_target(path, overwrite: bool) -> Path:
     """Check ``--json`` before any work: refuse an existing file without ``overwrite``, and always
     refuse a file the project recognises as its own data (an episode, a demo summary, a checkpoint)."""
-    path = Path(path)
-    kind = recognise(path)
-    if kind is not None:
-        raise FileExistsError(f"--json {path} is {kind}; refusing to write over it even with --overwrite; "
-                              f"choose another path")
-    return check_writable(path, overwrite=overwrite, what="--json")
+    return check_writable(path, overwrite=overwrite, what="--json")  # refuses the project's own data files
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -75,9 +75,12 @@ def _umask() -> int:
 
 
 def check_writable(path: str | os.PathLike, *, overwrite: bool = False, what: str = "output file",
-                   flag: str = "--overwrite") -> Path:
+                   flag: str = "--overwrite", protect: bool = True) -> Path:
     """Check before any work that ``path`` can be written as a file; return it as a Path.
 
+    With ``protect`` (the default, for every report and ``--json`` output) a file the project
+    recognises as its own data (an episode, a demo summary, a checkpoint, a manifest, a training
+    report: :func:`bikc_lite.data.recognise`) is refused even with ``overwrite``.
     Raises FileExistsError when it exists and ``overwrite`` is False (naming ``flag``),
     IsADirectoryError when it is a folder, NotADirectoryError when a parent is a file,
     PermissionError when its folder cannot be written (tried with a probe file, removed at
@@ -86,6 +89,13 @@ def check_writable(path: str | os.PathLike, *, overwrite: bool = False, what: st
     path = Path(path)
     if path.is_dir():
         raise IsADirectoryError(f"{what} {path} is a folder; expected a file path")
+    if protect:
+        from .data import recognise
+
+        kind = recognise(path)
+        if kind is not None:
+            raise FileExistsError(f"{what} {path} is {kind}; refusing to write over it even with {flag}; "
+                                  f"choose another path")
     if path.exists() and not overwrite:
         raise FileExistsError(f"{what} {path} exists; pass {flag} to replace it, or choose another path")
     parent = path.parent

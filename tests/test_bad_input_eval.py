@@ -279,3 +279,33 @@ def test_notebooks_only_without_names_is_an_error(tmp_path, capsys, no_notebook_
     assert cli(["notebooks", "--only", "--preset", "smoke", "--out", str(tmp_path / "nb")]) == 2
     assert "--only needs at least one" in capsys.readouterr().err
     assert not (tmp_path / "nb").exists()
+
+
+@pytest.mark.parametrize("command", ["eval", "toy", "diagnose"])
+@pytest.mark.parametrize("victim", ["policy.json", "policy.pt", "train.json", "episode"])
+def test_json_outputs_never_replace_the_projects_own_files(checkpoint, tmp_path, capsys, monkeypatch, command, victim):
+    """Reliability review (bde19e7), medium: `eval`, `toy` and `diagnose` `--json X --overwrite` destroyed a
+    checkpoint's policy.json or an episode file (keyposes already refused). One guard now refuses them all,
+    with or without --overwrite, before any work; the file is byte-identical."""
+    import shutil
+
+    monkeypatch.setattr(evaluate, "evaluate_policy", lambda *a, **k: pytest.fail("work started before the check"))
+    monkeypatch.setattr(toys, "run_toy", lambda *a, **k: pytest.fail("work started before the check"), raising=False)
+    ck = tmp_path / "ck"
+    shutil.copytree(checkpoint, ck)
+    demos = Path(json.loads((ck / "policy.json").read_text())["train"]["demos"])
+    target = ck / victim
+    if victim == "episode":  # a copy: the fixture's demos stay as they are for the other tests
+        target = tmp_path / "episode_0.hdf5"
+        shutil.copy(next(demos.glob("episode_*.hdf5")), target)
+    if not target.exists():
+        pytest.skip(f"the smoke checkpoint has no {victim}")
+    before = sha(target)
+    argv = {"eval": eval_argv(ck, target, "--overwrite"),
+            "toy": ["toy", "--dataset", "eight_gaussians", "--preset", "smoke", "--json", str(target), "--overwrite"],
+            "diagnose": ["diagnose", "--task", "transfer_cube", "--checkpoint", str(ck), "--seeds", "1000:1",
+                         "--json", str(target), "--overwrite", "--no-progress"]}[command]
+    assert cli(argv) == 2
+    err = capsys.readouterr().err
+    assert "refusing to write over it even with --overwrite" in err and str(target) in err
+    assert sha(target) == before
