@@ -26,7 +26,7 @@ from .config import TRAINING_SECTIONS, Preset, get_preset, preset_name
 from .datasets import fixed_batches
 from .metrics import action_error, generator_report, keypose_error
 from .policies import KINDS, OBS_MODES, POLICY_KINDS, Policy, build_policy, obs_spec
-from .utils import adamw, atomic_path, cosine_lr, file_digests, git_commit, seed_everything, versions, write_json
+from .utils import adamw, atomic_path, check_writable, cosine_lr, file_digests, git_commit, seed_everything, versions, write_json
 from .utils import progress as progress_bar
 
 
@@ -284,6 +284,7 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
                    "demos": file_digests(data["train_files"] + data["val_files"]),
                    "keyposes": data["keyposes"]["configs"]}
     out.mkdir(parents=True, exist_ok=True)  # only now: a run refused above leaves no folder behind
+    check_writable(out / "policy.pt", overwrite=True, protect=False, what="--out")  # before training, not at save
     if overwrite:  # --overwrite discards what an earlier run left, resume states included
         for p in out.glob("resume_*.pt"):
             p.unlink()

@@ -347,3 +347,33 @@ def test_a_crafted_resume_state_never_runs_code(pristine, tmp_path, capsys):
     assert not flag.exists(), "unpickling the crafted resume state executed code"
     assert rc == 0 and "not resuming generator" in printed and "cannot be read" in printed
     assert (out / "policy.pt").is_file()
+
+
+def test_train_into_an_unwritable_out_fails_before_training(pristine, tmp_path, capsys, monkeypatch):
+    """Reliability review (bde19e7), medium: `train` into an unwritable --out trained fully, then failed
+    on save. The folder is probed first; nothing is trained."""
+    import os
+
+    from bikc_lite import train
+
+    if os.geteuid() == 0:  # root writes anywhere: stand in for the folder's refusal with the probe's own error
+        import tempfile
+
+        real = tempfile.NamedTemporaryFile
+
+        def refuse(*a, dir=None, **k):
+            if dir is not None and Path(dir).name == "ro":
+                raise PermissionError(13, "Permission denied")
+            return real(*a, dir=dir, **k)
+
+        monkeypatch.setattr(tempfile, "NamedTemporaryFile", refuse)
+    demos = copy_of(pristine, "transfer_cube", tmp_path / "demos")
+    out = tmp_path / "ro"
+    out.mkdir()
+    out.chmod(0o555)
+    monkeypatch.setattr(train, "fit", lambda *a, **k: pytest.fail("training started before --out was probed"))
+    try:
+        rc, _, err = _train(demos, out, capsys, "--policy", "cp")
+    finally:
+        out.chmod(0o755)
+    assert rc == 2 and "--out" in err and "cannot write" in err and not list(out.iterdir())
