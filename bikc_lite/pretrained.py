@@ -258,66 +258,93 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
     n_demos = int(summary.get("episodes", rep["train_episodes"] + rep["val_episodes"]))
     demo_seed = int(summary.get("seed", 0))
     order = summary.get("order")
-    folder = policy_dir(task, kind, root, order)
-    folder.mkdir(parents=True, exist_ok=True)
-    for p in folder.iterdir():  # in place: the folder holds exactly the new files afterwards
-        if p.name not in FILES:
-            raise FileExistsError(f"{p} is not a file of a shipped policy; move it away before replacing {folder}")
-    if storage == "float16":
-        half_precision_copy(run / "policy.pt", folder / "policy.pt")
-    elif storage == "int8":
-        int8_copy(run / "policy.pt", folder / "policy.pt")
-    else:
-        shutil.copyfile(run / "policy.pt", folder / "policy.pt")
-    # The shipped copy is evaluated, and loads, with the evaluation settings of its preset as
-    # this version defines them (switching threshold, chunk smoothing): a run trained before a
-    # setting was added would otherwise fall back to the field's default. Training is unaffected.
-    eval_settings = dataclasses.asdict(base.eval)
-    if meta["preset"].get("eval") != eval_settings:
-        meta = {**meta, "preset": {**meta["preset"], "eval": eval_settings}}
-    write_json(folder / "policy.json", meta)
-    shutil.copyfile(report_path, folder / "train.json")
-    policy = load_policy(folder, task=task, kind=kind, device="cpu")
-    steps = rollout_steps(task, policy.preset.eval)
-    results = {}
-    for s in [seed] + ([second_seed] if second_seed is not None else []):
-        r, _ = evaluate_policy(policy, task, episodes, s, steps=steps, progress=progress)
-        results[s] = json_report(r, policy, f"data/pretrained/{folder_name(task, order)}/{kind}")
-    write_json(folder / "eval.json", results[seed])
-    first = results[seed]
-    e = {
-        "task": task, "policy": kind, **({"order": order} if order else {}),
-        "obs": meta["obs"], "seed": rep["seed"], "preset": rep["preset"],
-        "command": "python -m bikc_lite " + shlex.join(train_command(rep, steps_flag)),
-        "demos": {"command": f"python -m bikc_lite demos --task {task} --episodes {n_demos} --seed {demo_seed} "
-                             + (f"--order {order} " if order else "") + "--out {demos} --no-progress",
-                  "seeds": [demo_seed, demo_seed + n_demos - 1],
-                  "sha256": file_digests(sorted(demos.glob("*.hdf5"))) if demos.is_dir() else None},
-        "commit": commit or rep.get("commit"),
-        **({"note": note} if note else {}),
-        "steps": {"generator": rep["generator"]["steps"],
-                  "predictor": rep.get("predictor", {}).get("steps") if rep.get("predictor") else None},
-        "train_seconds": rep.get("train_seconds", rep["wall_seconds"]), "machine": machine, "versions": rep.get("versions"),
-        "weights": STORAGE[storage],
-        "eval_settings": {k: eval_settings[k] for k in ("keypose_threshold", "action_smoothing")},
-        "results": {"seed": seed, "episodes": episodes, "overall_success": first["overall_success"],
-                    "stage_names": list(spec.stage_names), "stage_success": first["stage_success"],
-                    "stage_success_cumulative": first["stage_success_cumulative"],
-                    "latency_ms_per_chunk": first.get("latency_ms"),
-                    **({"modes": first["modes"]["histogram"]} if "modes" in first else {}),
-                    **({"second_block": {"seed": second_seed, "overall_success": results[second_seed]["overall_success"],
-                                         "stage_success": results[second_seed]["stage_success"],
-                                         **({"modes": results[second_seed]["modes"]["histogram"]}
-                                            if "modes" in results[second_seed] else {})}}
-                       if second_seed is not None else {})},
-        "sha256": file_digests([folder / f for f in FILES]),
-    }
-    m = read_manifest(root)
-    m["policies"] = [x for x in m["policies"] if _key(x) != (task, kind, order)] + [e]
-    m["policies"].sort(key=lambda x: (x["task"], x.get("order") or "", ["bikc", "cp", "dp"].index(x["policy"])
-                                      if x["policy"] in ("bikc", "cp", "dp") else 9))
-    write_json(manifest_path(root), m)
+    final = policy_dir(task, kind, root, order)
+    if final.is_dir():
+        for p in final.iterdir():  # the folder holds exactly the new files afterwards
+            if p.name not in FILES:
+                raise FileExistsError(f"{p} is not a file of a shipped policy; move it away before replacing {final}")
+    # The new copy is staged beside the shipped one, loaded and evaluated there, and swapped in with
+    # the manifest only when everything succeeded: Ctrl-C or a broken run leaves the shipped policy as it was.
+    folder = final.parent / f".{final.name}.staging"
+    if folder.exists():
+        shutil.rmtree(folder)
+    folder.mkdir(parents=True)
+    try:
+        if storage == "float16":
+            half_precision_copy(run / "policy.pt", folder / "policy.pt")
+        elif storage == "int8":
+            int8_copy(run / "policy.pt", folder / "policy.pt")
+        else:
+            shutil.copyfile(run / "policy.pt", folder / "policy.pt")
+        # The shipped copy is evaluated, and loads, with the evaluation settings of its preset as
+        # this version defines them (switching threshold, chunk smoothing): a run trained before a
+        # setting was added would otherwise fall back to the field's default. Training is unaffected.
+        eval_settings = dataclasses.asdict(base.eval)
+        if meta["preset"].get("eval") != eval_settings:
+            meta = {**meta, "preset": {**meta["preset"], "eval": eval_settings}}
+        write_json(folder / "policy.json", meta)
+        shutil.copyfile(report_path, folder / "train.json")
+        policy = load_policy(folder, task=task, kind=kind, device="cpu")
+        steps = rollout_steps(task, policy.preset.eval)
+        results = {}
+        for s in [seed] + ([second_seed] if second_seed is not None else []):
+            r, _ = evaluate_policy(policy, task, episodes, s, steps=steps, progress=progress)
+            results[s] = json_report(r, policy, f"data/pretrained/{folder_name(task, order)}/{kind}")
+        write_json(folder / "eval.json", results[seed])
+        first = results[seed]
+        e = {
+            "task": task, "policy": kind, **({"order": order} if order else {}),
+            "obs": meta["obs"], "seed": rep["seed"], "preset": rep["preset"],
+            "command": "python -m bikc_lite " + shlex.join(train_command(rep, steps_flag)),
+            "demos": {"command": f"python -m bikc_lite demos --task {task} --episodes {n_demos} --seed {demo_seed} "
+                                 + (f"--order {order} " if order else "") + "--out {demos} --no-progress",
+                      "seeds": [demo_seed, demo_seed + n_demos - 1],
+                      "sha256": file_digests(sorted(demos.glob("*.hdf5"))) if demos.is_dir() else None},
+            "commit": commit or rep.get("commit"),
+            **({"note": note} if note else {}),
+            "steps": {"generator": rep["generator"]["steps"],
+                      "predictor": rep.get("predictor", {}).get("steps") if rep.get("predictor") else None},
+            "train_seconds": rep.get("train_seconds", rep["wall_seconds"]), "machine": machine, "versions": rep.get("versions"),
+            "weights": STORAGE[storage],
+            "eval_settings": {k: eval_settings[k] for k in ("keypose_threshold", "action_smoothing")},
+            "results": {"seed": seed, "episodes": episodes, "overall_success": first["overall_success"],
+                        "stage_names": list(spec.stage_names), "stage_success": first["stage_success"],
+                        "stage_success_cumulative": first["stage_success_cumulative"],
+                        "latency_ms_per_chunk": first.get("latency_ms"),
+                        **({"modes": first["modes"]["histogram"]} if "modes" in first else {}),
+                        **({"second_block": {"seed": second_seed, "overall_success": results[second_seed]["overall_success"],
+                                             "stage_success": results[second_seed]["stage_success"],
+                                             **({"modes": results[second_seed]["modes"]["histogram"]}
+                                                if "modes" in results[second_seed] else {})}}
+                           if second_seed is not None else {})},
+            "sha256": file_digests([folder / f for f in FILES]),
+        }
+        m = read_manifest(root)
+        m["policies"] = [x for x in m["policies"] if _key(x) != (task, kind, order)] + [e]
+        m["policies"].sort(key=lambda x: (x["task"], x.get("order") or "", ["bikc", "cp", "dp"].index(x["policy"])
+                                          if x["policy"] in ("bikc", "cp", "dp") else 9))
+        _swap_in(folder, final, m, root)
+    except BaseException:
+        shutil.rmtree(folder, ignore_errors=True)  # the shipped policy and the manifest are as they were
+        raise
     return e
+
+
+def _swap_in(staged: Path, final: Path, manifest: dict, root: Path) -> None:
+    """Replace ``final`` by ``staged`` and write ``manifest``: the manifest is written to a temporary
+    file first, so the two renames and its replace follow each other with nothing in between that can fail."""
+    mpath = manifest_path(root)
+    tmp = mpath.with_name(f".{mpath.name}.new")
+    write_json(tmp, manifest)
+    old = final.parent / f".{final.name}.old"
+    if old.exists():
+        shutil.rmtree(old)
+    if final.exists():
+        final.rename(old)
+    staged.rename(final)
+    tmp.replace(mpath)
+    if old.exists():
+        shutil.rmtree(old)
 
 
 # --------------------------------------------------------------------------- reproduce

@@ -198,3 +198,30 @@ def test_a_policy_of_two_order_demos_ships_beside_the_standard_one(tmp_path):
         pretrained.entry("insertion", "cp", root)  # the standard-demo policy is another entry
     policy, got = pretrained.load("insertion", "cp", root=root, order="both")
     assert got == e and policy.kind == "cp"
+
+
+def test_add_interrupted_during_its_evaluation_leaves_the_shipped_policy_as_it_was(smoke_run, tmp_path, monkeypatch):
+    """Reliability review (bde19e7), medium: `pretrained add` overwrote the shipped weights before the new
+    run was evaluated, so Ctrl-C left a shipped folder that failed `verify`. The copy is now staged,
+    evaluated, then swapped in with the manifest."""
+    import hashlib
+
+    from bikc_lite import evaluate
+
+    root = tmp_path / "pretrained"
+    pretrained.add(smoke_run / "run", machine="test", root=root, episodes=1, second_seed=None)
+    files = sorted(p for p in root.rglob("*") if p.is_file())
+    before = {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in files}
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(evaluate, "evaluate_policy", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        pretrained.add(smoke_run / "run", machine="test", root=root, episodes=1, second_seed=None, storage="int8")
+    after = {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in files}
+    assert after == before and pretrained.verify(root) == []
+    monkeypatch.undo()
+    e = pretrained.add(smoke_run / "run", machine="test", root=root, episodes=1, second_seed=None, storage="int8")
+    assert e["weights"].startswith("int8") and pretrained.verify(root) == []
+    assert not [p for p in (root / "transfer_cube").iterdir() if p.name.startswith(".")]  # no staging left
