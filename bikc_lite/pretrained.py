@@ -362,23 +362,48 @@ def reproduce(task: str, kind: str, out: Path, *, root: Path | None = None, demo
     out = Path(out)
     if (out / "policy" / "policy.pt").exists():
         raise FileExistsError(f"{out} already holds a trained policy ({out / 'policy'}); choose another --out")
-    demos = Path(demos) if demos is not None else out / "demos"
-    if not any(demos.glob("*.hdf5")):
-        cmd = shlex.split(e["demos"]["command"].format(demos=demos))
+    given = demos is not None
+    demos = Path(demos) if given else out / "demos"
+    want = e["demos"].get("sha256")
+    state = demo_folder_state(demos, e)
+    if state == "partial" and given:
+        raise ValueError(f"--demos {demos} holds an incomplete demo set (no summary.json, or fewer episodes than "
+                         f"the manifest's {len(want or {}) or 'recorded'}): regenerate it, or leave --demos out")
+    if state != "complete":
+        cmd = _argv(e["demos"]["command"], demos=demos) + (["--overwrite"] if state == "partial" else [])
+        if state == "partial":  # an interrupted reproduce left it: this command's own folder, regenerated
+            print(f"{demos} holds an incomplete demo set (an interrupted run?); regenerating it", flush=True)
         print("$", shlex.join(cmd), flush=True)
         rc = subprocess.call([sys.executable, "-m", "bikc_lite", *cmd[3:]])
         if rc:
             return rc
-    want = e["demos"].get("sha256")
     if want:
         got = file_digests(sorted(demos.glob("*.hdf5")))
         if got != want:
             diff = sorted(k for k in set(got) | set(want) if got.get(k) != want.get(k))
             print(f"warning: {len(diff)} demo files differ from the ones the shipped policy learned from "
                   f"(first: {diff[:3]}); the retrained weights will differ too", flush=True)
-    cmd = shlex.split(e["command"].format(demos=demos, out=out / "policy"))
+    cmd = _argv(e["command"], demos=demos, out=out / "policy")
     print("$", shlex.join(cmd), flush=True)
     return subprocess.call([sys.executable, "-m", "bikc_lite", *cmd[3:]])
+
+
+def _argv(template: str, **paths) -> list[str]:
+    """A manifest command as an argument list: split first, then each ``{name}`` filled in, so a path
+    with spaces or quotes stays one argument."""
+    return [tok.format(**{k: str(v) for k, v in paths.items()}) for tok in shlex.split(template)]
+
+
+def demo_folder_state(folder: Path, e: dict) -> str:
+    """'missing' (no episodes), 'complete' (a summary.json and as many episodes as the manifest's
+    seeds say) or 'partial' (anything else: an interrupted recording)."""
+    eps = list(Path(folder).glob("episode_*.hdf5"))
+    if not eps:
+        return "missing"
+    first, last = e["demos"].get("seeds", [0, -1])
+    if not (Path(folder) / "summary.json").is_file() or len(eps) != last - first + 1:
+        return "partial"
+    return "complete"
 
 
 # --------------------------------------------------------------------------- command line

@@ -225,3 +225,31 @@ def test_add_interrupted_during_its_evaluation_leaves_the_shipped_policy_as_it_w
     e = pretrained.add(smoke_run / "run", machine="test", root=root, episodes=1, second_seed=None, storage="int8")
     assert e["weights"].startswith("int8") and pretrained.verify(root) == []
     assert not [p for p in (root / "transfer_cube").iterdir() if p.name.startswith(".")]  # no staging left
+
+
+def test_reproduce_after_an_interrupted_recording_and_into_a_path_with_spaces(smoke_run, tmp_path, monkeypatch, capsys):
+    """Reliability review (bde19e7), medium and low: an interrupted `reproduce` was rerun on its partial demo
+    set (and started training on it); `--out` with a space was re-split. Now a partial set of its own is
+    regenerated, a partial --demos is refused, and every path stays one argument."""
+    import shutil
+    import subprocess
+
+    root = tmp_path / "pretrained"
+    e = pretrained.add(smoke_run / "run", machine="test", root=root, episodes=1, second_seed=None)
+    monkeypatch.setattr(pretrained, "ROOT", root)
+    calls = []
+    monkeypatch.setattr(subprocess, "call", lambda argv, **k: calls.append(argv) or 0)
+    out = tmp_path / "with space" / "it's here"
+    (out / "demos").mkdir(parents=True)
+    src = sorted((smoke_run / "demos").glob("episode_*.hdf5"))
+    shutil.copy(src[0], out / "demos" / src[0].name)  # one episode of two, no summary: an interrupted run
+    assert pretrained.reproduce("transfer_cube", "cp", out, root=root) == 0
+    demos_cmd, train_cmd = calls
+    assert "--overwrite" in demos_cmd and str(out / "demos") in demos_cmd  # regenerated, one argument
+    assert str(out / "policy") in train_cmd and str(out / "demos") in train_cmd
+    assert "regenerating" in capsys.readouterr().out
+    calls.clear()
+    with pytest.raises(ValueError, match="incomplete demo set"):
+        pretrained.reproduce("transfer_cube", "cp", tmp_path / "x", root=root, demos=out / "demos")
+    assert calls == []
+    assert pretrained.demo_folder_state(smoke_run / "demos", e) == "complete"
