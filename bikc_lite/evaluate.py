@@ -205,7 +205,7 @@ def rollout_batch(policy, tasks: Sequence, seeds: Sequence[int], steps: int, *, 
             inputs = [pols[i].chunk_inputs() for i in due]
             hist = {k: torch.cat([h[k] for h, _ in inputs]) for k in inputs[0][0]}
             target = torch.cat([t for _, t in inputs]) if inputs[0][1] is not None else None
-            out = policy.generator.sample(hist, target, rng=[pols[i]._rng for i in due])
+            out = policy.generator.sample(hist, target, rng=[pols[i]._rng for i in due], steps=policy.sampling_steps)
             ms = (time.perf_counter() - tc) * 1000
             for j, i in enumerate(due):
                 chunks[i] = pols[i].finish_chunk(out[j])
@@ -357,7 +357,8 @@ def json_report(report: dict, policy, checkpoint: str) -> dict:
             "keypose_threshold": policy.keypose_threshold,
             "first_keypose_threshold": policy.first_keypose_threshold,
             "action_smoothing": policy.action_smoothing,
-            "temporal_ensemble": policy.ensembling, "keypose_joints": policy.keypose_joints}
+            "temporal_ensemble": policy.ensembling, "keypose_joints": policy.keypose_joints,
+            "sampling_steps": getattr(policy, "sampling_steps", None)}
 
 
 def _stats(x: list[float]) -> dict:
@@ -414,6 +415,9 @@ def add_arguments(p) -> None:
     p.add_argument("--blocking", action="store_true",
                    help="with --realtime: a synchronous loop, the arm holds still during each inference and then "
                         "executes the chunk from its start (default: it goes on executing while the next chunk is computed)")
+    p.add_argument("--sampling-steps", type=int, default=None, metavar="K",
+                   help="network calls per chunk: K-step consistency sampling for BiKC and CP (default 1, the paper's), "
+                        "K DDIM steps for DP (default diffusion.eval_steps); ACT has one")
     p.add_argument("--batch", type=int, default=1, metavar="N",
                    help="step N episodes in lockstep with one batched generator call (paused evaluation only; "
                         "the same episodes, each with its own noise; latencies become those of batched calls)")
@@ -503,6 +507,12 @@ def main(args) -> int:
         policy.temporal_ensemble = False
     if args.keypose_joints is not None:
         policy.keypose_joints = args.keypose_joints
+    if args.sampling_steps is not None:
+        if args.sampling_steps < 1:
+            raise ValueError(f"--sampling-steps must be a whole number of network calls >= 1, got {args.sampling_steps}")
+        if policy.kind == "act":
+            raise ValueError("--sampling-steps does not apply to ACT (one decoder pass per chunk)")
+        policy.sampling_steps = args.sampling_steps
     if args.realtime:
         from .realtime import PAPER_LATENCY_MS, RealTimePolicy
 

@@ -179,3 +179,21 @@ def test_batched_eval_refuses_realtime(smoke_checkpoint, tmp_path, capsys):
     rc = cli(["eval", "--task", "transfer_cube", "--checkpoint", str(smoke_checkpoint), "--episodes", "2",
               "--steps", "16", "--json", str(out), "--batch", "0", "--no-progress"])
     assert rc == 2 and "--batch must be a whole number of episodes >= 1" in capsys.readouterr().err
+
+
+def test_sampling_steps_sets_the_network_calls_per_chunk(smoke_checkpoint, tmp_path, capsys):
+    from bikc_lite.policies import load_policy
+
+    pol = load_policy(smoke_checkpoint)
+    for k in (1, 2, 4):
+        pol.sampling_steps = k
+        c0 = pol.generator.calls
+        rep, ro = evaluate_policy(pol, "transfer_cube", 1, seed=1000, steps=16, progress=False)
+        assert pol.generator.calls - c0 == k * len(ro[0].latencies_ms)
+    out = tmp_path / "k2.json"
+    assert cli(["eval", "--task", "transfer_cube", "--checkpoint", str(smoke_checkpoint), "--episodes", "1",
+                "--steps", "16", "--json", str(out), "--sampling-steps", "2", "--no-progress"]) == 0
+    assert json.loads(out.read_text())["sampling_steps"] == 2
+    assert cli(["eval", "--task", "transfer_cube", "--checkpoint", str(smoke_checkpoint), "--episodes", "1",
+                "--json", str(tmp_path / "k0.json"), "--sampling-steps", "0", "--no-progress"]) == 2
+    assert "--sampling-steps must be a whole number" in capsys.readouterr().err

@@ -73,6 +73,8 @@ class Policy:
     """Joints of the arrival test, 'all' or 'arms' (no grippers); None: ``eval.keypose_joints``."""
     temporal_ensemble: bool | None = None
     """For a generator with ``open_loop_steps`` (ACT): query every step and ensemble (True) or run each chunk open-loop; None: ``eval.temporal_ensemble``."""
+    sampling_steps: int | None = None
+    """Network calls per chunk (consistency: k-step sampling; DP: DDIM steps); None: the objective's default (1 for BiKC and CP)."""
 
     def __post_init__(self):
         if self.keypose_threshold is None:
@@ -91,6 +93,9 @@ class Policy:
         check_keypose_joints(self.keypose_joints)
         if self.temporal_ensemble is None:
             self.temporal_ensemble = self.preset.eval.temporal_ensemble
+        if self.sampling_steps is not None and (isinstance(self.sampling_steps, bool) or not isinstance(self.sampling_steps, int)
+                                                or self.sampling_steps < 1):
+            raise ValueError(f"sampling_steps must be a whole number of network calls >= 1 or None, got {self.sampling_steps!r}")
         self.generator.to(self.device).eval()
         if self.predictor is not None:
             self.predictor.to(self.device).eval()
@@ -162,7 +167,7 @@ class Policy:
         t0 = time.perf_counter()
         n_events = len(self.keypose_events)
         hist, target = self.chunk_inputs(obs)
-        chunk = self.generator.sample(hist, target, rng=self._rng)[0]
+        chunk = self.generator.sample(hist, target, rng=self._rng, steps=self.sampling_steps)[0]
         actions = self.finish_chunk(chunk)
         self.latencies_ms.append((time.perf_counter() - t0) * 1000)
         self.keypose_calls.append(len(self.keypose_events) > n_events)
