@@ -27,6 +27,14 @@ PRESET_ENV = "BIKC_LITE_PRESET"
 DEFAULT_PRESET = "lesson"
 
 
+def _require(section: str, checks) -> None:
+    """Raise one ValueError naming the first field whose value is out of range: ``checks`` are
+    (field, value, ok, expected) tuples."""
+    for name, value, ok, expected in checks:
+        if not ok:
+            raise ValueError(f"{section}.{name} must be {expected}, got {value!r}")
+
+
 @dataclass(frozen=True)
 class ConsistencyConfig:
     """Consistency-model settings (paper Sec. 3, Sec. 4.3 and Appendix A; iCT)."""
@@ -68,6 +76,23 @@ class ConsistencyConfig:
     """'ect' only: the std of ln t (ECT's P_std)."""
     ect_top_fraction: float = 0.0
     """'ect' only: the fraction of each batch trained at exactly t = sigma_max, the level one-step sampling starts from."""
+
+    def __post_init__(self):
+        _require("consistency", [
+            ("sigma_min", self.sigma_min, 0 < self.sigma_min < self.sigma_max, "> 0 and below sigma_max"),
+            ("sigma_data", self.sigma_data, self.sigma_data > 0, "> 0"),
+            ("rho", self.rho, self.rho > 0, "> 0"),
+            ("s0", self.s0, self.s0 >= 1, ">= 1"),
+            ("s1", self.s1, self.s1 >= self.s0, f">= s0 ({self.s0})"),
+            ("huber_c_scale", self.huber_c_scale, self.huber_c_scale > 0, "> 0"),
+            ("index_sampling", self.index_sampling, self.index_sampling in ("uniform", "lognormal"), "'uniform' or 'lognormal'"),
+            ("lognormal_std", self.lognormal_std, self.lognormal_std > 0, "> 0"),
+            ("two_step_sigma", self.two_step_sigma, self.sigma_min < self.two_step_sigma < self.sigma_max,
+             f"between sigma_min and sigma_max ({self.sigma_min}, {self.sigma_max})"),
+            ("training", self.training, self.training in ("ct", "ect"), "'ct' or 'ect'"),
+            ("ect_stages", self.ect_stages, self.ect_stages >= 1, ">= 1"),
+            ("ect_std", self.ect_std, self.ect_std > 0, "> 0"),
+            ("ect_top_fraction", self.ect_top_fraction, 0 <= self.ect_top_fraction <= 1, "in [0, 1]")])
 
 
 @dataclass(frozen=True)
@@ -179,6 +204,18 @@ class PolicyConfig:
     state_tokens: int = 4
     """Memory tokens made from a state observation (the image mode uses feature-map cells)."""
 
+    def __post_init__(self):
+        _require("policy", [
+            ("horizon", self.horizon, self.horizon >= 1, ">= 1"),
+            ("obs_horizon", self.obs_horizon, self.obs_horizon >= 1, ">= 1"),
+            ("action_horizon", self.action_horizon, 1 <= self.action_horizon <= self.horizon,
+             f"between 1 and the chunk's horizon ({self.horizon})"),
+            ("down_dims", self.down_dims, len(self.down_dims) >= 1 and all(d >= self.n_groups and d % self.n_groups == 0
+                                                                          for d in self.down_dims),
+             f"one or more channel counts, each a multiple of n_groups ({self.n_groups})"),
+            ("kernel_size", self.kernel_size, self.kernel_size >= 1 and self.kernel_size % 2 == 1, "an odd number >= 1"),
+            ("predictor_dropout", self.predictor_dropout, 0 <= self.predictor_dropout < 1, "in [0, 1)")])
+
 
 @dataclass(frozen=True)
 class ACTConfig:
@@ -239,6 +276,21 @@ class TrainConfig:
     """Weights used for inference are an EMA with decay 1 - (1 + step)^-ema_power (Diffusion Policy's EMAModel; 0 = no EMA)."""
     ema_max_decay: float = 0.9999
     """Upper bound of the EMA decay."""
+
+    def __post_init__(self):
+        _require("train", [
+            ("batch_size", self.batch_size, self.batch_size >= 1, ">= 1"),
+            ("lr", self.lr, self.lr > 0, "> 0"),
+            ("weight_decay", self.weight_decay, self.weight_decay >= 0, ">= 0"),
+            ("warmup_steps", self.warmup_steps, self.warmup_steps >= 0, ">= 0"),
+            ("generator_steps", self.generator_steps, self.generator_steps >= 1, ">= 1"),
+            ("predictor_steps", self.predictor_steps, self.predictor_steps >= 1, ">= 1"),
+            ("val_fraction", self.val_fraction, 0 <= self.val_fraction < 1, "in [0, 1)"),
+            ("val_every", self.val_every, self.val_every >= 1, ">= 1"),
+            ("val_batches", self.val_batches, self.val_batches >= 0, ">= 0"),
+            ("checkpoint_every", self.checkpoint_every, self.checkpoint_every >= 1, ">= 1"),
+            ("ema_power", self.ema_power, self.ema_power >= 0, ">= 0 (0 = no EMA)"),
+            ("ema_max_decay", self.ema_max_decay, 0 <= self.ema_max_decay < 1, "in [0, 1)")])
 
 
 @dataclass(frozen=True)

@@ -147,3 +147,24 @@ def test_a_checkpoint_from_before_the_act_section_still_matches_its_preset():
     old = config.preset_from_dict(d)
     assert old == config.get_preset("lesson")
     assert old.act != config.ACTConfig()  # the lesson's CPU sizes, not the class defaults
+
+
+@pytest.mark.parametrize("assignment, needle", [
+    ("train.batch_size=0", "train.batch_size must be >= 1, got 0"),
+    ("train.checkpoint_every=0", "train.checkpoint_every must be >= 1"),
+    ("train.val_every=0", "train.val_every must be >= 1"),
+    ("train.lr=-1", "train.lr must be > 0"),
+    ("policy.action_horizon=17", "policy.action_horizon must be between 1 and the chunk's horizon (16)"),
+    ("consistency.sigma_min=20", "consistency.sigma_min must be > 0 and below sigma_max"),
+    ("consistency.training=ict", "consistency.training must be 'ct' or 'ect'"),
+    ("consistency.ect_top_fraction=1.5", "consistency.ect_top_fraction must be in [0, 1]"),
+])
+def test_set_values_are_range_checked_where_the_field_is_defined(assignment, needle):
+    """Reliability review (bde19e7), low: `--set train.batch_size=0`, `checkpoint_every=0` or an action
+    horizon longer than the chunk were accepted and failed later (or looped)."""
+    from bikc_lite.cli import override
+
+    with pytest.raises(ValueError, match=re.escape(needle)):
+        override(config.get_preset("reference"), [assignment])
+    for name in ("smoke", "lesson", "reference", "paper"):  # every preset itself is in range
+        config.get_preset(name)
