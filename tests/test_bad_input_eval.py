@@ -309,3 +309,29 @@ def test_json_outputs_never_replace_the_projects_own_files(checkpoint, tmp_path,
     err = capsys.readouterr().err
     assert "refusing to write over it even with --overwrite" in err and str(target) in err
     assert sha(target) == before
+
+
+@pytest.mark.parametrize("damage", ["truncated", "foreign", "edited_preset"])
+def test_a_damaged_checkpoint_is_named_in_one_line(checkpoint, tmp_path, capsys, damage):
+    """Reliability review (bde19e7), low: corrupt or edited checkpoints gave tracebacks without the file's name."""
+    import shutil
+
+    import torch
+
+    ck = tmp_path / "ck"
+    shutil.copytree(checkpoint, ck)
+    if damage == "truncated":
+        data = (ck / "policy.pt").read_bytes()
+        (ck / "policy.pt").write_bytes(data[: len(data) // 2])
+        culprit = "policy.pt"
+    elif damage == "foreign":
+        torch.save({"generator": {"w": torch.zeros(3)}, "predictor": None}, ck / "policy.pt")
+        culprit = "policy.pt"
+    else:
+        meta = json.loads((ck / "policy.json").read_text())
+        meta["preset"]["train"]["no_such_field"] = 1
+        (ck / "policy.json").write_text(json.dumps(meta))
+        culprit = "policy.json"
+    assert cli(eval_argv(ck, tmp_path / "out.json")) == 2
+    err = capsys.readouterr().err.strip()
+    assert str(ck / culprit) in err and "Traceback" not in err and len(err.splitlines()) == 1, err

@@ -351,13 +351,23 @@ def load_policy(folder, *, task: str | None = None, obs_mode: str | None = None,
     for name, key, want in (("task", "task", task), ("observation mode", "obs", obs_mode), ("policy", "kind", kind)):
         if want is not None and meta[key] != want:
             raise ValueError(f"{folder}: checkpoint is for {name} {meta[key]!r}, but {want!r} was asked for")
-    preset = preset_from_dict(meta["preset"])
-    policy = build_policy(meta["kind"], meta["task"], meta["obs"], Normalizer.from_state_dict(meta["normalizer"]),
-                          preset, device or default_device())
-    state = dequantize_state(torch.load(folder / "policy.pt", map_location=policy.device, weights_only=True))
-    policy.generator.load_state_dict(state["generator"])
-    if policy.predictor is not None:
-        policy.predictor.load_state_dict(state["predictor"])
+    meta_path, weights = folder / "policy.json", folder / "policy.pt"
+    try:
+        preset = preset_from_dict(meta["preset"])
+        normalizer = Normalizer.from_state_dict(meta["normalizer"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{meta_path} does not describe a policy this version can build ({type(exc).__name__}: "
+                         f"{exc}); the checkpoint was edited or damaged, retrain it") from None
+    policy = build_policy(meta["kind"], meta["task"], meta["obs"], normalizer, preset, device or default_device())
+    try:
+        state = dequantize_state(torch.load(weights, map_location=policy.device, weights_only=True))
+        policy.generator.load_state_dict(state["generator"])
+        if policy.predictor is not None:
+            policy.predictor.load_state_dict(state["predictor"])
+    except Exception as exc:  # truncated, foreign or mismatched weights: one line naming the file
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ValueError(f"{weights} cannot be loaded as the weights of the {meta['kind']} policy that "
+                         f"{meta_path.name} describes ({first[:200]}); the checkpoint is damaged, retrain it") from None
     policy.train_info = meta.get("train", {})
     policy.generator.eval()
     if policy.predictor is not None:
