@@ -138,6 +138,10 @@ def verify(root: Path | None = None) -> list[str]:
     m = read_manifest(root)
     problems, seen = [], set()
     for e in m["policies"]:
+        bad = entry_problems(e, root)
+        if bad:  # a path outside data/pretrained or an edited command: nothing of it is followed
+            problems += bad
+            continue
         key = _key(e)
         name = _name(key)
         if key in seen:
@@ -149,6 +153,9 @@ def verify(root: Path | None = None) -> list[str]:
             continue
         meta = json.loads((folder / "policy.json").read_text())
         rep = json.loads((folder / "train.json").read_text())
+        if e["command"] not in {"python -m bikc_lite " + shlex.join(train_command(rep, flag)) for flag in (False, True)}:
+            problems.append(f"{name}: the manifest's command is not the train command its train.json records "
+                            f"(edited?): {e['command']!r}")
         ev = json.loads((folder / "eval.json").read_text())
         for what, got, want in (("policy.json task", meta.get("task"), e["task"]),
                                 ("policy.json policy", meta.get("kind"), e["policy"]),
@@ -172,6 +179,36 @@ def verify(root: Path | None = None) -> list[str]:
         if total > MAX_TOTAL_BYTES:
             problems.append(f"{root} holds {total / 1e6:.1f} MB, more than {MAX_TOTAL_BYTES / 1e6:.0f} MB")
     return problems
+
+
+def entry_problems(e: dict, root: Path | None = None) -> list[str]:
+    """What makes a manifest entry unsafe to follow: a task, policy or order that is not one of the
+    project's (so its folder could lie outside ``root``), or a demos command that is not the project's
+    own ``demos`` invocation."""
+    from .aloha import TASK_NAMES
+    from .policies import POLICY_KINDS
+
+    root = Path(root or ROOT)
+    what = f"manifest entry {e.get('task')!r}/{e.get('policy')!r}"
+    out = []
+    if e.get("task") not in TASK_NAMES or e.get("policy") not in POLICY_KINDS or e.get("order") not in (None, "A", "B", "both"):
+        return [f"{what}: task, policy or order is not one of the project's ({', '.join(TASK_NAMES)}; "
+                f"{', '.join(POLICY_KINDS)}; order A, B or both); not followed"]
+    folder = policy_dir(e["task"], e["policy"], root, e.get("order")).resolve()
+    if root.resolve() not in folder.parents:
+        out.append(f"{what}: its folder {folder} lies outside {root}; not followed")
+    try:
+        demos = shlex.split(e["demos"]["command"])
+    except (KeyError, TypeError, ValueError):
+        return out + [f"{what}: no readable demos command"]
+    if demos[:4] != ["python", "-m", "bikc_lite", "demos"] or "{demos}" not in demos \
+            or any(t.startswith("--") and t not in ("--task", "--episodes", "--seed", "--order", "--out", "--no-progress")
+                   for t in demos):
+        out.append(f"{what}: its demos command is not this project's demos command (edited?): {e['demos']['command']!r}")
+    command = e.get("command", "")
+    if not (isinstance(command, str) and command.startswith("python -m bikc_lite train ")):
+        out.append(f"{what}: its command is not a train command: {command!r}")
+    return out
 
 
 # --------------------------------------------------------------------------- add
@@ -359,6 +396,16 @@ def reproduce(task: str, kind: str, out: Path, *, root: Path | None = None, demo
     one-arm-first demos (:func:`folder_name`).
     """
     e = entry(task, kind, root, order)
+    refused = entry_problems(e, root)
+    if not refused:
+        rep_path = policy_dir(task, kind, root, order) / "train.json"
+        if rep_path.is_file():
+            rep = json.loads(rep_path.read_text())
+            if e["command"] not in {"python -m bikc_lite " + shlex.join(train_command(rep, f)) for f in (False, True)}:
+                refused = [f"the manifest's command for {task}/{kind} is not the train command its train.json "
+                           f"records (edited?): {e['command']!r}"]
+    if refused:
+        raise ValueError("; ".join(refused) + "; run `pretrained verify`")
     out = Path(out)
     if (out / "policy" / "policy.pt").exists():
         raise FileExistsError(f"{out} already holds a trained policy ({out / 'policy'}); choose another --out")

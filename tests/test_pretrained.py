@@ -253,3 +253,26 @@ def test_reproduce_after_an_interrupted_recording_and_into_a_path_with_spaces(sm
         pretrained.reproduce("transfer_cube", "cp", tmp_path / "x", root=root, demos=out / "demos")
     assert calls == []
     assert pretrained.demo_folder_state(smoke_run / "demos", e) == "complete"
+
+
+@pytest.mark.parametrize("edit, needle", [
+    (lambda e: e.update(task="../../../tmp"), "not followed"),
+    (lambda e: e.update(command=e["command"] + " --set train.lr=1"), "not the train command"),
+    (lambda e: e["demos"].update(command=e["demos"]["command"] + " --noise 0.05"), "not this project's demos command"),
+])
+def test_an_edited_manifest_entry_is_named_and_never_followed(smoke_run, tmp_path, monkeypatch, edit, needle):
+    """Reliability review (bde19e7), low: manifest entries pointing outside data/pretrained, or whose
+    command was edited, were followed by verify and reproduce."""
+    import subprocess
+
+    root = tmp_path / "pretrained"
+    pretrained.add(smoke_run / "run", machine="test", root=root, episodes=1, second_seed=None)
+    m = pretrained.read_manifest(root)
+    edit(m["policies"][0])
+    pretrained.manifest_path(root).write_text(json.dumps(m))
+    assert any(needle in p for p in pretrained.verify(root))
+    monkeypatch.setattr(subprocess, "call", lambda *a, **k: pytest.fail("an edited entry's command was run"))
+    e = m["policies"][0]
+    if e["task"] == "transfer_cube":
+        with pytest.raises(ValueError, match="pretrained verify"):
+            pretrained.reproduce("transfer_cube", "cp", tmp_path / "again", root=root)
