@@ -377,3 +377,31 @@ def test_train_into_an_unwritable_out_fails_before_training(pristine, tmp_path, 
     finally:
         out.chmod(0o755)
     assert rc == 2 and "--out" in err and "cannot write" in err and not list(out.iterdir())
+
+
+def test_demos_overwrite_stages_inside_the_target_folder(pristine, tmp_path, capsys, monkeypatch):
+    """Reliability review (bde19e7), medium: `demos --overwrite` onto a mount point or a symlink to another
+    filesystem staged beside the target and failed on the cross-device rename after the whole recording.
+    Staging now happens inside the target (through the symlink), where the renames never cross a filesystem."""
+    import errno
+    import os
+
+    from bikc_lite.sim import demos as demos_mod
+
+    real_target = copy_of(pristine, "transfer_cube", tmp_path / "elsewhere")
+    link = tmp_path / "link"
+    link.symlink_to(real_target, target_is_directory=True)
+    real_replace = os.replace
+
+    def same_device_only(src, dst):  # a rename that leaves the target's own tree is "another filesystem"
+        inside = lambda p: Path(os.path.realpath(p)).is_relative_to(real_target.resolve())  # noqa: E731
+        if inside(src) != inside(dst):
+            raise OSError(errno.EXDEV, "Invalid cross-device link")
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(demos_mod.os, "replace", same_device_only)
+    rc, _, err = run(["demos", "--task", "transfer_cube", "--episodes", 2, "--seed", 10, "--out", link,
+                      "--overwrite", "--no-progress"], capsys)
+    assert rc == 0, err
+    assert json.loads((link / "summary.json").read_text())["seed"] == 10 and link.is_symlink()
+    assert not [p for p in real_target.iterdir() if p.name.startswith(".demos.")]  # staging removed

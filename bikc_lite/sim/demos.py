@@ -212,7 +212,7 @@ _OURS = re.compile(r"(episode_\d+\.hdf5|summary\.json|\.(episode_\d+\.hdf5|summa
 
 
 def _regenerate(task: str, episodes: int, seed: int, out: Path, **kw) -> dict:
-    """``demos --overwrite``: record into a new folder beside ``out``, then swap it in.
+    """``demos --overwrite``: record into a new folder inside ``out``, then swap it in.
 
     The old episodes and summary stay untouched until every new episode is recorded and
     written; a failure or Ctrl-C before that leaves ``out`` exactly as it was (and removes
@@ -221,10 +221,12 @@ def _regenerate(task: str, episodes: int, seed: int, out: Path, **kw) -> dict:
     import shutil
     import tempfile
 
-    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.new-", dir=out.parent))
+    # staged inside ``out`` itself: the renames below never cross a filesystem, even when ``out`` is a
+    # mount point or a symlink to another disk (staging beside it failed there after the whole recording)
+    stage = Path(tempfile.mkdtemp(prefix=".demos.new-", dir=out))
     try:
         summary = generate_demos(task, episodes, seed, stage, **kw)
-        backup = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+        backup = Path(tempfile.mkdtemp(prefix=".demos.old-", dir=out))
         old = [p for p in out.iterdir() if _OURS.fullmatch(p.name)]
         for p in old:
             os.replace(p, backup / p.name)
