@@ -242,8 +242,12 @@ def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfi
                     steps: int | None = None, videos: int = 0, video_camera: str = "top",
                     video_size: tuple[int, int] = (240, 320), progress: bool = True,
                     on_rollout: Callable[[Rollout], None] | None = None,
-                    frame_stride: int = 1, batch: int = 1) -> tuple[dict, list[Rollout]]:
+                    frame_stride: int = 1, batch: int = 1, workers: int = 1) -> tuple[dict, list[Rollout]]:
     """Evaluate ``policy`` on ``episodes`` seeds from ``seed``; return (report, rollouts).
+
+    ``workers`` > 1 splits the seeds into that many contiguous blocks evaluated in parallel
+    processes (the standard library's process pool), one math thread each; the rollouts are the
+    same as in one process.
 
     The first ``videos`` rollouts keep frames, one every ``frame_stride`` steps (:func:`rollout`).
     ``batch`` > 1 steps that many episodes in lockstep with one batched generator call
@@ -267,7 +271,15 @@ def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfi
     ghost = make_task(task_name) if videos and getattr(policy, "predictor", None) is not None else None
     rollouts: list[Rollout] = []
     batch = check_batch(batch, policy)
-    if batch > 1:
+    workers = check_workers(workers, policy)
+    if workers > 1 and episodes > 1:
+        rollouts = _parallel_rollouts(policy, task_name, episodes, seed, steps, min(workers, episodes), batch=batch,
+                                      videos=videos, video_camera=video_camera, video_size=video_size,
+                                      frame_stride=frame_stride, progress=progress)
+        for r in rollouts:
+            if on_rollout:
+                on_rollout(r)
+    elif batch > 1:
         tasks = [task] + [make_task(task_name, cameras=cams, image_size=size) for _ in range(min(batch, episodes) - 1)]
         bar = progress_bar(range(0, episodes, batch), f"rollouts ({batch} at a time)", progress)
         for first in bar:
@@ -310,7 +322,7 @@ def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfi
         "duration_s": {"mean": float(np.mean([r.duration_s for r in rollouts]))},
         "mujoco_version": versions()["mujoco"], "torch_version": versions()["torch"],
         "device": getattr(policy, "device", "cpu"),
-        "batch": batch,
+        "batch": batch, "workers": workers,
     }
     if batch > 1:
         report["latency_note"] = (f"batched rollouts ({batch} episodes at a time): each latency is the wall time of "
@@ -337,6 +349,38 @@ def _is_realtime(policy) -> bool:
     from .realtime import BlockingPolicy, RealTimePolicy
 
     return isinstance(policy, (RealTimePolicy, BlockingPolicy))
+
+
+def _eval_block(policy, task_name, episodes, seed, steps, kw) -> list:
+    import torch
+
+    torch.set_num_threads(1)
+    return evaluate_policy(policy, task_name, episodes, seed, steps=steps, progress=False, **kw)[1]
+
+
+def _parallel_rollouts(policy, task_name, episodes, seed, steps, workers, *, videos, progress, **kw) -> list:
+    """The rollouts of seeds seed .. seed + episodes - 1, in ``workers`` contiguous blocks, one process each."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    sizes = [episodes // workers + (i < episodes % workers) for i in range(workers)]
+    starts = [sum(sizes[:i]) for i in range(workers)]
+    if progress:
+        print(f"rollouts: {episodes} episodes in {workers} processes of one thread each", flush=True)
+    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futs = [pool.submit(_eval_block, policy, task_name, n, seed + a, steps,
+                            {**kw, "videos": max(0, min(n, videos - a))}) for n, a in zip(sizes, starts)]
+        return [r for f in futs for r in f.result()]
+
+
+def check_workers(workers, policy=None) -> int:
+    """A valid number of evaluation processes: an integer >= 1, and 1 for real-time execution."""
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"--workers must be a whole number of processes >= 1, got {workers!r}")
+    if workers > 1 and policy is not None and _is_realtime(policy):
+        raise ValueError("--workers applies to paused evaluation only: parallel processes would share the CPU "
+                         "that real-time execution measures each robot's latency on; drop --workers")
+    return workers
 
 
 def check_batch(batch, policy=None) -> int:
@@ -421,6 +465,8 @@ def add_arguments(p) -> None:
     p.add_argument("--batch", type=int, default=1, metavar="N",
                    help="step N episodes in lockstep with one batched generator call (paused evaluation only; "
                         "the same episodes, each with its own noise; latencies become those of batched calls)")
+    p.add_argument("--workers", type=int, default=1, metavar="N",
+                   help="evaluate the seeds in N parallel processes of one math thread each (paused evaluation only)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an existing --json file and existing videos of the same seeds")
     p.add_argument("--no-progress", action="store_true")
@@ -537,6 +583,7 @@ def main(args) -> int:
     elif args.latency != "measured" or args.lead or args.blocking:
         raise ValueError("--latency, --lead and --blocking only apply with --realtime")
     check_batch(args.batch, policy)
+    check_workers(args.workers, policy)
     episodes = ec.episodes if args.episodes is None else args.episodes
     seed = ec.seed if args.seed is None else args.seed
     if episodes < 1:
@@ -562,7 +609,8 @@ def main(args) -> int:
         _ensure_ffmpeg()  # a missing encoder is said now, not after the rollouts
 
     report, rollouts = evaluate_policy(policy, args.task, episodes, seed, steps=steps,
-                                       videos=args.videos, progress=not args.no_progress, batch=args.batch)
+                                       videos=args.videos, progress=not args.no_progress, batch=args.batch,
+                                       workers=args.workers)
     report = json_report(report, policy, str(Path(args.checkpoint).resolve()))
     recorded = [(vdir / f"rollout_seed{r.seed}.mp4", r.frames) for r in rollouts if r.frames]
     if args.videos:

@@ -197,3 +197,25 @@ def test_sampling_steps_sets_the_network_calls_per_chunk(smoke_checkpoint, tmp_p
     assert cli(["eval", "--task", "transfer_cube", "--checkpoint", str(smoke_checkpoint), "--episodes", "1",
                 "--json", str(tmp_path / "k0.json"), "--sampling-steps", "0", "--no-progress"]) == 2
     assert "--sampling-steps must be a whole number" in capsys.readouterr().err
+
+
+def test_parallel_workers_give_the_rollouts_of_one_process(smoke_checkpoint):
+    from bikc_lite.policies import load_policy
+
+    import torch
+
+    pol = load_policy(smoke_checkpoint)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the workers' thread count: the same float sums
+    try:
+        one, r1 = evaluate_policy(pol, "transfer_cube", 3, seed=1000, steps=20, progress=False)
+    finally:
+        torch.set_num_threads(threads)
+    par, rp = evaluate_policy(pol, "transfer_cube", 3, seed=1000, steps=20, progress=False, workers=2, videos=2)
+    assert [r.seed for r in rp] == [1000, 1001, 1002] and par["workers"] == 2
+    assert par["max_reward_per_episode"] == one["max_reward_per_episode"]
+    for a, b in zip(r1, rp):  # the same process-independent arithmetic at one thread: the same episodes
+        assert np.allclose(a.qpos, b.qpos, atol=1e-6) and a.rewards == b.rewards
+    assert [bool(r.frames) for r in rp] == [True, True, False]  # the first two seeds' videos, across workers
+    with pytest.raises(ValueError, match="--workers must be a whole number"):
+        evaluate_policy(pol, "transfer_cube", 2, seed=1000, steps=5, progress=False, workers=0)

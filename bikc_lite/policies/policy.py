@@ -101,6 +101,16 @@ class Policy:
             self.predictor.to(self.device).eval()
         self.reset()
 
+    def __getstate__(self):
+        """Pickled (for evaluation workers) without the episode state; the torch generator cannot be pickled."""
+        state = dict(self.__dict__)
+        state.pop("_rng", None)
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self.reset()
+
     def to(self, device: str) -> "Policy":
         """Move the networks to ``device`` ('cpu', 'cuda', ...); observations follow them in :meth:`act`. Returns self."""
         self.device = str(device)
