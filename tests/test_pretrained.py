@@ -276,3 +276,15 @@ def test_an_edited_manifest_entry_is_named_and_never_followed(smoke_run, tmp_pat
     if e["task"] == "transfer_cube":
         with pytest.raises(ValueError, match="pretrained verify"):
             pretrained.reproduce("transfer_cube", "cp", tmp_path / "again", root=root)
+
+
+def test_docs_shipped_table_is_the_manifest():
+    """docs/shipped.md holds the table `pretrained list --markdown` prints; regenerate it when the manifest changes."""
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "shipped.md").read_text()
+    begin, end = text.index(pretrained.GENERATED_BEGIN), text.index(pretrained.GENERATED_END)
+    block = text[begin + len(pretrained.GENERATED_BEGIN):end].strip()
+    assert block == pretrained.markdown_table(), (
+        "docs/shipped.md is out of date: paste the output of `python -m bikc_lite pretrained list --markdown` "
+        "between its generated markers")
