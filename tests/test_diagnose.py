@@ -59,3 +59,25 @@ def test_transfer_categories_and_keypose_switch_counts():
     tax = taxonomy([o, classify(_rollout(np.full(T, 4), targets=targets[:1]), "transfer_cube")])
     assert tax["category"] == {"no hand-over touch": 1, "success": 1}
     assert tax["switches_by_max_reward"] == {"0": {4: 1}, "1": {2: 1}}
+
+
+def test_offline_diagnosis_of_a_checkpoint(tmp_path, capsys):
+    """`diagnose --offline DEMOS` without --seeds: the generator's offline measures, printed and written."""
+    import json
+
+    from bikc_lite.__main__ import main as cli
+    from bikc_lite.config import get_preset
+    from bikc_lite.sim.demos import ensure_demos
+    from bikc_lite.train import train_policy
+
+    demos = ensure_demos("transfer_cube", 2, 0, tmp_path / "demos", progress=False)[0].parent
+    train_policy("transfer_cube", "cp", demos, tmp_path / "cp", preset=get_preset("smoke"), progress=False)
+    out = tmp_path / "off.json"
+    assert cli(["diagnose", "--task", "transfer_cube", "--checkpoint", str(tmp_path / "cp"),
+                "--offline", str(demos), "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "chunk jitter" in text and "denoising error" in text and "from z against -z" in text
+    off = json.loads(out.read_text())["offline"]
+    assert off["jitter"]["ratio"] > 0 and len(off["denoising_error"]) == 13 and set(off["by_steps"]) == {"1", "2"}
+    assert cli(["diagnose", "--task", "transfer_cube", "--checkpoint", str(tmp_path / "cp")]) == 2
+    assert "needs --seeds" in capsys.readouterr().err

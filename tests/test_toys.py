@@ -58,7 +58,9 @@ def test_sampler_names():
     assert toys.draw("ddim_4", net, 5).abs().max() <= 1.0
     with pytest.raises(ValueError, match="ct_1, ct_2, ddim_10, ddpm_100"):
         toys.draw("euler_5", net, 5)
-    assert toys.ct_sigmas(2) == [80.0, 0.821]
+    two = toys.ct_sigmas(2)  # re-noised to the level of the 161-point training grid nearest 0.821
+    grid = toys.cm.karras_sigmas(161, 0.002, 80.0, 7.0)
+    assert two[0] == 80.0 and abs(two[1] / 0.821 - 1) < 0.05 and bool((abs(grid / two[1] - 1) < 1e-9).any())
     s = toys.ct_sigmas(4)
     assert s[0] == 80.0 and all(a > b for a, b in zip(s, s[1:]))
 
