@@ -386,7 +386,20 @@ def episode_task(episode: Episode, folder=None) -> str:
 
 
 def check_task(episode: Episode, task: str) -> None:
-    """ValueError naming the file and both tasks when ``episode`` records a task other than ``task``."""
+    """ValueError naming the file and both tasks when ``episode`` records a task other than ``task``,
+    or a task name that is not one of the project's."""
+    from .aloha import TASK_NAMES, canonical_task
+
+    attrs = getattr(episode, "attrs", {}) or {}
+    for key in ("task", "task_name", "sim_task"):
+        if key in attrs:
+            value = attrs[key].decode() if isinstance(attrs[key], bytes) else attrs[key]
+            try:
+                canonical_task(value)
+            except ValueError:
+                raise ValueError(f"{episode.path}: this episode records {key} = {value!r}, which is not a task of "
+                                 f"this project ({', '.join(TASK_NAMES)}); the file was edited or written by "
+                                 f"another tool") from None
     have = recorded_task(episode)
     if have is not None and task != "generic" and have != task:
         raise ValueError(f"{episode.path}: this episode is {have!r}, but task {task!r} was asked for; "

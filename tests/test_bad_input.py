@@ -405,3 +405,16 @@ def test_demos_overwrite_stages_inside_the_target_folder(pristine, tmp_path, cap
     assert rc == 0, err
     assert json.loads((link / "summary.json").read_text())["seed"] == 10 and link.is_symlink()
     assert not [p for p in real_target.iterdir() if p.name.startswith(".demos.")]  # staging removed
+
+
+def test_an_episode_that_records_a_bogus_task_is_refused(pristine, tmp_path, capsys):
+    """Reliability review (bde19e7), low: an episode file whose task attribute names no task passed silently."""
+    from bikc_lite.data import read_episode, write_episode
+
+    demos = copy_of(pristine, "transfer_cube", tmp_path / "demos")
+    ep = read_episode(demos / "episode_1.hdf5")
+    write_episode(demos / "episode_1.hdf5", qpos=ep.qpos, qvel=ep.qvel, action=ep.action, object_poses=ep.object_poses,
+                  rewards=ep.rewards, seed=ep.seed, extra={"task": "tranfser"}, overwrite=True)
+    rc, _, err = run(["train", "--preset", "smoke", "--task", "transfer_cube", "--policy", "cp", "--demos", demos,
+                      "--out", tmp_path / "ck", "--no-progress"], capsys)
+    assert rc == 2 and "episode_1.hdf5" in err and "'tranfser'" in err and not (tmp_path / "ck").exists()
