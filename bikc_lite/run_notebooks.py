@@ -200,7 +200,7 @@ def run_all(preset: str, *, only: list[str] | None = None, out_dir: Path | None 
         threads = max(1, (os.cpu_count() or 1) // workers)
         print(f"running {n} notebooks, {workers} at a time ({threads} math thread(s) each)", flush=True)
         queue = list(enumerate(paths, 1))
-        failure: BaseException | None = None
+        failure_box: list[BaseException | None] = [None]
         with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             running = {}
 
@@ -211,21 +211,17 @@ def run_all(preset: str, *, only: list[str] | None = None, out_dir: Path | None 
 
             while queue and len(running) < workers:
                 start_next()
-            while running:
-                done, _ = wait(running, return_when=FIRST_COMPLETED)
-                for fut in done:
-                    i, path = running.pop(fut)
-                    try:
-                        sec = fut.result()
-                    except BaseException as exc:  # the first failure is reported; the others are printed
-                        print(f"[{i}/{n}] {path.name} failed", flush=True)
-                        if failure is None:
-                            failure = exc
-                        continue
-                    runs[path] = NotebookRun(path, sec, out_dir / path.name)
-                    print(f"[{i}/{n}] {path.name} done in {sec:.1f} s", flush=True)
-                while failure is None and queue and len(running) < workers:
-                    start_next()
+            try:
+                _drain(running, queue, workers, start_next, runs, out_dir, n, failure_box)
+            except KeyboardInterrupt:
+                # Ctrl-C: end the workers now (their kernels exit with them: ipykernel watches its parent)
+                # instead of waiting for the running notebooks, then report 130 like every command
+                print("interrupted: stopping the running notebooks", file=sys.stderr, flush=True)
+                for proc in list(getattr(pool, "_processes", {}).values()):
+                    proc.terminate()
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
+        failure = failure_box[0]
         if failure is not None:
             skipped = [p.name for _, p in queue]
             if skipped:
@@ -238,6 +234,26 @@ def run_all(preset: str, *, only: list[str] | None = None, out_dir: Path | None 
                                         "versions": versions()})
     print(f"all {n} notebooks ran in {total / 60:.1f} min ({workers} at a time); executed copies in {out_dir}")
     return ordered
+
+
+def _drain(running, queue, workers, start_next, runs, out_dir, n, failure_box) -> None:
+    """Wait for the running notebooks, starting queued ones as workers free up; the first failure
+    goes into ``failure_box[0]`` and stops new starts."""
+    while running:
+        done, _ = wait(running, return_when=FIRST_COMPLETED)
+        for fut in done:
+            i, path = running.pop(fut)
+            try:
+                sec = fut.result()
+            except BaseException as exc:  # the first failure is reported; the others are printed
+                print(f"[{i}/{n}] {path.name} failed", flush=True)
+                if failure_box[0] is None:
+                    failure_box[0] = exc
+                continue
+            runs[path] = NotebookRun(path, sec, out_dir / path.name)
+            print(f"[{i}/{n}] {path.name} done in {sec:.1f} s", flush=True)
+        while failure_box[0] is None and queue and len(running) < workers:
+            start_next()
 
 
 def add_arguments(p) -> None:

@@ -152,3 +152,40 @@ def test_runs_with_image_observations(name, tmp_path, monkeypatch):
     text = "".join(o.get("text", "") for c in nb.cells for o in c.get("outputs", []))
     assert "image observations" in text
     assert any(d.name.endswith("_top_120x160") for d in (tmp_path / "data" / "demos").iterdir())
+
+
+def test_ctrl_c_with_two_jobs_ends_the_workers_and_their_kernels(tmp_path):
+    """Reliability review (bde19e7), medium: Ctrl-C in `notebooks` with two jobs hung and left orphan
+    workers. Now the workers are ended at once (their kernels follow them) and the run exits 130."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    def kernels():
+        out = subprocess.run(["pgrep", "-f", f"ipykernel.*{tmp_path.name}|ipykernel_launcher"], capture_output=True,
+                             text=True).stdout.split()
+        return set(out)
+
+    before = kernels()
+    from pathlib import Path
+
+    script = Path(__file__).with_name("_sleepy_run.py")
+    proc = subprocess.Popen([sys.executable, str(script), str(tmp_path)], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(kernels() - before) < 2:  # both kernels running their sleep
+        time.sleep(0.5)
+    assert len(kernels() - before) >= 2, "the two notebooks never started"
+    time.sleep(2)
+    proc.send_signal(signal.SIGINT)
+    try:
+        rc = proc.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        pytest.fail("notebooks did not stop within 30 s of Ctrl-C")
+    assert rc == 130, proc.stdout.read()
+    deadline = time.time() + 20
+    while time.time() < deadline and kernels() - before:
+        time.sleep(0.5)
+    assert not (kernels() - before), "kernels outlived the interrupted run"
