@@ -57,7 +57,16 @@ def read_manifest(root: Path | None = None) -> dict:
     except ValueError as exc:
         raise ValueError(f"{path} is not valid JSON ({exc})") from None
     if not isinstance(m, dict) or m.get("format") != FORMAT or not isinstance(m.get("policies"), list):
-        raise ValueError(f"{path}: expected {{'format': {FORMAT}, 'policies': [...]}}, got keys {sorted(m) if isinstance(m, dict) else type(m).__name__}")
+        found = f"format {m.get('format')!r} and keys {sorted(m)}" if isinstance(m, dict) else type(m).__name__
+        raise ValueError(f"{path}: expected {{'format': {FORMAT}, 'policies': [...]}}, found {found}")
+    need = ("task", "policy", "obs", "seed", "preset", "command", "demos", "steps", "train_seconds", "weights",
+            "results", "sha256")
+    for i, e in enumerate(m["policies"]):
+        missing = [k for k in need if not isinstance(e, dict) or k not in e]
+        if missing:
+            raise ValueError(f"{path}: entry {i} ({e.get('task') if isinstance(e, dict) else repr(e)}/"
+                             f"{e.get('policy') if isinstance(e, dict) else ''}) has no {', '.join(missing)}; "
+                             f"the manifest was edited by hand: restore it with git")
     return m
 
 

@@ -373,6 +373,8 @@ def add_arguments(p) -> None:
 
 def main(args) -> int:
     preset = get_preset(preset_name(args.preset))
+    if not 0 <= args.seed <= 2**32 - 1:
+        raise ValueError(f"--seed must be a whole number in 0..2**32 - 1, got {args.seed}")
     if args.dataset not in TOY_DATASETS:
         raise ValueError(f"unknown toy dataset {args.dataset!r}; valid: {', '.join(TOY_DATASETS)}")
     # before the (minutes of) training: a folder, a path under a file, an unwritable folder, an existing file

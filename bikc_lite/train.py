@@ -372,6 +372,8 @@ def add_arguments(p) -> None:
 
 
 def main(args) -> int:
+    if not 0 <= args.seed <= 2**32 - 1:
+        raise ValueError(f"--seed must be a whole number in 0..2**32 - 1, got {args.seed}")
     preset = override(get_preset(preset_name(args.preset)), args.set, TRAINING_SECTIONS)
     task_spec(args.task)  # a clear error naming the valid tasks
     if not Path(args.demos).is_dir():

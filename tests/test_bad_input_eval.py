@@ -335,3 +335,24 @@ def test_a_damaged_checkpoint_is_named_in_one_line(checkpoint, tmp_path, capsys,
     assert cli(eval_argv(ck, tmp_path / "out.json")) == 2
     err = capsys.readouterr().err.strip()
     assert str(ck / culprit) in err and "Traceback" not in err and len(err.splitlines()) == 1, err
+
+
+def test_seeds_out_of_range_and_a_manifest_entry_without_results(tmp_path, capsys):
+    """Reliability review (bde19e7), low: `train --seed -1` / `toy --seed -1` gave numpy or torch messages,
+    and a manifest entry without `results` (or of another format) a KeyError traceback."""
+    from bikc_lite import pretrained
+
+    assert cli(["toy", "--dataset", "eight_gaussians", "--preset", "smoke", "--seed", "-1",
+                "--json", str(tmp_path / "t.json")]) == 2
+    assert "--seed must be a whole number in 0..2**32 - 1, got -1" in capsys.readouterr().err
+    assert cli(["train", "--preset", "smoke", "--task", "transfer_cube", "--policy", "cp", "--seed", str(2**70),
+                "--demos", str(tmp_path), "--out", str(tmp_path / "ck")]) == 2
+    assert "--seed must be a whole number" in capsys.readouterr().err and not (tmp_path / "ck").exists()
+    root = tmp_path / "pretrained"
+    root.mkdir()
+    pretrained.manifest_path(root).write_text(json.dumps({"format": 1, "policies": [{"task": "insertion", "policy": "cp"}]}))
+    with pytest.raises(ValueError, match="entry 0 .insertion/cp. has no .*results"):
+        pretrained.verify(root)
+    pretrained.manifest_path(root).write_text(json.dumps({"format": 2, "policies": []}))
+    with pytest.raises(ValueError, match="found format 2"):
+        pretrained.read_manifest(root)
