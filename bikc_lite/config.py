@@ -27,6 +27,10 @@ PRESET_ENV = "BIKC_LITE_PRESET"
 DEFAULT_PRESET = "lesson"
 
 
+CONSISTENCY_TRAININGS = ("ct", "ect")
+"""Valid values of ``consistency.training``: the paper's discrete CT, or continuous ECT."""
+
+
 def _require(section: str, checks) -> None:
     """Raise one ValueError naming the first field whose value is out of range: ``checks`` are
     (field, value, ok, expected) tuples."""
@@ -89,7 +93,7 @@ class ConsistencyConfig:
             ("lognormal_std", self.lognormal_std, self.lognormal_std > 0, "> 0"),
             ("two_step_sigma", self.two_step_sigma, self.sigma_min < self.two_step_sigma < self.sigma_max,
              f"between sigma_min and sigma_max ({self.sigma_min}, {self.sigma_max})"),
-            ("training", self.training, self.training in ("ct", "ect"), "'ct' or 'ect'"),
+            ("training", self.training, self.training in CONSISTENCY_TRAININGS, "'ct' or 'ect'"),
             ("ect_stages", self.ect_stages, self.ect_stages >= 1, ">= 1"),
             ("ect_std", self.ect_std, self.ect_std > 0, "> 0"),
             ("ect_top_fraction", self.ect_top_fraction, 0 <= self.ect_top_fraction <= 1, "in [0, 1]")])

@@ -323,7 +323,6 @@ def training_levels(cfg: ConsistencyConfig = ConsistencyConfig()) -> torch.Tenso
     grid, N = s1 + 1 Karras points), or None for 'ect', which trains on continuous sigma."""
     if cfg.training == "ect":
         return None
-    check_training(cfg)
     return karras_sigmas(cfg.s1 + 1, cfg.sigma_min, cfg.sigma_max, cfg.rho)
 
 
@@ -337,12 +336,3 @@ def two_step_level(cfg: ConsistencyConfig = ConsistencyConfig()) -> float:
     i = int(torch.argmin((torch.log(inner) - math.log(cfg.two_step_sigma)).abs()))
     return float(inner[i])
 
-
-TRAININGS = ("ct", "ect")
-"""Valid values of ``consistency.training``."""
-
-
-def check_training(cfg: ConsistencyConfig) -> None:
-    """A ValueError naming the valid values when ``cfg.training`` is unknown."""
-    if cfg.training not in TRAININGS:
-        raise ValueError(f"unknown consistency.training {cfg.training!r}; valid: {', '.join(TRAININGS)}")

@@ -358,14 +358,20 @@ def recorded_task(episode: Episode) -> str | None:
     ``sim_task``), or None when it says none."""
     from .aloha import canonical_task
 
-    attrs = getattr(episode, "attrs", {}) or {}
-    for key in ("task", "task_name", "sim_task"):
-        if key in attrs:
-            try:
-                return canonical_task(attrs[key].decode() if isinstance(attrs[key], bytes) else attrs[key])
-            except ValueError:
-                pass
+    for _, value in _task_attributes(episode):
+        try:
+            return canonical_task(value)
+        except ValueError:
+            pass
     return None
+
+
+def _task_attributes(episode: Episode) -> list[tuple[str, str]]:
+    """The (attribute, value) pairs in which an episode file names its task (``task``, or ACT's
+    ``task_name`` / ``sim_task``), in that order."""
+    attrs = getattr(episode, "attrs", {}) or {}
+    return [(key, attrs[key].decode() if isinstance(attrs[key], bytes) else attrs[key])
+            for key in ("task", "task_name", "sim_task") if key in attrs]
 
 
 def episode_task(episode: Episode, folder=None) -> str:
@@ -390,16 +396,13 @@ def check_task(episode: Episode, task: str) -> None:
     or a task name that is not one of the project's."""
     from .aloha import TASK_NAMES, canonical_task
 
-    attrs = getattr(episode, "attrs", {}) or {}
-    for key in ("task", "task_name", "sim_task"):
-        if key in attrs:
-            value = attrs[key].decode() if isinstance(attrs[key], bytes) else attrs[key]
-            try:
-                canonical_task(value)
-            except ValueError:
-                raise ValueError(f"{episode.path}: this episode records {key} = {value!r}, which is not a task of "
-                                 f"this project ({', '.join(TASK_NAMES)}); the file was edited or written by "
-                                 f"another tool") from None
+    for key, value in _task_attributes(episode):
+        try:
+            canonical_task(value)
+        except ValueError:
+            raise ValueError(f"{episode.path}: this episode records {key} = {value!r}, which is not a task of "
+                             f"this project ({', '.join(TASK_NAMES)}); the file was edited or written by "
+                             f"another tool") from None
     have = recorded_task(episode)
     if have is not None and task != "generic" and have != task:
         raise ValueError(f"{episode.path}: this episode is {have!r}, but task {task!r} was asked for; "

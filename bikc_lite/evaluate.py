@@ -373,24 +373,27 @@ def _parallel_rollouts(policy, task_name, episodes, seed, steps, workers, *, vid
         return [r for f in futs for r in f.result()]
 
 
+def _check_count(value, flag: str, unit: str, policy, why: str) -> int:
+    """A whole number >= 1 for ``flag``, and 1 when ``policy`` runs in real time (``why`` says why)."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{flag} must be a whole number of {unit} >= 1, got {value!r}")
+    if value > 1 and policy is not None and _is_realtime(policy):
+        raise ValueError(f"{flag} applies to paused evaluation only: {why}; drop {flag}")
+    return value
+
+
 def check_workers(workers, policy=None) -> int:
     """A valid number of evaluation processes: an integer >= 1, and 1 for real-time execution."""
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"--workers must be a whole number of processes >= 1, got {workers!r}")
-    if workers > 1 and policy is not None and _is_realtime(policy):
-        raise ValueError("--workers applies to paused evaluation only: parallel processes would share the CPU "
-                         "that real-time execution measures each robot's latency on; drop --workers")
-    return workers
+    return _check_count(workers, "--workers", "processes", policy,
+                        "parallel processes would share the CPU that real-time execution measures each robot's "
+                        "latency on")
 
 
 def check_batch(batch, policy=None) -> int:
     """A valid rollout batch: an integer >= 1, and 1 for real-time execution (one robot's latency)."""
-    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
-        raise ValueError(f"--batch must be a whole number of episodes >= 1, got {batch!r}")
-    if batch > 1 and policy is not None and _is_realtime(policy):
-        raise ValueError("--batch applies to paused evaluation only: real-time execution (--realtime) measures "
-                         "one robot's latency per call, which a batched call does not have; drop --batch")
-    return batch
+    return _check_count(batch, "--batch", "episodes", policy,
+                        "real-time execution (--realtime) measures one robot's latency per call, which a batched "
+                        "call does not have")
 
 
 def json_report(report: dict, policy, checkpoint: str) -> dict:
@@ -526,6 +529,7 @@ def summary_lines(report: dict) -> list[str]:
 
 def main(args) -> int:
     from .policies import check_smoothing, load_policy, read_checkpoint_meta
+    from .policies.policy import check_sampling_steps
     from .viz import save_video
 
     # Everything that can be checked is checked here, before the (minutes of) rollouts.
@@ -554,8 +558,7 @@ def main(args) -> int:
     if args.keypose_joints is not None:
         policy.keypose_joints = args.keypose_joints
     if args.sampling_steps is not None:
-        if args.sampling_steps < 1:
-            raise ValueError(f"--sampling-steps must be a whole number of network calls >= 1, got {args.sampling_steps}")
+        check_sampling_steps(args.sampling_steps, "--sampling-steps")
         if policy.kind == "act":
             raise ValueError("--sampling-steps does not apply to ACT (one decoder pass per chunk)")
         policy.sampling_steps = args.sampling_steps

@@ -212,12 +212,16 @@ def generator_report(generator, batches: Sequence[dict], normalizer, *, action_h
     if not out:
         return out
     out["jitter"] = chunk_jitter(generator, batches, normalizer, device=device)
-    if getattr(getattr(generator, "objective", None), "name", None) == "consistency":
-        out["by_steps"] = {str(k): {"action_mae_raw": action_error(generator, batches, normalizer, steps=k,
-                                                                   device=device)["action_mae_raw"],
-                                    "jitter_ratio": chunk_jitter(generator, batches, normalizer, steps=k,
-                                                                 device=device)["ratio"]}
-                           for k in steps_list}
+    objective = getattr(generator, "objective", None)
+    if getattr(objective, "name", None) == "consistency":
+        def at(k):  # the default number of steps was measured above
+            if k == objective.default_steps:
+                return {"action_mae_raw": out["action_mae_raw"], "jitter_ratio": out["jitter"]["ratio"]}
+            return {"action_mae_raw": action_error(generator, batches, normalizer, steps=k,
+                                                   device=device)["action_mae_raw"],
+                    "jitter_ratio": chunk_jitter(generator, batches, normalizer, steps=k, device=device)["ratio"]}
+
+        out["by_steps"] = {str(k): at(k) for k in steps_list}
         out["noise_dependence"] = noise_dependence(generator, batches, normalizer, device=device)
         out["denoising_error"] = denoising_error(generator, batches, normalizer, device=device)
     return out

@@ -162,7 +162,7 @@ def verify(root: Path | None = None) -> list[str]:
             continue
         meta = json.loads((folder / "policy.json").read_text())
         rep = json.loads((folder / "train.json").read_text())
-        if e["command"] not in {"python -m bikc_lite " + shlex.join(train_command(rep, flag)) for flag in (False, True)}:
+        if not _command_matches(e, rep):
             problems.append(f"{name}: the manifest's command is not the train command its train.json records "
                             f"(edited?): {e['command']!r}")
         ev = json.loads((folder / "eval.json").read_text())
@@ -267,6 +267,11 @@ def train_command(report: dict, steps_flag: bool) -> list[str]:
     for o in report.get("overrides", []):
         cmd += ["--set", o]
     return cmd + ["--demos", "{demos}", "--out", "{out}", "--no-progress"]
+
+
+def _command_matches(e: dict, report: dict) -> bool:
+    """Whether the entry's command is the train command its ``train.json`` records (with or without --steps)."""
+    return e["command"] in {"python -m bikc_lite " + shlex.join(train_command(report, flag)) for flag in (False, True)}
 
 
 def add(run: Path, *, machine: str, commit: str | None = None, note: str | None = None, root: Path | None = None,
@@ -410,7 +415,7 @@ def reproduce(task: str, kind: str, out: Path, *, root: Path | None = None, demo
         rep_path = policy_dir(task, kind, root, order) / "train.json"
         if rep_path.is_file():
             rep = json.loads(rep_path.read_text())
-            if e["command"] not in {"python -m bikc_lite " + shlex.join(train_command(rep, f)) for f in (False, True)}:
+            if not _command_matches(e, rep):
                 refused = [f"the manifest's command for {task}/{kind} is not the train command its train.json "
                            f"records (edited?): {e['command']!r}"]
     if refused:

@@ -109,22 +109,32 @@ def _near_modes(net, cfg):
     return (d < 0.2).float().mean().item()
 
 
+def _two_modes():
+    """A fresh toy denoiser (seed 0) and 512 points around the two modes +-(0.6, 0.6)."""
+    torch.manual_seed(0)
+    data = torch.cat([torch.randn(256, 2) * 0.05 + 0.6, torch.randn(256, 2) * 0.05 - 0.6])
+    return ToyDenoiser(2, hidden=64, blocks=2, emb_dim=32), data
+
+
+def _train_toy(loss_fn, net, data, cfg, steps: int = 600) -> None:
+    """``steps`` Adam steps of ``loss_fn(net, batch, None, k, steps, cfg, rng=g)`` on batches of 128."""
+    opt = torch.optim.Adam(net.parameters(), lr=2e-3)
+    g = torch.Generator().manual_seed(1)
+    for k in range(steps):
+        loss, _ = loss_fn(net, data[torch.randint(0, 512, (128,), generator=g)], None, k, steps, cfg, rng=g)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+
 def test_ct_loss_decreases_and_one_step_samples_learn_the_modes():
     # The CT loss cannot go to zero (the two points of a pair carry the same z but sit on
     # different noise levels), so the check is: it decreases, and one-step samples that
     # start far from the data end up on its two modes.
-    torch.manual_seed(0)
     cfg = ConsistencyConfig(s0=10, s1=10)  # N(k) = 11 throughout: losses comparable
-    data = torch.cat([torch.randn(256, 2) * 0.05 + 0.6, torch.randn(256, 2) * 0.05 - 0.6])
-    net = ToyDenoiser(2, hidden=64, blocks=2, emb_dim=32)
+    net, data = _two_modes()
     before, near_before = _fixed_loss(net, data, cfg), _near_modes(net, cfg)
-    opt = torch.optim.Adam(net.parameters(), lr=2e-3)
-    g = torch.Generator().manual_seed(1)
-    for k in range(600):
-        loss, _ = cm.ct_loss(net, data[torch.randint(0, 512, (128,), generator=g)], None, k, 600, cfg, rng=g)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    _train_toy(cm.ct_loss, net, data, cfg)
     after, near_after = _fixed_loss(net, data, cfg), _near_modes(net, cfg)
     assert after < 0.9 * before, (before, after)
     assert near_before < 0.2 and near_after > 0.5, (near_before, near_after)
@@ -213,18 +223,10 @@ def test_ect_later_stage_uses_a_stopgrad_target_and_top_fraction():
 
 
 def test_ect_learns_the_modes_in_one_step():
-    torch.manual_seed(0)
     cfg = ConsistencyConfig(training="ect", sigma_max=10.0, ect_stages=4)
-    data = torch.cat([torch.randn(256, 2) * 0.05 + 0.6, torch.randn(256, 2) * 0.05 - 0.6])
-    net = ToyDenoiser(2, hidden=64, blocks=2, emb_dim=32)
+    net, data = _two_modes()
     near_before = _near_modes(net, cfg)
-    opt = torch.optim.Adam(net.parameters(), lr=2e-3)
-    g = torch.Generator().manual_seed(1)
-    for k in range(600):
-        loss, _ = cm.ect_loss(net, data[torch.randint(0, 512, (128,), generator=g)], None, k, 600, cfg, rng=g)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    _train_toy(cm.ect_loss, net, data, cfg)
     assert near_before < 0.2 and _near_modes(net, cfg) > 0.5
 
 

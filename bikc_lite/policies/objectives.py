@@ -30,7 +30,6 @@ class ConsistencyObjective:
     """One network call per chunk (the paper's one-step inference)."""
 
     def __init__(self, cfg: ConsistencyConfig):
-        cm.check_training(cfg)
         self.cfg = cfg
 
     def loss(self, net, x, cond, step: int, total_steps: int, rng: torch.Generator | None = None):

@@ -93,9 +93,8 @@ class Policy:
         check_keypose_joints(self.keypose_joints)
         if self.temporal_ensemble is None:
             self.temporal_ensemble = self.preset.eval.temporal_ensemble
-        if self.sampling_steps is not None and (isinstance(self.sampling_steps, bool) or not isinstance(self.sampling_steps, int)
-                                                or self.sampling_steps < 1):
-            raise ValueError(f"sampling_steps must be a whole number of network calls >= 1 or None, got {self.sampling_steps!r}")
+        if self.sampling_steps is not None:
+            check_sampling_steps(self.sampling_steps)
         self.generator.to(self.device).eval()
         if self.predictor is not None:
             self.predictor.to(self.device).eval()
@@ -304,6 +303,13 @@ def check_keypose_joints(value) -> str:
     if value not in KEYPOSE_JOINTS:
         raise ValueError(f"keypose joints must be one of {', '.join(KEYPOSE_JOINTS)}; got {value!r}")
     return value
+
+
+def check_sampling_steps(k, name: str = "sampling_steps") -> int:
+    """A valid number of network calls per chunk: a whole number >= 1."""
+    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+        raise ValueError(f"{name} must be a whole number of network calls >= 1, got {k!r}")
+    return k
 
 
 def check_smoothing(window) -> int:
