@@ -49,6 +49,9 @@ class ConsistencyConfig:
     """Largest noise level; one-step sampling starts from N(0, sigma_max^2 I)."""
     sigma_data: float = 0.5
     """Data standard deviation assumed by the boundary scalings c_skip, c_out, c_in."""
+    sigma_skip: float | None = None
+    """Scale of the skip term: c_skip = sigma_skip^2 / ((sigma - sigma_min)^2 + sigma_skip^2) with c_out
+    EDM's unit-target rule (consistency.skip_scalings); None: the paper's scalings (sigma_skip = sigma_data)."""
     rho: float = 7.0
     """Karras discretization exponent."""
     s0: int = 10
@@ -78,6 +81,9 @@ class ConsistencyConfig:
     """'ect' only: ln t ~ N(ect_mean, ect_std^2), t clipped to [sigma_min, sigma_max] (ECT's P_mean)."""
     ect_std: float = 2.0
     """'ect' only: the std of ln t (ECT's P_std)."""
+    ect_warmup_fraction: float | None = None
+    """'ect' only: the share of the run that is stage 0 (denoising, a warm start of the same network);
+    the rest is split equally into the stages 1 .. ect_stages - 1. None: all stages are equal."""
     ect_top_fraction: float = 0.0
     """'ect' only: the fraction of each batch trained at exactly t = sigma_max, the level one-step sampling starts from."""
 
@@ -85,6 +91,7 @@ class ConsistencyConfig:
         _require("consistency", [
             ("sigma_min", self.sigma_min, 0 < self.sigma_min < self.sigma_max, "> 0 and below sigma_max"),
             ("sigma_data", self.sigma_data, self.sigma_data > 0, "> 0"),
+            ("sigma_skip", self.sigma_skip, self.sigma_skip is None or self.sigma_skip > 0, "None or > 0"),
             ("rho", self.rho, self.rho > 0, "> 0"),
             ("s0", self.s0, self.s0 >= 1, ">= 1"),
             ("s1", self.s1, self.s1 >= self.s0, f">= s0 ({self.s0})"),
@@ -96,6 +103,8 @@ class ConsistencyConfig:
             ("training", self.training, self.training in CONSISTENCY_TRAININGS, "'ct' or 'ect'"),
             ("ect_stages", self.ect_stages, self.ect_stages >= 1, ">= 1"),
             ("ect_std", self.ect_std, self.ect_std > 0, "> 0"),
+            ("ect_warmup_fraction", self.ect_warmup_fraction,
+             self.ect_warmup_fraction is None or 0 <= self.ect_warmup_fraction < 1, "None or in [0, 1)"),
             ("ect_top_fraction", self.ect_top_fraction, 0 <= self.ect_top_fraction <= 1, "in [0, 1]")])
 
 

@@ -87,6 +87,25 @@ def scalings(sigma: torch.Tensor, sigma_data: float = 0.5, sigma_min: float = 0.
     return c_skip, c_out, c_in
 
 
+def skip_scalings(sigma: torch.Tensor, sigma_data: float, sigma_skip: float, sigma_min: float = 0.002):
+    """Boundary scalings whose skip term fades on its own scale ``sigma_skip``, (c_skip, c_out, c_in).
+
+    c_skip = ss^2 / ((sigma - sigma_min)^2 + ss^2) and c_out the standard deviation of the
+    target it leaves, sqrt((1 - c_skip)^2 sd^2 + c_skip^2 (sigma - sigma_min)^2), so that
+    F = (x - c_skip x_sigma) / c_out has unit scale for data of std sd (EDM's rule for c_out
+    at any c_skip); c_in as in :func:`scalings`. c_skip(sigma_min) = 1 and c_out(sigma_min) = 0
+    exactly. With ss = sd it is :func:`scalings` up to sigma - sigma_min in c_out's denominator.
+    With ss << sd the network predicts the clean chunk itself at all but the smallest levels,
+    instead of cancelling a skip term c_skip x_sigma that carries c_skip sigma z of noise.
+    """
+    sigma = torch.as_tensor(sigma)
+    s = sigma - sigma_min
+    c_skip = sigma_skip ** 2 / (s ** 2 + sigma_skip ** 2)
+    c_out = torch.sqrt((1 - c_skip) ** 2 * sigma_data ** 2 + c_skip ** 2 * s ** 2)
+    c_in = 1.0 / torch.sqrt(sigma ** 2 + sigma_data ** 2)
+    return c_skip, c_out, c_in
+
+
 def huber_c(dim: int, scale: float = 0.00054) -> float:
     """iCT's pseudo-Huber constant c = scale * sqrt(dim) for samples of ``dim`` elements."""
     return scale * math.sqrt(dim)
@@ -119,7 +138,11 @@ def denoise(net: Network, x: torch.Tensor, sigma: torch.Tensor, cond=None,
     sigma = torch.as_tensor(sigma, dtype=x.dtype, device=x.device)
     if sigma.dim() == 0:
         sigma = sigma.expand(x.shape[0])
-    c_skip, c_out, c_in = scalings(sigma, cfg.sigma_data, cfg.sigma_min)
+    if cfg.sigma_skip is None:
+        c_skip, c_out, c_in = scalings(sigma, cfg.sigma_data, cfg.sigma_min)
+    else:
+        # NOTE(bikc): consistency.sigma_skip (off in the paper's recipe) lets the skip term fade faster than sigma_data's scalings.
+        c_skip, c_out, c_in = skip_scalings(sigma, cfg.sigma_data, cfg.sigma_skip, cfg.sigma_min)
     # NOTE(bikc): the paper does not say how sigma enters the network; 250 ln(sigma) as in iCT and the official code.
     noise = cfg.noise_input_scale * torch.log(sigma)
     out = net(_bcast(c_in, x) * x, noise, cond)
@@ -201,16 +224,26 @@ def ct_pair_loss(net: Network, x: torch.Tensor, z: torch.Tensor, idx: torch.Tens
     return weight * pseudo_huber(student, target, huber_c(x[0].numel(), cfg.huber_c_scale))
 
 
-def ect_stage(k: int, total_steps: int, stages: int) -> int:
-    """The gap stage a = floor(k * stages / K) of continuous consistency training, 0 .. stages - 1.
+def ect_stage(k: int, total_steps: int, stages: int, warmup_fraction: float | None = None) -> int:
+    """The gap stage of continuous consistency training at step ``k``, 0 .. stages - 1.
 
-    Stage 0 trains the denoiser (r = 0); each later stage halves the gap t - r.
+    Stage 0 trains the denoiser (r = 0); each later stage halves the gap t - r. By default the
+    run splits into ``stages`` equal parts, a = floor(k * stages / K). With ``warmup_fraction``
+    f, stage 0 is the first f K steps (a denoising warm start of the same network) and the
+    remaining (1 - f) K steps split equally into stages 1 .. stages - 1 (consistency tuning).
     """
     if total_steps < 1:
         raise ValueError(f"total_steps (K) must be >= 1, got {total_steps}")
     if stages < 1:
         raise ValueError(f"consistency.ect_stages must be >= 1, got {stages}")
-    return min(stages - 1, (k * stages) // total_steps)
+    if warmup_fraction is None:
+        return min(stages - 1, (k * stages) // total_steps)
+    if not 0 <= warmup_fraction < 1:
+        raise ValueError(f"consistency.ect_warmup_fraction must be in [0, 1), got {warmup_fraction!r}")
+    warm = int(round(warmup_fraction * total_steps))
+    if k < warm or stages == 1:
+        return 0
+    return min(stages - 1, 1 + ((k - warm) * (stages - 1)) // max(1, total_steps - warm))
 
 
 def ect_r(t: torch.Tensor, stage: int, sigma_min: float = 0.002) -> torch.Tensor:
@@ -243,7 +276,7 @@ def ect_loss(net: Network, x: torch.Tensor, cond, k: int, total_steps: int,
         top = torch.rand(b, generator=rng, dtype=torch.float64) < cfg.ect_top_fraction
         t = torch.where(top, torch.full_like(t, cfg.sigma_max), t)
     z = torch.randn(x.shape, generator=rng, dtype=x.dtype).to(x.device)
-    stage = ect_stage(k, total_steps, cfg.ect_stages)
+    stage = ect_stage(k, total_steps, cfg.ect_stages, cfg.ect_warmup_fraction)
     r = ect_r(t, stage, cfg.sigma_min)
     t_, r_ = t.to(x.dtype).to(x.device), r.to(x.dtype).to(x.device)
     student = denoise(net, x + _bcast(t_, x) * z, t_, cond, cfg)

@@ -1,5 +1,6 @@
 """Consistency-model pieces against closed forms and properties."""
 
+import dataclasses
 import math
 
 import pytest
@@ -191,6 +192,24 @@ def test_ect_gap_schedule_closed_form():
     assert [cm.ect_stage(k, 800, 8) for k in (0, 99, 100, 450, 799)] == [0, 0, 1, 4, 7]
     with pytest.raises(ValueError, match="ect_stages"):
         cm.ect_stage(0, 10, 0)
+
+
+def test_ect_warmup_fraction_is_a_long_denoising_stage_then_equal_tuning_stages():
+    # brute force: K = 1000, f = 0.6 -> steps 0..599 denoise, then 400 steps split into 3 stages
+    want = [0] * 600 + [1 + (k * 3) // 400 for k in range(400)]
+    assert [cm.ect_stage(k, 1000, 4, 0.6) for k in range(1000)] == want
+    assert [cm.ect_stage(k, 1000, 4, None) for k in range(1000)] == [(k * 4) // 1000 for k in range(1000)]
+    assert {cm.ect_stage(k, 1000, 1, 0.6) for k in range(1000)} == {0}  # one stage: a pure denoiser
+    assert [cm.ect_stage(k, 10, 3, 0.0) for k in (0, 4, 5, 9)] == [1, 1, 2, 2]  # f = 0: no warm start
+    with pytest.raises(ValueError, match="ect_warmup_fraction"):
+        cm.ect_stage(0, 10, 4, 1.0)
+    with pytest.raises(ValueError, match="ect_warmup_fraction"):
+        ConsistencyConfig(ect_warmup_fraction=1.5)
+    # the loss reads the field: at step 500 of 1000 it is still denoising with f = 0.6, not with f = None
+    net, x = _Tiny(), torch.randn(8, 2) * 0.5
+    warm = ConsistencyConfig(training="ect", sigma_max=10.0, ect_stages=4, ect_warmup_fraction=0.6)
+    assert cm.ect_loss(net, x, None, 500, 1000, warm)[1]["stage"] == 0
+    assert cm.ect_loss(net, x, None, 500, 1000, dataclasses.replace(warm, ect_warmup_fraction=None))[1]["stage"] == 2
 
 
 def test_ect_stage_zero_is_the_denoising_loss():
