@@ -33,6 +33,33 @@ def test_denoise_is_identity_at_sigma_min_for_any_network():
     out = cm.denoise(junk, x, torch.full((5,), 0.002), None, ConsistencyConfig())
     assert torch.equal(out, x)
 
+def test_skip_scalings_give_a_unit_target_and_keep_the_boundary():
+    sd, ss, smin = 0.5, 0.05, 0.002
+    sig = torch.tensor([smin, 0.01, 0.1, 1.0, 10.0], dtype=torch.float64)
+    c_skip, c_out, c_in = cm.skip_scalings(sig, sd, ss, smin)
+    assert c_skip[0].item() == 1.0 and c_out[0].item() == 0.0
+    # Monte Carlo: for x ~ N(0, sd^2), z ~ N(0, 1) the target (x - c_skip (x + sigma z)) / c_out has std 1
+    g = torch.Generator().manual_seed(0)
+    x, z = sd * torch.randn(200000, generator=g, dtype=torch.float64), torch.randn(200000, generator=g, dtype=torch.float64)
+    for i in range(2, 5):  # (at sigma near sigma_min, c_out uses sigma - sigma_min to vanish exactly)
+        target = (x - c_skip[i] * (x + sig[i] * z)) / c_out[i]
+        assert target.std().item() == pytest.approx(1.0, abs=0.01)
+    # sigma_skip = sigma_data is the paper's parametrization (c_out differs by sigma vs sigma - sigma_min only)
+    std = cm.scalings(sig, sd, smin)
+    same = cm.skip_scalings(sig, sd, sd, smin)
+    assert torch.allclose(same[0], std[0], rtol=1e-12) and torch.allclose(same[1], std[1], rtol=2e-3)
+    # denoise uses them when consistency.sigma_skip is set, and stays the identity at sigma_min
+    net = lambda x_in, noise, cond: torch.ones_like(x_in)  # noqa: E731
+    xs = torch.randn(3, 2)
+    cfg = ConsistencyConfig(sigma_max=10.0, sigma_skip=ss)
+    assert torch.equal(cm.denoise(net, xs, torch.full((3,), smin), None, cfg), xs)
+    out = cm.denoise(net, xs, torch.full((3,), 1.0), None, cfg)
+    cs, co, _ = cm.skip_scalings(torch.tensor(1.0), sd, ss, smin)
+    assert torch.allclose(out, cs * xs + co, atol=1e-6)
+    with pytest.raises(ValueError, match="sigma_skip"):
+        ConsistencyConfig(sigma_skip=0.0)
+
+
 
 def test_karras_endpoints_and_formula():
     s = cm.karras_sigmas(11, 0.002, 80.0, 7.0)
