@@ -394,14 +394,14 @@ def episode_task(episode: Episode, folder=None) -> str:
 def check_task(episode: Episode, task: str) -> None:
     """ValueError naming the file and both tasks when ``episode`` records a task other than ``task``,
     or a task name that is not one of the project's."""
-    from .aloha import TASK_NAMES, canonical_task
+    from .aloha import canonical_task, task_names
 
     for key, value in _task_attributes(episode):
         try:
             canonical_task(value)
         except ValueError:
             raise ValueError(f"{episode.path}: this episode records {key} = {value!r}, which is not a task of "
-                             f"this project ({', '.join(TASK_NAMES)}); the file was edited or written by "
+                             f"this project ({', '.join(task_names())}); the file was edited or written by "
                              f"another tool") from None
     have = recorded_task(episode)
     if have is not None and task != "generic" and have != task:

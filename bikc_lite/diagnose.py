@@ -24,40 +24,18 @@ from pathlib import Path
 
 import numpy as np
 
-from .aloha import POSE_DIM, TASK_NAMES, task_spec
+from .aloha import task_names, task_spec
 
 
 def classify(rollout, task: str) -> dict:
     """The outcome of one :class:`~bikc_lite.evaluate.Rollout`: ``{"seed", "max_reward", "category",
-    "switches", "stuck_on", "closest_to_target", "peg_socket" (Insertion)}``."""
+    "switches", "stuck_on", "closest_to_target"}`` and what the task's ``outcome`` adds (Insertion:
+    "peg_socket", "dropped")."""
     r = np.asarray(rollout.rewards)
     best = int(r.max()) if r.size else 0
     poses = rollout.object_poses
     out = {"seed": int(rollout.seed), "max_reward": best}
-    if task == "insertion":
-        if best == 4:
-            cat = "success"
-        elif best < 2:
-            cat = "no grasp"
-        elif best == 3:
-            cat = "contact, not inserted"
-        elif r[-1] < 2:
-            cat = "dropped"
-        else:
-            cat = "no contact"
-        if cat == "dropped" and poses is not None and len(poses):
-            out["dropped"] = _which_dropped(r, poses)
-        if poses is not None and len(poses):
-            d = poses[:, 0:3] - poses[:, POSE_DIM:POSE_DIM + 3]  # peg minus socket position (m)
-            i = int(np.argmin(np.linalg.norm(d, axis=1)))
-            out["peg_socket"] = {"step": i, "distance": float(np.linalg.norm(d[i])),
-                                 "dx": float(d[i, 0]), "dy": float(d[i, 1]), "dz": float(d[i, 2])}
-    else:
-        names = {0: "no touch", 1: "no lift", 2: "no hand-over touch", 3: "touch, no transfer", 4: "success"}
-        cat = names[best]
-        if 2 <= best < 4 and r[-1] == 0:
-            cat = "dropped"
-    out["category"] = cat
+    out.update(task_spec(task).outcome(r, poses))
     events = list(rollout.targets)
     if events:  # (step, target (14,), deviation) per target; the first is set at reset
         out["switches"] = len(events) - 1
@@ -67,23 +45,6 @@ def classify(rollout, task: str) -> dict:
         q = np.asarray(rollout.qpos)[t0:]
         out["closest_to_target"] = float(np.linalg.norm(q - target, axis=1).min()) if len(q) else None
     return out
-
-
-def _which_dropped(r: np.ndarray, poses: np.ndarray) -> str:
-    """After the last step with both objects lifted: 'flung' (an object above 0.5 m, the physics
-    threw it), else which object fell back first ('peg', 'socket', or 'both')."""
-    z = {"peg": poses[:, 2], "socket": poses[:, POSE_DIM + 2]}
-    if max(v.max() for v in z.values()) > 0.5:
-        return "flung"
-    last = int(np.flatnonzero(r >= 2)[-1])
-    after = slice(last + 1, len(r))
-    rest = {k: v[0] for k, v in z.items()}  # height on the table at the start
-    fell = {k: int(np.argmax(v[after] < rest[k] + 0.005)) if np.any(v[after] < rest[k] + 0.005) else None
-            for k, v in z.items()}
-    down = [k for k, t in fell.items() if t is not None]
-    if len(down) == 2:
-        return "both" if fell["peg"] == fell["socket"] else min(down, key=lambda k: fell[k])
-    return down[0] if down else "neither on the table"
 
 
 def taxonomy(outcomes: list[dict]) -> dict:
@@ -127,7 +88,7 @@ def offline_report(policy, demos, *, batches: int | None = None) -> dict:
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--task", required=True, help=" | ".join(TASK_NAMES))
+    p.add_argument("--task", required=True, help=" | ".join(task_names()))
     p.add_argument("--checkpoint", required=True, help="folder written by `train`")
     p.add_argument("--seeds", default=None, help="first:count, e.g. 1000:50 (demonstration seeds allowed)")
     p.add_argument("--offline", default=None, metavar="DEMOS",

@@ -25,7 +25,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .aloha import TASK_NAMES, task_spec
+from .aloha import task_names, task_spec
 from .config import EvalConfig
 from .utils import check_writable, versions, write_json, write_json_or_print
 from .utils import progress as progress_bar
@@ -429,7 +429,7 @@ def demo_seeds_of(checkpoint_meta: dict) -> set[int]:
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--task", required=True, help=" | ".join(TASK_NAMES))
+    p.add_argument("--task", required=True, help=" | ".join(task_names()))
     p.add_argument("--checkpoint", required=True, help="folder written by `train`")
     p.add_argument("--episodes", type=int, default=None, help="rollouts (default: the checkpoint preset's eval.episodes, 50)")
     p.add_argument("--seed", type=int, default=None,

@@ -46,7 +46,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .aloha import ARMS, DT, GRIPPER_INDEX, QPOS_DIM, TABLE_HEIGHT, canonical_task  # noqa: F401  (part of the API)
+from .aloha import ARMS, DT, GRIPPER_INDEX, QPOS_DIM, TABLE_HEIGHT, canonical_task, task_spec  # noqa: F401  (part of the API)
 
 
 # --------------------------------------------------------------------------- config
@@ -144,21 +144,15 @@ class KeyposeConfig:
         - 'conveyor': the left gripper's opening onsets and the right gripper's closing ends,
           merge gap 50. On the scripted demos: start 0, put (the left gripper lets go) ~219,
           pick (the right gripper has closed on the box) ~306, end 399.
-        - anything else / None: 'generic', contact-mode changes only, merge gap 5.
+        - another registered task: its module's ``keypose_settings``;
+        - None / 'generic': contact-mode changes only, merge gap 5.
 
         :meth:`official` gives the settings docs/facts.md Sec. 2 reports for the official code.
         """
         name = canonical_task(task) if task else "generic"
         base = dict(task=name, table_height=TABLE_HEIGHT)
-        if name in ("transfer_cube", "insertion", "conveyor"):
-            # NOTE(bikc): merge gap 50 steps (1 s) instead of the official 5: with 5 the grippers' first opening from the start pose (~step 16) and, in Transfer, the right gripper's release onset (~273, 33 steps before the left grasp ends) stay as extra keyposes (6 instead of the paper's 4).
-            base.update(merge_gap=50)
-        if name == "insertion":
-            # NOTE(bikc): stall threshold 0.07 m/s held 10 steps instead of the official 0.05 m/s: by forward kinematics the socket arm's slow approach (steps ~290..340) moves at a median 0.042..0.049 m/s per demo, single steps 0.033..0.076, so it crosses 0.05 both ways, which gives late or repeated stalls.
-            base.update(stall=True, stall_arms=("left",), stall_speed=0.07, stall_hold=10)
-        if name == "conveyor":
-            # NOTE(bikc): conveyor keyposes use only the left gripper's opening onsets and the right gripper's closing ends, so the left grasp of the box is not a boundary and the keyposes are the paper's start, put, pick, end.
-            base.update(contact_events=(("left", "open_onset"), ("right", "close_end")))
+        if name != "generic":
+            base.update(task_spec(name).keypose_settings)  # each task module's own (bikc_lite.tasks)
         base.update(overrides)
         return cls(**base)
 
@@ -168,8 +162,8 @@ class KeyposeConfig:
         insertion: left-arm stall at 0.05 m/s, no hold)."""
         name = canonical_task(task) if task else "generic"
         base = dict(task=name, table_height=TABLE_HEIGHT, merge_gap=5)
-        if name == "insertion":
-            base.update(stall=True, stall_arms=("left",), stall_speed=0.05, stall_hold=1)
+        if name != "generic":
+            base.update(task_spec(name).keypose_official)
         base.update(overrides)
         return cls(**base)
 

@@ -5,7 +5,7 @@ arm first, and asks whether a policy keeps both (mode coverage), collapses to on
 mixes them (both arms move out at once). In simulation the same question is asked of
 Insertion, where each arm takes its own object (the left the socket, the right the peg;
 :attr:`bikc_lite.aloha.TaskSpec.arm_objects`) and the demonstrations can take them one at
-a time (:func:`bikc_lite.sim.scripted.insertion_order_schedule`).
+a time (:meth:`bikc_lite.tasks.insertion.Insertion.order_schedule`).
 
 The mode is read from the episode alone: its object poses ``(T, D)`` and joints ``(T, 14)``.
 An arm *takes* its object at the first step ``t`` where the object's height is more than

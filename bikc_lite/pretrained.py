@@ -194,14 +194,14 @@ def entry_problems(e: dict, root: Path | None = None) -> list[str]:
     """What makes a manifest entry unsafe to follow: a task, policy or order that is not one of the
     project's (so its folder could lie outside ``root``), or a demos command that is not the project's
     own ``demos`` invocation."""
-    from .aloha import TASK_NAMES
+    from .aloha import task_names
     from .policies import POLICY_KINDS
 
     root = Path(root or ROOT)
     what = f"manifest entry {e.get('task')!r}/{e.get('policy')!r}"
     out = []
-    if e.get("task") not in TASK_NAMES or e.get("policy") not in POLICY_KINDS or e.get("order") not in (None, "A", "B", "both"):
-        return [f"{what}: task, policy or order is not one of the project's ({', '.join(TASK_NAMES)}; "
+    if e.get("task") not in task_names() or e.get("policy") not in POLICY_KINDS or e.get("order") not in (None, "A", "B", "both"):
+        return [f"{what}: task, policy or order is not one of the project's ({', '.join(task_names())}; "
                 f"{', '.join(POLICY_KINDS)}; order A, B or both); not followed"]
     folder = policy_dir(e["task"], e["policy"], root, e.get("order")).resolve()
     if root.resolve() not in folder.parents:

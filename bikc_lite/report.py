@@ -29,12 +29,10 @@ import numpy as np
 from .aloha import TASKS
 from .evaluate import reached_counts
 
-PAPER_TABLE1 = {
-    "transfer_cube": {"ACT": (97, 90, 86), "DP": (96, 96, 96), "CP": (96, 93, 93), "BiKC": (96, 95, 95)},
-    "insertion": {"ACT": (93, 90, 32), "DP": (83, 47, 37), "CP": (83, 53, 38), "BiKC": (98, 96, 43)},
-}
+PAPER_TABLE1 = {name: dict(spec.paper_table1) for name, spec in TASKS.items() if spec.paper_table1}
 """Paper Table 1, success (%) of each sub-stage (Transfer: To grasp, Lifting, Transferring;
-Insertion: To grasp, To contact, To insert), averaged over 3 training seeds x 50 rollouts."""
+Insertion: To grasp, To contact, To insert), averaged over 3 training seeds x 50 rollouts
+(each task module's ``paper_table1``)."""
 
 PAPER_TABLE2_CONVEYOR = {"ACT": {"Put": 95, "Pick": 0, "overall": 0.0, "latency_ms": 27.4, "duration_s": 29.3},
                          "DP": {"Put": 100, "Pick": 10, "overall": 10.0, "latency_ms": 115.6, "duration_s": 25.5},

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from .aloha import TASK_NAMES, check_choice, task_spec
+from .aloha import check_choice, task_names, task_spec
 from .cli import override
 from .config import TRAINING_SECTIONS, Preset, get_preset, preset_name
 from .datasets import fixed_batches
@@ -355,7 +355,7 @@ def _summary(r: dict) -> dict:
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--task", required=True, help=" | ".join(TASK_NAMES))
+    p.add_argument("--task", required=True, help=" | ".join(task_names()))
     p.add_argument("--policy", required=True, help=" | ".join(POLICY_KINDS))
     p.add_argument("--demos", required=True, help="folder of episode_<i>.hdf5 files")
     p.add_argument("--out", required=True, help="checkpoint folder to write")

@@ -11,6 +11,7 @@ from bikc_lite import sim
 from bikc_lite.keyposes import KeyposeConfig, contact_mode_keyposes, find_keyposes
 from bikc_lite.sim import scripted
 from bikc_lite.sim import tasks as T
+from bikc_lite.tasks import conveyor as C
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +27,7 @@ def episodes():
 def _drop_box_on_belt(task, x=-0.2):
     """Place the box 2 cm above the belt (at rest) and return the task."""
     q = task.data.qpos.copy()
-    q[16:19] = [x, T.BELT_Y, T.BELT_TOP + 0.04]
+    q[16:19] = [x, C.BELT_Y, C.BELT_TOP + 0.04]
     q[19:23] = [1, 0, 0, 0]
     task.set_state({"qpos": q})
     return task
@@ -49,7 +50,7 @@ def test_belt_carries_the_box_at_the_set_speed(speed):
     assert np.median(v) == pytest.approx(speed, rel=0.02)
     assert np.all(np.abs(v - speed) < 0.02 * speed)
     assert np.abs(np.diff(xs[40:, 1])).max() < 1e-4  # it does not drift sideways
-    assert xs[-1, 2] == pytest.approx(T.BELT_TOP + 0.02, abs=2e-3)  # resting on the belt's top
+    assert xs[-1, 2] == pytest.approx(C.BELT_TOP + 0.02, abs=2e-3)  # resting on the belt's top
     assert np.median(belt) == pytest.approx(speed, rel=0.02)
     assert r == 3  # on the belt, released: the 'put' level
 
@@ -96,12 +97,12 @@ def test_pick_waypoints_follow_the_predicted_box():
     """Each pick waypoint sits where a box moving at the belt speed will be at that step (closed form)."""
     task = sim.make_task("conveyor", mocap=True)
     first = task.reset(7)
-    sched = scripted.conveyor_schedule(first)
-    t_now, v = scripted.CONVEYOR_PICK_TIMES["plan"], 0.074
-    box = np.array([-0.05, T.BELT_Y, 0.04, 1, 0, 0, 0])
-    new = scripted.conveyor_pick(sched, box, t_now, v)
+    sched = C.SPEC.schedule(first)
+    t_now, v = C.PICK_TIMES["plan"], 0.074
+    box = np.array([-0.05, C.BELT_Y, 0.04, 1, 0, 0, 0])
+    new = C.pick(sched, box, t_now, v)
     np.testing.assert_array_equal(new.left_rows, sched.left_rows)  # the left arm is untouched
-    p = scripted.CONVEYOR_PICK_TIMES
+    p = C.PICK_TIMES
     for name, dz in (("above", 0.07), ("down", 0.015), ("close", 0.015), ("lift", 0.12)):
         t = p[name]
         want = box[:3] + [v * (t - t_now) * T.DT, 0, dz]

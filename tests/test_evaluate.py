@@ -9,7 +9,7 @@ from bikc_lite.__main__ import main as cli
 from bikc_lite.config import get_preset
 from bikc_lite.data import read_episode
 from bikc_lite.evaluate import evaluate_policy, stage_rates
-from bikc_lite.sim import STAGE_NAMES
+from bikc_lite.aloha import task_spec
 from bikc_lite.sim.demos import ensure_demos
 
 NAMES = ("a", "b", "c")
@@ -58,7 +58,7 @@ def test_oracle_replay_reaches_success(transfer_demo):
     report, rollouts = evaluate_policy(ReplayPolicy(ep.action), "transfer_cube", 1, seed=ep.seed,
                                        steps=len(ep.action), progress=False)
     assert report["overall_success"] == 1.0 and report["max_reward_per_episode"] == [4]
-    assert report["stage_names"] == list(STAGE_NAMES["transfer_cube"])
+    assert report["stage_names"] == list(task_spec("transfer_cube").stage_names)
     assert rollouts[0].rewards == ep.rewards.tolist()  # the same physics as the recording
     # on a seed whose cube lies 8+ cm away the blind replay must not succeed
     from bikc_lite.sim import sample_object_poses
@@ -115,7 +115,7 @@ def test_eval_command_schema(smoke_checkpoint, tmp_path):
     assert lat["n"] == by["with_keypose"]["n"] + by["without_keypose"]["n"] == calls - 1
     # BiKC predicts a keypose at each episode's first call (the first, a warm-up, is left out) and at each switch
     assert by["with_keypose"]["n"] >= 1
-    assert set(r["stage_success"]) == set(STAGE_NAMES["transfer_cube"])
+    assert set(r["stage_success"]) == set(task_spec("transfer_cube").stage_names)
     assert r["chunks_per_episode"] == 24 / get_preset("smoke").policy.action_horizon
 
 

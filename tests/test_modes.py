@@ -16,7 +16,8 @@ from bikc_lite.keyposes import KeyposeConfig
 from bikc_lite.keyposes_cli import episode_keyposes
 from bikc_lite.modes import MODES, WITHIN_STEPS, classify_mode, histogram, mode_report
 from bikc_lite.sim.demos import default_demo_dir, ensure_demos, episode_order
-from bikc_lite.sim.scripted import Demonstrator, insertion_order_schedule
+from bikc_lite.sim.scripted import Demonstrator
+from bikc_lite.tasks.insertion import SPEC as INSERTION
 
 from test_evaluate import ReplayPolicy
 
@@ -80,7 +81,7 @@ def test_bad_input():
     with pytest.raises(ValueError, match="unknown mode labels"):
         histogram(["A", "left"])
     with pytest.raises(ValueError, match="unknown demonstration order"):
-        insertion_order_schedule({"mocap_pose": np.zeros((2, 7)), "object_poses": np.zeros(14)}, "C")
+        INSERTION.order_schedule({"mocap_pose": np.zeros((2, 7)), "object_poses": np.zeros(14)}, "C")
     with pytest.raises(ValueError, match="insertion only"):
         Demonstrator("transfer_cube", order="A")
 

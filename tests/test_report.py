@@ -12,7 +12,7 @@ import matplotlib.container  # noqa: E402
 
 from bikc_lite import report  # noqa: E402
 from bikc_lite.evaluate import stage_rates  # noqa: E402
-from bikc_lite.sim import STAGE_NAMES, STAGE_REWARDS  # noqa: E402
+from bikc_lite.aloha import task_spec  # noqa: E402
 
 
 def test_wilson_hand_computed():
@@ -38,7 +38,7 @@ def test_wilson_edge_cases():
 
 
 def _report(task, max_rewards, latency=1.0):
-    names, levels = STAGE_NAMES[task], STAGE_REWARDS[task]
+    names, levels = task_spec(task).stage_names, task_spec(task).stage_rewards
     cond, cum, overall = stage_rates(max_rewards, levels, names)
     return {"task": task, "episodes": len(max_rewards), "stage_names": list(names), "stage_rewards": list(levels),
             "stage_success": cond, "stage_success_cumulative": cum, "overall_success": overall,
@@ -48,7 +48,7 @@ def _report(task, max_rewards, latency=1.0):
 def _paper_like(task, method, n=100):
     """Max rewards whose cumulative counts follow the paper's conditional rates."""
     rates = report.PAPER_TABLE1[task][method]
-    levels = STAGE_REWARDS[task]
+    levels = task_spec(task).stage_rewards
     counts, prev = [], n
     for r in rates:
         prev = round(prev * r / 100)

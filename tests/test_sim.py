@@ -18,7 +18,7 @@ ACT_TASKS = ("transfer_cube", "insertion")
 @pytest.fixture(scope="module")
 def demos():
     """One scripted episode per task (seed 3), shared by the tests of this module."""
-    return {name: scripted.record_episode(name, 3) for name in sim.TASKS}
+    return {name: scripted.record_episode(name, 3) for name in sim.task_names()}
 
 
 # ----------------------------------------------------------------------------- closed forms
@@ -63,7 +63,7 @@ def test_staged_reward_against_max_of_satisfied_levels():
 
 def test_stage_success_thresholds():
     assert sim.stage_success("transfer_cube", 2) == {"To grasp": True, "Lifting": True, "Transferring": False}
-    assert sim.stage_success("insertion", 4) == dict.fromkeys(sim.STAGE_NAMES["insertion"], True)
+    assert sim.stage_success("insertion", 4) == dict.fromkeys(sim.task_spec("insertion").stage_names, True)
     assert not any(sim.stage_success("insertion", 1).values())
 
 
@@ -201,7 +201,7 @@ def test_mocap_task_matches_gym_aloha_dynamics():
 
 # ----------------------------------------------------------------------------- model facts
 def test_mujoco_fixes_applied():
-    for name in sim.TASKS:
+    for name in sim.task_names():
         for mocap in (False, True):
             m = sim.load_model(name, mocap)
             assert m.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_MULTICCD)

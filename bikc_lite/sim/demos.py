@@ -23,10 +23,12 @@ import numpy as np
 
 from . import tasks as T
 from ..utils import check_free_space, data_root
-from .scripted import MAX_NOISE, ORDERS, Demonstrator, RecordedEpisode, check_order
+from ..aloha import task_names, task_spec
+from .scripted import MAX_NOISE, Demonstrator, RecordedEpisode, check_order
 
-DEMO_ORDERS = (*ORDERS, "both")
-"""Values of ``demos --order``: every episode in order A, every one in B, or both (A, B, A, B, ...)."""
+DEMO_ORDERS = ("A", "B", "both")
+"""Values of ``demos --order`` for a task whose demonstrator knows orders A and B (Insertion): every
+episode in order A, every one in B, or both (A, B, A, B, ...)."""
 
 
 def check_demo_order(task: str, order: str | None) -> str | None:
@@ -35,7 +37,8 @@ def check_demo_order(task: str, order: str | None) -> str | None:
         return None
     if order not in DEMO_ORDERS:
         raise ValueError(f"unknown --order {order!r}; expected one of {', '.join(DEMO_ORDERS)}")
-    check_order(task, "A")
+    orders = task_spec(task).orders
+    check_order(task, order if order != "both" or not orders else orders[0])
     return order
 
 
@@ -43,7 +46,7 @@ def episode_order(order: str | None, index: int) -> str | None:
     """The order of episode ``index`` in a folder made with ``order``: 'both' alternates A (even
     indices) and B (odd), so the first 2n episodes hold n of each; otherwise ``order`` itself."""
     if order == "both":
-        return ORDERS[index % 2]
+        return DEMO_ORDERS[index % 2]
     return order
 
 
@@ -136,7 +139,7 @@ def generate_demos(task: str, episodes: int, seed: int, out_dir, *, camera: str 
         "camera": camera, "image_size": list(image_size) if camera else None, "noise": float(noise),
         "ee_successes": int(sum(ee_succ)), "ee_success_per_episode": ee_succ,
         "stage_success_counts": {s: int(sum(r >= thr for r in maxr))
-                                 for s, thr in zip(T.STAGE_NAMES[task], T.STAGE_REWARDS[task])},
+                                 for s, thr in zip(task_spec(task).stage_names, task_spec(task).stage_rewards)},
         "bikc_lite_version": __version__, "order": order,
     }
     if order is not None:
@@ -248,7 +251,7 @@ def _regenerate(task: str, episodes: int, seed: int, out: Path, **kw) -> dict:
 
 def _episode_bytes(task: str, camera: str | None, size: tuple[int, int]) -> int:
     """A generous estimate of one episode file's size: 4 float64 arrays of 400 x 14, and gzip'd images."""
-    n = T.EPISODE_LEN
+    n = task_spec(task).episode_len
     low = n * 8 * (14 * 3 + 14 + 1)
     return low + (n * size[0] * size[1] * 3 // 8 if camera else 0)  # images compress about 30x; 8x is safe
 
@@ -256,7 +259,7 @@ def _episode_bytes(task: str, camera: str | None, size: tuple[int, int]) -> int:
 # ----------------------------------------------------------------------------- command line
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``python -m bikc_lite demos``."""
-    parser.add_argument("--task", required=True, choices=T.TASKS, help="which ALOHA task")
+    parser.add_argument("--task", required=True, choices=task_names(), help="which ALOHA task")
     parser.add_argument("--episodes", type=int, default=None,
                         help="number of episodes (default: the preset's demos.episodes, 50 in lesson and paper)")
     parser.add_argument("--seed", type=int, default=None,

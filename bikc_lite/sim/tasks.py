@@ -1,8 +1,9 @@
 """The ALOHA simulation tasks: ACT's Transfer Cube and Insertion (paper Sec. 5.1, Fig. 4) and a
 simulated version of the paper's real-world conveyor task (Sec. 5.2, Table 2).
 
-The conveyor scene is Transfer Cube's plus a belt along x (:func:`_add_belt`), moving at
-74 mm/s toward the right arm: the left arm puts the box on it, the right arm picks it off.
+Everything task-specific (scene file and edits, object ranges, contact groups, staged reward,
+belt) comes from the task's :class:`~bikc_lite.aloha.TaskSpec` (:mod:`bikc_lite.tasks`); this
+module is the task-agnostic simulator.
 
 The physics comes from the MJCF assets shipped by the installed ``gym-aloha`` package
 (loaded from the package folder, never copied). Each task exists in two variants:
@@ -36,15 +37,11 @@ configure_default_backend()
 mujoco = import_mujoco()  # after the GL backend is chosen; a clear error when that backend is missing
 import numpy as np  # noqa: E402
 
-from ..aloha import DT, MAX_REWARD, TABLE_HEIGHT, TASK_NAMES  # noqa: E402,F401  (task facts live in aloha; re-exported)
-from ..aloha import TASKS as _SPECS  # noqa: E402
-
-TASKS = TASK_NAMES
-"""Names of the simulated tasks (:data:`bikc_lite.aloha.TASKS` holds their specs)."""
+from ..aloha import DT, MAX_REWARD, TABLE_HEIGHT, check_choice, task_names, task_spec  # noqa: E402,F401  (re-exported)
 N_SUBSTEPS = 10
 """Physics steps of 2 ms per control step."""
-EPISODE_LEN = _SPECS["transfer_cube"].episode_len
-"""Control steps of one scripted episode (both tasks)."""
+EPISODE_LEN = 400
+"""Control steps of one scripted episode of the built-in tasks (a task's own is ``task_spec(name).episode_len``)."""
 CAMERAS = ("top", "angle", "front_close", "left_pillar", "right_pillar", "left_wrist", "right_wrist")
 
 GRIPPER_POSITION_CLOSE = 0.01844
@@ -55,29 +52,10 @@ GRIPPER_POSITION_OPEN = 0.05800
 START_ARM_POSE = np.array([0.0, -0.96, 1.16, 0.0, -0.3, 0.0, 0.02239, -0.02239] * 2)
 """(16,) start configuration: per arm 6 joint angles and the two finger slides."""
 
-STAGE_NAMES = {name: spec.stage_names for name, spec in _SPECS.items()}
-"""Sub-stage names of the paper's Table 1 (from :data:`bikc_lite.aloha.TASKS`)."""
-STAGE_REWARDS = {name: spec.stage_rewards for name, spec in _SPECS.items()}
-"""Minimum staged reward that marks each sub-stage of :data:`STAGE_NAMES` as reached."""
-REWARD_LABELS = {name: spec.reward_labels for name, spec in _SPECS.items()}
-"""What each reward level 0..4 means, per task."""
-
-_XML = {
-    ("transfer_cube", False): "bimanual_viperx_transfer_cube.xml",
-    ("transfer_cube", True): "bimanual_viperx_end_effector_transfer_cube.xml",
-    ("insertion", False): "bimanual_viperx_insertion.xml",
-    ("insertion", True): "bimanual_viperx_end_effector_insertion.xml",
-    # the conveyor scene is Transfer Cube's (same box) plus the belt of _add_belt
-    ("conveyor", False): "bimanual_viperx_transfer_cube.xml",
-    ("conveyor", True): "bimanual_viperx_end_effector_transfer_cube.xml",
-}
-# Object pose sampling ranges (ACT): low/high of x, y, z; identity orientation always.
-_CUBE_RANGE = np.array([[0.0, 0.4, 0.05], [0.2, 0.6, 0.05]])
-_PEG_RANGE = np.array([[0.1, 0.4, 0.05], [0.2, 0.6, 0.05]])
-_SOCKET_RANGE = np.array([[-0.2, 0.4, 0.05], [-0.1, 0.6, 0.05]])
-# The conveyor's box starts in front of the left arm (the socket's x range, nearer the robot in y).
-_BOX_RANGE = np.array([[-0.2, 0.38, 0.05], [-0.1, 0.48, 0.05]])
 _IDENTITY_QUAT = np.array([1.0, 0.0, 0.0, 0.0])
+_ROBOT_GEOMS = {"left_finger": ("vx300s_left/10_left_gripper_finger",),
+                "right_finger": ("vx300s_right/10_right_gripper_finger",), "table": ("table",)}
+"""Geom groups every scene has (a task adds its objects' in ``TaskSpec.contact_geoms``)."""
 _BAD_STATE_WARNINGS = ("mjWARN_BADQPOS", "mjWARN_BADQVEL", "mjWARN_BADQACC", "mjWARN_BADCTRL")
 from ..aloha import MAX_JOINT_ABS  # noqa: E402
 
@@ -94,49 +72,6 @@ mujoco.set_mju_user_warning(_mujoco_warning)
 
 WELD_TORQUESCALE = 5.0
 """Torque scale of the mocap welds (see the NOTE in :func:`load_model`)."""
-
-BELT_Y = 0.62
-"""World y of the conveyor belt's centre line (m); it runs along x, from the left arm toward the right."""
-BELT_HALF_WIDTH = 0.04
-"""Half the belt's width in y (m)."""
-BELT_TOP = 0.02
-"""World z of the belt's top surface (m): a 2 cm slab lying on the table."""
-BELT_HALF_LENGTH = 1.5
-"""Half the belt's length (m): long enough to cover the table for a whole episode while it moves."""
-BELT_STRIPE_SPACING = 0.1
-"""Spacing (m) of the painted stripes that make the belt's motion visible in pictures."""
-BELT_DAMPING = 1000.0
-"""Damping (N s/m) of the belt's slide joint; the drive pushes with ``BELT_DAMPING * speed``, so the
-belt settles at the set speed within milliseconds and loads of a few newtons slow it by mm/s."""
-
-
-def _add_belt(spec) -> None:
-    """Add the conveyor belt to a Transfer Cube ``mujoco.MjSpec`` (in place).
-
-    The belt is a long slab on a slide joint along +x, driven by a motor against the joint's
-    damping: at steady state the joint moves at ``ctrl / BELT_DAMPING`` m/s (the damping is
-    integrated implicitly by MuJoCo's Euler integrator, so any stiffness is stable). The slab
-    collides with the box only (contact bits 2), not with the table or the arms, so the belt
-    carries the box by friction and nothing else drags it. Its body comes after the box, so
-    ``qpos[23]`` and ``qvel[22]`` are the belt's position and speed.
-    """
-    for key in list(spec.keys):  # Transfer Cube's keyframe has no entry for the new joint
-        spec.delete(key)
-    box = spec.geom("red_box")
-    box.contype, box.conaffinity = 3, 3  # bit 1: table and arms, bit 2: the belt
-    belt = spec.worldbody.add_body(name="belt", pos=[0.0, BELT_Y, BELT_TOP - 0.01], mass=1.0,
-                                   inertia=[0.1, 0.1, 0.1])
-    belt.add_joint(name="belt_joint", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[1, 0, 0], damping=BELT_DAMPING)
-    belt.add_geom(name="belt", type=mujoco.mjtGeom.mjGEOM_BOX, size=[BELT_HALF_LENGTH, BELT_HALF_WIDTH, 0.01],
-                  rgba=[0.12, 0.12, 0.14, 1], contype=2, conaffinity=2, friction=[1.0, 0.005, 0.0001])
-    n = int(BELT_HALF_LENGTH / BELT_STRIPE_SPACING)
-    for i in range(-n, n + 1):
-        belt.add_geom(name=f"belt_stripe_{i + n}", type=mujoco.mjtGeom.mjGEOM_BOX,
-                      pos=[i * BELT_STRIPE_SPACING, 0, 0.0101], size=[0.006, BELT_HALF_WIDTH, 0.0001],
-                      rgba=[0.75, 0.75, 0.7, 1], contype=0, conaffinity=0)
-    spec.add_actuator(name="belt_drive", target="belt_joint", trntype=mujoco.mjtTrn.mjTRN_JOINT,
-                      gainprm=[1.0] + [0.0] * 9, ctrllimited=False)
-
 
 # ----------------------------------------------------------------------------- gripper
 def normalize_gripper_position(x):
@@ -172,9 +107,7 @@ def qpos_raw_from14(qpos14: np.ndarray) -> np.ndarray:
 
 
 def _check_task(name: str) -> str:
-    if name not in TASKS:
-        raise ValueError(f"unknown task {name!r}; expected one of {', '.join(TASKS)}")
-    return name
+    return check_choice("task", name, task_names())
 
 
 # ----------------------------------------------------------------------------- models
@@ -193,10 +126,11 @@ def asset_dir() -> Path:
 
 @functools.lru_cache(maxsize=None)
 def _compiled(name: str, mocap: bool) -> mujoco.MjModel:
-    path = str(asset_dir() / _XML[(name, mocap)])
-    if name == "conveyor":
+    task = task_spec(name)
+    path = str(asset_dir() / task.scene_xml[int(bool(mocap))])
+    if task.edits_scene:
         spec = mujoco.MjSpec.from_file(path)
-        _add_belt(spec)
+        task.edit_scene(spec, mujoco)
         model = spec.compile()
     else:
         model = mujoco.MjModel.from_xml_path(path)
@@ -218,23 +152,21 @@ def load_model(name: str, mocap: bool = False) -> mujoco.MjModel:
 
 
 def sample_object_poses(name: str, seed: int) -> np.ndarray:
-    """Object pose(s) of an episode, drawn from ``seed`` alone in ACT's ranges.
+    """Object pose(s) of an episode, drawn from ``seed`` alone in the task's ranges (ACT's for its tasks).
 
-    Returns ``(7,)`` (cube xyz + quat wxyz) for transfer_cube, ``(14,)`` (peg, then
-    socket) for insertion and ``(7,)`` (box) for conveyor. Orientation is always the identity.
+    Returns ``(7 * objects,)``: per object xyz drawn uniformly from its range
+    (``TaskSpec.object_ranges``, in order), then the identity quaternion wxyz; for example
+    ``(7,)`` (cube) for transfer_cube and ``(14,)`` (peg, then socket) for insertion.
     """
     # NOTE(bikc): seeded reset (ACT draws from the global RNG): RandomState(seed).uniform in gym-aloha's order, so seeds match LeRobot's envs.
     _check_task(name)
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     rng = np.random.RandomState(int(seed))
-    if name == "transfer_cube":
-        return np.concatenate([rng.uniform(_CUBE_RANGE[0], _CUBE_RANGE[1]), _IDENTITY_QUAT])
-    if name == "conveyor":
-        return np.concatenate([rng.uniform(_BOX_RANGE[0], _BOX_RANGE[1]), _IDENTITY_QUAT])
-    peg = rng.uniform(_PEG_RANGE[0], _PEG_RANGE[1])
-    socket = rng.uniform(_SOCKET_RANGE[0], _SOCKET_RANGE[1])
-    return np.concatenate([peg, _IDENTITY_QUAT, socket, _IDENTITY_QUAT])
+    parts = []
+    for low, high in task_spec(name).object_ranges:
+        parts += [rng.uniform(np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)), _IDENTITY_QUAT]
+    return np.concatenate(parts)
 
 
 @dataclass(frozen=True)
@@ -260,20 +192,21 @@ class AlohaTask:
                  image_size: tuple[int, int] = (240, 320), shadows: bool = False,
                  multisample: bool = False, belt_speed: float | None = None):
         self.name = _check_task(name)
+        self.spec = task_spec(name)
         self.belt_speed = _check_belt_speed(name, belt_speed)
         self.mocap = bool(mocap)
         self.model = load_model(name, self.mocap)
         self.data = mujoco.MjData(self.model)
         self.physics = Physics(self.model, self.data)
-        self.stage_names = STAGE_NAMES[name]
-        self.stage_rewards = STAGE_REWARDS[name]
-        self.reward_labels = REWARD_LABELS[name]
+        self.stage_names = self.spec.stage_names
+        self.stage_rewards = self.spec.stage_rewards
+        self.reward_labels = self.spec.reward_labels
         self.max_reward = MAX_REWARD
-        self.episode_len = _SPECS[name].episode_len
+        self.episode_len = self.spec.episode_len
         self.dt = DT
         self.n_substeps = N_SUBSTEPS
         self.action_dim = 16 if self.mocap else 14
-        self.object_dim = _SPECS[name].object_dim
+        self.object_dim = self.spec.object_dim
         self.cameras = tuple(self._check_camera(c) for c in cameras)
         self.image_size = _check_size(image_size)
         if not shadows:
@@ -284,28 +217,33 @@ class AlohaTask:
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
         self._seed: int | None = None
         self.steps = 0
+        self.memory: dict = {}
+        """What the task's reward keeps between the steps of an episode (emptied at each reset)."""
         m = self.model
-        gid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)  # noqa: E731
-        self._g_left = np.array([gid("vx300s_left/10_left_gripper_finger")])
-        self._g_right = np.array([gid("vx300s_right/10_right_gripper_finger")])
-        self._g_table = np.array([gid("table")])
-        self._n_robot_ctrl = 4 if self.mocap else 16  # the belt's drive, when there is one, comes after
-        self._belt_seen = False
-        if name == "transfer_cube":
-            self._g_cube = np.array([gid("red_box")])
-        elif name == "conveyor":
-            self._g_box = np.array([gid("red_box")])
-            self._g_belt = np.array([gid("belt")])
-            self._belt_qpos = int(m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "belt_joint")])
-            self._belt_qvel = int(m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "belt_joint")])
-        else:
-            self._g_peg = np.array([gid("red_peg")])
-            self._g_socket = np.array([gid(f"socket-{i}") for i in range(1, 5)])
-            self._g_pin = np.array([gid("pin")])
+        self._geoms = {group: np.array([self._id(mujoco.mjtObj.mjOBJ_GEOM, g) for g in names])
+                       for group, names in {**_ROBOT_GEOMS, **self.spec.contact_geoms}.items()}
         self._gripper_links = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"vx300s_{s}/gripper_link")
                                for s in ("left", "right")]
 
     # -- helpers ------------------------------------------------------------------
+    def _id(self, kind, name: str) -> int:
+        i = mujoco.mj_name2id(self.model, kind, name)
+        if i < 0:
+            raise ValueError(f"task {self.name!r}: the scene has no {kind.name[6:].lower()} named {name!r}")
+        return int(i)
+
+    def joint_qpos(self, joint: str) -> int:
+        """Index in ``data.qpos`` of a (1-D) joint of the scene, by name."""
+        return int(self.model.jnt_qposadr[self._id(mujoco.mjtObj.mjOBJ_JOINT, joint)])
+
+    def joint_dof(self, joint: str) -> int:
+        """Index in ``data.qvel`` of a (1-D) joint of the scene, by name."""
+        return int(self.model.jnt_dofadr[self._id(mujoco.mjtObj.mjOBJ_JOINT, joint)])
+
+    def actuator(self, name: str) -> int:
+        """Index in ``data.ctrl`` of an actuator of the scene, by name."""
+        return self._id(mujoco.mjtObj.mjOBJ_ACTUATOR, name)
+
     def _check_camera(self, camera: str) -> str:
         if mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera) < 0:
             raise ValueError(f"unknown camera {camera!r}; expected one of {', '.join(CAMERAS)}")
@@ -343,10 +281,8 @@ class AlohaTask:
             d.ctrl[:4] = [GRIPPER_POSITION_CLOSE, -GRIPPER_POSITION_CLOSE] * 2
         else:
             d.ctrl[:16] = START_ARM_POSE
-        if self.name == "conveyor":  # the belt runs at its speed from the first step
-            d.qvel[self._belt_qvel] = self.belt_speed
-            d.ctrl[self._n_robot_ctrl] = BELT_DAMPING * self.belt_speed
-        self._belt_seen = False
+        self.spec.on_reset(self)
+        self.memory = {}
         mujoco.mj_forward(m, d)
         self._seed = int(seed)
         self.steps = 0
@@ -461,49 +397,30 @@ class AlohaTask:
         def touch(a, b):
             return any(((x, y) if x < y else (y, x)) in pairs for x in a.tolist() for y in b.tolist())
 
-        if self.name == "transfer_cube":
-            return {"left_finger_cube": touch(self._g_left, self._g_cube),
-                    "right_finger_cube": touch(self._g_right, self._g_cube),
-                    "cube_table": touch(self._g_cube, self._g_table)}
-        if self.name == "conveyor":
-            return {"left_finger_box": touch(self._g_left, self._g_box),
-                    "right_finger_box": touch(self._g_right, self._g_box),
-                    "box_table": touch(self._g_box, self._g_table),
-                    "box_belt": touch(self._g_box, self._g_belt)}
-        return {"left_finger_socket": touch(self._g_left, self._g_socket),
-                "right_finger_peg": touch(self._g_right, self._g_peg),
-                "peg_table": touch(self._g_peg, self._g_table),
-                "socket_table": touch(self._g_socket, self._g_table),
-                "peg_socket": touch(self._g_peg, self._g_socket),
-                "peg_pin": touch(self._g_peg, self._g_pin)}
+        g = self._geoms
+        return {name: touch(g[a], g[b]) for name, (a, b) in self.spec.contact_pairs.items()}
 
     def reward(self) -> int:
-        """Staged reward 0..4 of the current state (ACT's definition, see :data:`REWARD_LABELS`).
-
-        Conveyor: the reward also remembers whether the box has rested on the belt since the
-        reset (level 3 reached), since the pick counts only for a box taken off the belt.
-        """
-        c = self.contacts()
-        if self.name == "conveyor":
-            c["was_on_belt"] = self._belt_seen
-            r = staged_reward(self.name, c)
-            self._belt_seen = self._belt_seen or r == 3
-            return r
-        return staged_reward(self.name, c)
+        """Staged reward 0..4 of the current state (the task's ``reward``: ACT's definition for its
+        tasks, see ``reward_labels``); a task may remember earlier steps of the episode (the conveyor:
+        whether the box has rested on the belt)."""
+        return self.spec.reward(self.contacts(), self.memory)
 
     @property
     def belt_position(self) -> float:
-        """How far (m) the belt has moved along +x since the reset (conveyor only)."""
-        if self.name != "conveyor":
-            raise ValueError(f"task {self.name!r} has no conveyor belt")
-        return float(self.data.qpos[self._belt_qpos])
+        """How far (m) the belt has moved along +x since the reset (a task with a belt only)."""
+        return self._belt("belt_position")
 
     @property
     def belt_velocity(self) -> float:
-        """The belt's current speed (m/s) along +x (conveyor only)."""
-        if self.name != "conveyor":
+        """The belt's current speed (m/s) along +x (a task with a belt only)."""
+        return self._belt("belt_velocity")
+
+    def _belt(self, what: str) -> float:
+        fn = getattr(self.spec, what, None)
+        if fn is None:
             raise ValueError(f"task {self.name!r} has no conveyor belt")
-        return float(self.data.qvel[self._belt_qvel])
+        return fn(self)
 
     # -- rendering ----------------------------------------------------------------
     def render(self, camera: str = "top", height: int | None = None, width: int | None = None) -> np.ndarray:
@@ -566,52 +483,21 @@ class AlohaTask:
 
 
 def staged_reward(name: str, c: dict[str, bool]) -> int:
-    """ACT's staged reward from the contact predicates ``c`` of :meth:`AlohaTask.contacts`.
-
-    Transfer: 1 right finger-cube; 2 that and cube off the table; 3 left finger-cube;
-    4 that and cube off the table. Insertion: 1 left finger-socket and right finger-peg;
-    2 that and neither object on the table; 3 peg-socket with neither on the table;
-    4 peg-pin. Conveyor: 1 left finger-box; 2 that and the box off the table and the belt;
-    3 the box on the belt, touching neither the table nor a finger; 4 right finger-box with the
-    box off the table and the belt, the left finger away, after a level 3 earlier in the
-    episode (``c['was_on_belt']``). Later conditions override earlier ones (they are checked in order).
-    """
-    r = 0
-    if name == "conveyor":
-        free = not c["box_table"] and not c["box_belt"]
-        if c["left_finger_box"]:
-            r = 2 if free else 1
-        if c["box_belt"] and not c["box_table"] and not c["left_finger_box"] and not c["right_finger_box"]:
-            r = 3
-        if c["right_finger_box"] and free and not c["left_finger_box"] and c.get("was_on_belt", False):
-            r = 4
-        return r
-    if name == "transfer_cube":
-        if c["right_finger_cube"]:
-            r = 1 if c["cube_table"] else 2
-        if c["left_finger_cube"]:
-            r = 3 if c["cube_table"] else 4
-        return r
-    off_table = not c["peg_table"] and not c["socket_table"]
-    if c["left_finger_socket"] and c["right_finger_peg"]:
-        r = 2 if off_table else 1
-    if c["peg_socket"] and off_table:
-        r = 3
-    if c["peg_pin"]:
-        r = 4
-    return r
+    """The staged reward of task ``name`` from the contact predicates ``c`` of :meth:`AlohaTask.contacts`
+    (the task's ``TaskSpec.staged_reward``)."""
+    return task_spec(name).staged_reward(c)
 
 
 def stage_success(name: str, max_reward: int) -> dict[str, bool]:
     """Which sub-stages of the paper's Table 1 an episode with ``max_reward`` reached."""
-    _check_task(name)
-    return {s: int(max_reward) >= t for s, t in zip(STAGE_NAMES[name], STAGE_REWARDS[name])}
+    spec = task_spec(name)
+    return {s: int(max_reward) >= t for s, t in zip(spec.stage_names, spec.stage_rewards)}
 
 
 def make_task(name: str, *, mocap: bool = False, cameras: Sequence[str] = (),
               image_size: tuple[int, int] = (240, 320), shadows: bool = False,
               multisample: bool = False, belt_speed: float | None = None) -> AlohaTask:
-    """Build task ``name`` ('transfer_cube', 'insertion' or 'conveyor').
+    """Build task ``name`` (one of :func:`~bikc_lite.aloha.task_names`: 'transfer_cube', 'insertion', 'conveyor').
 
     ``mocap=True`` gives the end-effector variant. ``cameras`` are rendered into every
     observation at ``image_size`` (H, W); none by default (state only, fast).
@@ -627,11 +513,11 @@ MAX_BELT_SPEED = 0.5
 
 
 def _check_belt_speed(name: str, speed) -> float:
-    default = _SPECS[name].belt_speed
+    default = task_spec(name).belt_speed
     if speed is None:
         return float(default)
     if not default:
-        raise ValueError(f"task {name!r} has no conveyor belt; belt_speed applies to 'conveyor' only")
+        raise ValueError(f"task {name!r} has no conveyor belt; belt_speed applies to a task with a belt (conveyor)")
     try:
         v = float(speed)
     except (TypeError, ValueError):
@@ -715,10 +601,8 @@ def _check_size(size) -> tuple[int, int]:
 
 def spaces_table(name: str = "transfer_cube") -> str:
     """A Markdown table of the action and observation spaces of task ``name`` (for notebooks)."""
-    _check_task(name)
-    objs = {"transfer_cube": "cube xyz + quat wxyz", "insertion": "peg xyz + quat, socket xyz + quat",
-            "conveyor": "box xyz + quat wxyz"}[name]
-    dim = _SPECS[name].object_dim
+    spec = task_spec(name)
+    objs, dim = spec.objects_text, spec.object_dim
     rows = [
         ("action (joint space)", "(14,)", "[left 6 joint angles (rad), left gripper, right 6, right gripper]; "
          "absolute position targets, gripper 0 = closed .. 1 = open", "policies"),
@@ -728,7 +612,7 @@ def spaces_table(name: str = "transfer_cube") -> str:
         ("obs `qvel`", "(14,)", "joint velocities (rad/s), normalized gripper velocities (1/s)", "both"),
         ("obs `object_poses`", f"({dim},)", objs, "both (state mode)"),
         ("obs `images[cam]`", "(H, W, 3) uint8", f"only when asked; cameras: {', '.join(CAMERAS)}", "both (image mode)"),
-        ("reward", "int 0..4", "; ".join(f"{i} {s}" for i, s in enumerate(REWARD_LABELS[name])), "both"),
+        ("reward", "int 0..4", "; ".join(f"{i} {s}" for i, s in enumerate(spec.reward_labels)), "both"),
     ]
     lines = ["| what | shape | meaning | used by |", "|---|---|---|---|"]
     lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in rows]
