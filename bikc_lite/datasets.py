@@ -216,6 +216,7 @@ class _StepDataset(Dataset):
                 ep.observation(key)  # raises a clear KeyError when missing
         lengths = np.array([ep.length for ep in self.episodes])
         self._offsets = np.concatenate([[0], np.cumsum(lengths)])
+        self._packed = None
 
     def __len__(self) -> int:
         return int(self._offsets[-1])
@@ -240,6 +241,31 @@ class _StepDataset(Dataset):
             x = self.normalizer.normalize("qpos", x)
         return torch.as_tensor(np.asarray(x, dtype=np.float32))
 
+    def batch(self, indices: Sequence[int]) -> dict:
+        """The collated batch of samples ``indices``: ``default_collate([self[i] for i in indices])``,
+        gathered at once from arrays loaded on first use (observations with images take the per-item path)."""
+        if any(k.startswith("images/") for k in self.obs_keys):
+            return default_collate([self[int(i)] for i in indices])
+        idx = torch.as_tensor(np.asarray(indices, dtype=np.int64))
+        if len(idx) and (int(idx.min()) < 0 or int(idx.max()) >= len(self)):
+            raise IndexError(f"indices must lie in [0, {len(self)}), got {int(idx.min())}..{int(idx.max())}")
+        if self._packed is None:
+            self._packed = self._pack()
+        return self._gather(self._packed, idx)
+
+    def _steps(self) -> dict:
+        """Every episode's normalized per-step arrays, concatenated in sample order (float32 tensors):
+        the observations by key, 'qpos' and 'action'."""
+        cat = lambda arrays: np.concatenate([np.asarray(a) for a in arrays])  # noqa: E731
+        out = {"obs": {k: _obs_tensor(k, cat(ep.observation(k) for ep in self.episodes), self.normalizer)
+                       for k in self.obs_keys},
+               "qpos": self._qpos(cat(ep.qpos for ep in self.episodes))}
+        act = cat(ep.action for ep in self.episodes)
+        if self.normalizer is not None:
+            act = self.normalizer.normalize("action", act)
+        out["action"] = torch.as_tensor(np.asarray(act, dtype=np.float32))
+        return out
+
 
 class KeyposeDataset(_StepDataset):
     """T_keypose (eq. keypose_dataset): one sample per timestep t of every episode.
@@ -262,6 +288,21 @@ class KeyposeDataset(_StepDataset):
                 "last_keypose": self._qpos(ep.qpos[st["last"][t]]),
                 "target_keypose": self._qpos(ep.qpos[st["target"][t]]),
                 "episode": e, "t": t, "stage": int(st["stage"][t])}
+
+    def _pack(self) -> dict:
+        p = self._steps()
+        off = self._offsets[:-1]
+        rows = lambda key: torch.as_tensor(np.concatenate([o + st[key] for o, st in zip(off, self._tables)]))  # noqa: E731
+        p.update(last=rows("last"), target=rows("target"), t=torch.as_tensor(np.concatenate(
+            [np.arange(ep.length) for ep in self.episodes])), stage=torch.as_tensor(np.concatenate(
+                [np.asarray(st["stage"], dtype=np.int64) for st in self._tables])),
+            episode=torch.as_tensor(np.repeat(np.arange(len(self.episodes)), np.diff(self._offsets))))
+        return p
+
+    def _gather(self, p: dict, idx: torch.Tensor) -> dict:
+        return {"obs": {k: v[idx] for k, v in p["obs"].items()}, "last_keypose": p["qpos"][p["last"][idx]],
+                "target_keypose": p["qpos"][p["target"][idx]], "episode": p["episode"][idx], "t": p["t"][idx],
+                "stage": p["stage"][idx]}
 
 
 class TrajectoryDataset(_StepDataset):
@@ -293,6 +334,23 @@ class TrajectoryDataset(_StepDataset):
                 "action": torch.as_tensor(np.asarray(act, dtype=np.float32)),
                 "action_is_pad": torch.as_tensor(ix["is_pad"][t]),
                 "episode": e, "t": t, "stage": int(self._stage[e][t])}
+
+    def _pack(self) -> dict:
+        p = self._steps()
+        off = self._offsets[:-1]
+        rows = lambda key: torch.as_tensor(np.concatenate([o + ix[key] for o, ix in zip(off, self._index)]))  # noqa: E731
+        p.update(obs_rows=rows("obs"), action_rows=rows("action"), target=rows("target"),
+                 is_pad=torch.as_tensor(np.concatenate([ix["is_pad"] for ix in self._index])),
+                 t=torch.as_tensor(np.concatenate([np.arange(ep.length) for ep in self.episodes])),
+                 stage=torch.as_tensor(np.concatenate([np.asarray(st, dtype=np.int64) for st in self._stage])),
+                 episode=torch.as_tensor(np.repeat(np.arange(len(self.episodes)), np.diff(self._offsets))))
+        return p
+
+    def _gather(self, p: dict, idx: torch.Tensor) -> dict:
+        obs_rows = p["obs_rows"][idx]
+        return {"obs": {k: v[obs_rows] for k, v in p["obs"].items()}, "target_keypose": p["qpos"][p["target"][idx]],
+                "action": p["action"][p["action_rows"][idx]], "action_is_pad": p["is_pad"][idx],
+                "episode": p["episode"][idx], "t": p["t"][idx], "stage": p["stage"][idx]}
 
 
 # --------------------------------------------------------------------------- from files
@@ -416,7 +474,7 @@ def fixed_batches(dataset, n_batches: int, batch_size: int, seed: int = 0, *, ke
 
 def window_batch(dataset, indices: Sequence[int], keypose_set=None) -> dict:
     """One collated batch of the given sample indices (with ``last_keypose`` from ``keypose_set``, if given)."""
-    b = default_collate([dataset[int(i)] for i in indices])
+    b = dataset.batch(indices)
     if keypose_set is not None:
-        b["last_keypose"] = torch.stack([keypose_set[int(i)]["last_keypose"] for i in indices])
+        b["last_keypose"] = keypose_set.batch(indices)["last_keypose"]
     return b

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader
+from torch.utils.data import default_collate
 
 from .aloha import check_choice, task_names, task_spec
 from .cli import override
@@ -37,26 +37,38 @@ def _to(batch, device):
 
 
 class _Epochs:
-    """Batches of a shuffling DataLoader forever, with a resumable position.
+    """Shuffled batches of a dataset forever, with a resumable position.
 
-    The loader's torch generator draws each epoch's order when the epoch starts; its state
-    at the start of the current epoch and the batches consumed since are the position, so
-    a resumed run sees exactly the batches an uninterrupted one would.
+    Each epoch draws its order from the torch generator ``rng`` exactly as a shuffling
+    ``DataLoader(dataset, batch_size, shuffle=True, drop_last, generator=rng)`` does (one int64
+    for the workers' base seed, the permutation, and the sampler's remainder permutation), so the
+    batches are a DataLoader's; each batch is gathered at once by ``dataset.batch(indices)``
+    (the project's datasets) instead of item by item (any other indexable dataset). The generator's state at the start of the current epoch and the
+    batches consumed since are the position, so a resumed run sees exactly the batches an
+    uninterrupted one would.
     """
 
-    def __init__(self, loader: DataLoader, rng: torch.Generator):
-        self.loader, self.rng = loader, rng
-        self._it, self.epoch_state, self.consumed = None, None, 0
+    def __init__(self, dataset, batch_size: int, drop_last: bool, rng: torch.Generator):
+        self.dataset, self.batch_size, self.drop_last, self.rng = dataset, int(batch_size), bool(drop_last), rng
+        self._order, self.epoch_state, self.consumed = None, None, 0
+
+    def _start_epoch(self) -> None:
+        self.epoch_state, self.consumed = self.rng.get_state(), 0
+        n = len(self.dataset)
+        torch.empty((), dtype=torch.int64).random_(generator=self.rng)  # the DataLoader iterator's base seed
+        perm = torch.randperm(n, generator=self.rng)
+        torch.randperm(n, generator=self.rng)  # the sampler's (empty) remainder, drawn at the epoch's end
+        full = n // self.batch_size
+        self._order = [perm[i * self.batch_size:(i + 1) * self.batch_size] for i in range(full)]
+        if not self.drop_last and n % self.batch_size:
+            self._order.append(perm[full * self.batch_size:])
 
     def __next__(self):
-        if self._it is None:
-            self.epoch_state, self.consumed = self.rng.get_state(), 0
-            self._it = iter(self.loader)
-        try:
-            batch = next(self._it)
-        except StopIteration:
-            self._it = None
-            return next(self)
+        if self._order is None or self.consumed == len(self._order):
+            self._start_epoch()
+        idx = self._order[self.consumed]
+        gather = getattr(self.dataset, "batch", None)
+        batch = gather(idx) if gather is not None else default_collate([self.dataset[int(i)] for i in idx])
         self.consumed += 1
         return batch
 
@@ -68,9 +80,7 @@ class _Epochs:
         if state.get("epoch_rng") is None:
             return
         self.rng.set_state(state["epoch_rng"])
-        self.epoch_state, self._it = state["epoch_rng"], iter(self.loader)
-        for _ in range(state["consumed"]):
-            next(self._it)
+        self._start_epoch()
         self.consumed = state["consumed"]
 
 
@@ -127,8 +137,6 @@ def fit(model: torch.nn.Module, loss_fn, train_set, val_batches, *, steps: int, 
     """
     tc = preset.train
     g = torch.Generator().manual_seed(seed)
-    loader = DataLoader(train_set, batch_size=tc.batch_size, shuffle=True, drop_last=len(train_set) > tc.batch_size,
-                        generator=g, num_workers=0)
     opt = adamw(model.parameters(), tc.lr, tc.weight_decay)
     start, losses, val, metric = 0, [], [], []
     earlier, starts = 0.0, []   # loop seconds and start steps of the segments before this one
@@ -140,7 +148,7 @@ def fit(model: torch.nn.Module, loss_fn, train_set, val_batches, *, steps: int, 
         torch.set_rng_state(state["rng"])  # where the finished run left the global generator
         print(f"{name}: finished in an earlier, interrupted run; reusing its weights ({resume})")
         return state["result"]
-    batches = _Epochs(loader, g)
+    batches = _Epochs(train_set, tc.batch_size, len(train_set) > tc.batch_size, g)
     if state is not None:
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["opt"])
@@ -218,6 +226,7 @@ class EMA:
         self.shadow = copy.deepcopy(model).eval()
         for p in self.shadow.parameters():
             p.requires_grad_(False)
+        self._params = self._buffers = None  # parameter lists, paired on the first update (the model may move first)
 
     def decay(self, step: int) -> float:
         return min(self.max_decay, 1.0 - (1.0 + step) ** -self.power)
@@ -225,9 +234,13 @@ class EMA:
     @torch.no_grad()
     def update(self, model: torch.nn.Module, step: int) -> None:
         d = self.decay(step)
-        for s, p in zip(self.shadow.parameters(), model.parameters()):
-            s.mul_(d).add_(p.detach(), alpha=1.0 - d)
-        for s, b in zip(self.shadow.buffers(), model.buffers()):
+        if self._params is None:
+            self._params = (list(self.shadow.parameters()), list(model.parameters()))
+            self._buffers = (list(self.shadow.buffers()), list(model.buffers()))
+        shadow, params = self._params
+        torch._foreach_mul_(shadow, d)  # the same two roundings per element as s.mul_(d).add_(p, alpha=1 - d)
+        torch._foreach_add_(shadow, [p.detach() for p in params], alpha=1.0 - d)
+        for s, b in zip(*self._buffers):
             s.copy_(b)
 
 

@@ -112,6 +112,30 @@ def test_dataloader_batches():
     assert batch["action"].shape == (8, 16, 14) and batch["obs"]["object_poses"].shape == (8, 2, 7)
 
 
+@pytest.mark.parametrize("kind", ["traj", "traj_episode_pad", "keypose"])
+def test_gathered_batch_is_the_collated_items(kind):
+    """dataset.batch(indices) (training's fast path) equals default_collate of the items, bit for bit."""
+    norm = ds.fit_normalizer(EPISODES, ("qpos", "object_poses"))
+    keys = ("qpos", "object_poses")
+    d = {"traj": lambda: ds.TrajectoryDataset(EPISODES, keys, norm, obs_horizon=2, horizon=16),
+         "traj_episode_pad": lambda: ds.TrajectoryDataset(EPISODES, keys, None, obs_horizon=3, horizon=8, pad="episode"),
+         "keypose": lambda: ds.KeyposeDataset(EPISODES, keys, norm)}[kind]()
+    idx = np.random.default_rng(3).permutation(len(d))[:37]
+    got, want = d.batch(idx), torch.utils.data.default_collate([d[int(i)] for i in idx])
+
+    def same(a, b, where):
+        if isinstance(a, dict):
+            assert set(a) == set(b), where
+            for k in a:
+                same(a[k], b[k], f"{where}.{k}")
+        else:
+            assert a.dtype == b.dtype and a.shape == b.shape and torch.equal(a, b), where
+
+    same(got, want, kind)
+    with pytest.raises(IndexError, match=r"indices must lie in \[0, 135\)"):
+        d.batch([0, len(d)])
+
+
 # ---------------------------------------------------------------- normalizer
 
 

@@ -1,0 +1,108 @@
+"""Evaluation and training speed of this checkout against a baseline commit, side by side in one run.
+
+    python bench/speed.py                      # DP-10 and BiKC, 50 Insertion episodes, 1 thread, vs bde19e7
+    python bench/speed.py --kinds dp --episodes 20 --train-steps 300 --baseline bde19e7
+
+For each policy kind it evaluates the shipped Insertion policy (``data/pretrained/insertion/<kind>``)
+on the same seeds twice: with the baseline's code (a temporary ``git worktree``, one episode at a
+time, as the baseline could only do) and with this checkout's ``eval --batch N``. With
+``--train-steps K`` it also trains K reference generator steps of each kind with both codes and
+compares their ``steps_per_second``. It prints wall times, ratios and the success counts of both
+(batched and unbatched rollouts see the same noise, but the closed loop is chaotic, so the counts
+may differ by a few episodes). Every command runs with ``--threads`` math threads (default 1), one
+at a time: do not run it beside other jobs if the ratios are to mean anything.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(cmd: list[str], cwd: Path, threads: int) -> float:
+    """Run ``python -m bikc_lite ...`` in ``cwd`` (whose bikc_lite it imports); return the wall seconds."""
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads),
+               MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), PYTHONPATH=str(cwd))
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "bikc_lite", *cmd], cwd=cwd, env=env,
+                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    seconds = time.perf_counter() - t0
+    if proc.returncode:
+        raise SystemExit(f"failed in {cwd}: python -m bikc_lite {' '.join(cmd)}\n{proc.stdout[-3000:]}")
+    return seconds
+
+
+def _successes(path: Path) -> int:
+    report = json.loads(path.read_text())
+    return round(report["overall_success"] * report["episodes"])
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--baseline", default="bde19e7", help="commit to compare with (default bde19e7)")
+    p.add_argument("--kinds", nargs="+", default=["dp", "bikc"], help="shipped Insertion policies to evaluate")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--batch", type=int, default=None, help="episodes per batch in this checkout (default: all)")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--train-steps", type=int, default=0, help="also time K reference training steps per kind")
+    p.add_argument("--demos", default=str(ROOT / "data" / "demos" / "insertion"),
+                   help="Insertion demos for --train-steps (made with `demos --task insertion` if missing)")
+    args = p.parse_args(argv)
+    if args.episodes < 1 or args.threads < 1 or args.train_steps < 0:
+        p.error("--episodes and --threads must be >= 1, --train-steps >= 0")
+    batch = args.batch or args.episodes
+    work = Path(tempfile.mkdtemp(prefix="bikc_bench_"))
+    base = work / "baseline"
+    try:
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(base), args.baseline],
+                       check=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        rows = []
+        for kind in args.kinds:
+            ckpt = ROOT / "data" / "pretrained" / "insertion" / kind
+            if not (ckpt / "policy.pt").is_file():
+                raise SystemExit(f"no shipped Insertion {kind} policy at {ckpt}")
+            common = ["eval", "--task", "insertion", "--checkpoint", str(ckpt), "--episodes", str(args.episodes),
+                      "--seed", str(args.seed), "--no-progress"]
+            t_base = _run(common + ["--json", str(work / f"{kind}_base.json")], base, args.threads)
+            t_new = _run(common + ["--json", str(work / f"{kind}_new.json"), "--batch", str(batch)], ROOT, args.threads)
+            rows.append((f"eval {kind} ({args.episodes} episodes)", t_base, t_new,
+                         f"{_successes(work / f'{kind}_base.json')} / {_successes(work / f'{kind}_new.json')}"))
+        if args.train_steps:
+            demos = Path(args.demos)
+            if not demos.is_dir():
+                _run(["demos", "--task", "insertion", "--episodes", "50", "--seed", "0", "--out", str(demos),
+                      "--no-progress"], ROOT, args.threads)
+            for kind in args.kinds:
+                rates = []
+                for name, cwd in (("base", base), ("new", ROOT)):
+                    out = work / f"train_{kind}_{name}"
+                    _run(["train", "--preset", "reference", "--task", "insertion", "--policy", kind, "--demos",
+                          str(demos), "--out", str(out), "--steps", str(args.train_steps), "--predictor-steps", "10",
+                          "--no-progress"], cwd, args.threads)
+                    rates.append(json.loads((out / "train.json").read_text())["generator"]["steps_per_second"])
+                rows.append((f"train {kind} (steps/s, {args.train_steps} steps)", rates[0], rates[1], ""))
+    finally:
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(base)],
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        shutil.rmtree(work, ignore_errors=True)
+    print(f"baseline {args.baseline} vs this checkout, {args.threads} thread(s), seeds {args.seed}-"
+          f"{args.seed + args.episodes - 1}, batch {batch}")
+    print(f"{'what':40s} {'baseline':>10s} {'this':>10s} {'ratio':>7s}  successes (baseline / this)")
+    for what, a, b, succ in rows:
+        ratio = a / b if what.startswith("eval") else b / a  # speed-up either way
+        print(f"{what:40s} {a:10.1f} {b:10.1f} {ratio:6.2f}x  {succ}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
