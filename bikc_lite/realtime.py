@@ -42,8 +42,10 @@ import math
 import numpy as np
 
 from .aloha import DT
+from .policies.act import TemporalEnsemble
+from .policies.registry import KINDS
 
-PAPER_LATENCY_MS = {"bikc": 26.0, "cp": 23.0, "dp": 114.0, "act": 26.0}
+PAPER_LATENCY_MS = {name: kind.paper_latency_ms for name, kind in KINDS.items()}
 """Inference time per chunk on the paper's real-robot computer (its Table 2), by policy kind."""
 
 
@@ -87,7 +89,8 @@ class RealTimePolicy:
         self._pending: tuple[int, int, np.ndarray] | None = None  # (arrival step, request step, chunk)
         self._next_request = 0
         self._last: np.ndarray | None = None
-        self._ensemble: list[tuple[int, np.ndarray]] = []  # (request step, chunk) of every arrived chunk (ACT)
+        # every arrived chunk by its request step (ACT with temporal ensembling)
+        self._ensemble = TemporalEnsemble(self.policy.preset.eval.ensemble_m) if self.ensembling else None
         self.delays: list[int] = []
         self.idle_steps = 0
         self.dropped = 0
@@ -98,7 +101,8 @@ class RealTimePolicy:
         self.policy.observe(obs)
         if self._pending is not None and t >= self._pending[0]:
             _, self._t_chunk, self._chunk = self._pending
-            self._ensemble.append((self._t_chunk, self._chunk))
+            if self.ensembling:
+                self._ensemble.add(self._t_chunk, self._chunk)
             self._pending = None
         if self._pending is None and t >= self._next_request:
             chunk = self.policy.predict_action_chunk()
@@ -109,17 +113,13 @@ class RealTimePolicy:
             self._next_request = t + self.period
             if d == 0:
                 self._chunk, self._t_chunk = chunk, t
-                self._ensemble.append((t, chunk))
+                if self.ensembling:
+                    self._ensemble.add(t, chunk)
             else:
                 self._pending = (t + d, t, chunk)
         if self.ensembling:
-            self._ensemble = [(s, c) for s, c in self._ensemble if t - s < len(c)]
-            if self._ensemble:
-                from .policies.act import ensemble_actions
-
-                preds = np.stack([c[t - s] for s, c in self._ensemble])
-                action = ensemble_actions(preds, self.policy.preset.eval.ensemble_m)
-            else:
+            action = self._ensemble.action(t)
+            if action is None:
                 action = self._hold(obs)
         elif self._chunk is not None and t - self._t_chunk < len(self._chunk):
             action = self._chunk[t - self._t_chunk]

@@ -28,6 +28,7 @@ import numpy as np
 
 from .aloha import TASKS
 from .evaluate import reached_counts
+from .policies.registry import KINDS
 
 PAPER_TABLE1 = {name: dict(spec.paper_table1) for name, spec in TASKS.items() if spec.paper_table1}
 """Paper Table 1, success (%) of each sub-stage (Transfer: To grasp, Lifting, Transferring;
@@ -41,7 +42,7 @@ PAPER_TABLE2_CONVEYOR = {"ACT": {"Put": 95, "Pick": 0, "overall": 0.0, "latency_
 """Paper Table 2, Placing and Picking on Conveyor (real robot, 20 rollouts each): success (%) of
 each sub-stage (conditional), overall, inference latency per chunk (ms) and total duration (s)."""
 
-PAPER_NAMES = {"bikc": "BiKC", "cp": "CP", "dp": "DP", "act": "ACT"}
+PAPER_NAMES = {name: kind.title for name, kind in KINDS.items()}
 """Our policy kinds -> the column names of the paper's Table 1."""
 
 TASK_TITLES = {name: spec.title for name, spec in TASKS.items()}

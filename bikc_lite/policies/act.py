@@ -11,7 +11,7 @@ A conditional VAE over action chunks of ``k = act.chunk_size`` steps:
   learned queries each read out one future action.
 - **loss**: L1 on the non-padded actions + ``beta`` KL(q(z | a, q) || N(0, I)).
 - **inference**: ``z = 0`` (the prior's mean); chunks are executed with temporal ensembling
-  (:func:`ensemble_actions`, in :class:`~bikc_lite.policies.policy.Policy`) or open-loop.
+  (:class:`TemporalEnsemble`, used by every execution loop) or open-loop.
 
 Differences from the original implementation, none of which the BiKC paper specifies: the
 decoder's queries are its input and positions are added once to the input tokens (torch's
@@ -62,6 +62,29 @@ def ensemble_actions(predictions: np.ndarray, m: float) -> np.ndarray:
         raise ValueError(f"predictions must be (n >= 1, D), got shape {p.shape}")
     w = np.exp(-m * np.arange(len(p)))
     return (w[:, None] * p).sum(0) / w.sum()
+
+
+class TemporalEnsemble:
+    """ACT's temporal ensembling over time: the chunks received so far, each with the step it
+    starts at, and the action of a step from all of them that still cover it (:func:`ensemble_actions`).
+    The one implementation both execution loops use (the paused :class:`~bikc_lite.policies.policy.Policy`
+    and the real-time :class:`~bikc_lite.realtime.RealTimePolicy`)."""
+
+    def __init__(self, m: float):
+        self.m = float(m)
+        self.chunks: list[tuple[int, np.ndarray]] = []
+
+    def add(self, start: int, chunk: np.ndarray) -> None:
+        """A chunk whose first action is for step ``start`` (added in the order the chunks arrive)."""
+        self.chunks.append((int(start), chunk))
+
+    def action(self, t: int) -> np.ndarray | None:
+        """The ensembled action for step ``t`` (chunks that end before ``t`` are dropped), or None when
+        no chunk covers ``t``."""
+        self.chunks = [(s, c) for s, c in self.chunks if s + len(c) > t]
+        if not self.chunks:
+            return None
+        return ensemble_actions(np.stack([c[t - s] for s, c in self.chunks]), self.m)
 
 
 class ACTModel(nn.Module):

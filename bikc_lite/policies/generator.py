@@ -46,6 +46,8 @@ class TrajectoryGenerator(nn.Module):
         self.horizon = int(horizon)
         self.calls = 0
         """Network calls made by :meth:`sample` (counted, for the latency comparison)."""
+        self.open_loop_steps = None
+        """Actions executed from each chunk when not ensembling: None, the policy's H_a (ACT's model sets its own)."""
 
     @property
     def spec(self):

@@ -21,7 +21,7 @@ from .. import __version__
 from ..aloha import ARM_JOINTS
 from ..config import Preset, preset_from_dict
 from ..utils import atomic_path, versions, write_json
-from .act import ensemble_actions
+from .act import TemporalEnsemble
 from .encoders import ObsSpec, resize_images
 
 CHECKPOINT_FORMAT = 1
@@ -129,7 +129,7 @@ class Policy:
         self._history: list[dict] = []
         self._last_obs: dict | None = None
         self._queue: list[np.ndarray] = []
-        self._chunks: list[tuple[int, np.ndarray]] = []
+        self._ensemble = TemporalEnsemble(self.preset.eval.ensemble_m)
         self._step = 0
         self.last_keypose: np.ndarray | None = None
         self.target_keypose: np.ndarray | None = None
@@ -254,11 +254,9 @@ class Policy:
         if self.ensembling:
             # ACT: a new chunk at every step; the action is the weighted mean of what every chunk
             # still covering this step predicts for it, oldest first
-            self._chunks.append((self._step, chunk if chunk is not None else self.predict_action_chunk()))
-            self._chunks = [(s, c) for s, c in self._chunks if s + len(c) > self._step]
-            preds = np.stack([c[self._step - s] for s, c in self._chunks])
+            self._ensemble.add(self._step, chunk if chunk is not None else self.predict_action_chunk())
             self._step += 1
-            return ensemble_actions(preds, self.preset.eval.ensemble_m)
+            return self._ensemble.action(self._step - 1)
         if not self._queue:
             chunk = chunk if chunk is not None else self.predict_action_chunk()
             self._queue = list(chunk[: self.steps_per_chunk])
@@ -268,12 +266,17 @@ class Policy:
     @property
     def ensembling(self) -> bool:
         """Whether actions come from temporal ensembling (ACT with ``temporal_ensemble``)."""
-        return bool(self.temporal_ensemble) and hasattr(self.generator, "open_loop_steps")
+        return bool(self.temporal_ensemble) and self._open_loop_steps is not None
 
     @property
     def steps_per_chunk(self) -> int:
         """Actions executed from each chunk without ensembling: H_a, or ACT's whole chunk."""
-        return getattr(self.generator, "open_loop_steps", None) or self.preset.policy.action_horizon
+        return self._open_loop_steps or self.preset.policy.action_horizon
+
+    @property
+    def _open_loop_steps(self) -> int | None:
+        """The generator's own chunk execution length (ACT's model declares k; the chunk generators None)."""
+        return getattr(self.generator, "open_loop_steps", None)
 
     def loss(self, batch: dict, step: int = 0, total_steps: int = 1) -> torch.Tensor:
         """The generator's training loss on a T_traj batch (see :meth:`TrajectoryGenerator.loss`)."""

@@ -42,6 +42,8 @@ class PolicyKind:
     """Where a training window's actions stop (:data:`bikc_lite.datasets.PADDINGS`)."""
     train_overrides: Callable[[Preset], dict] = field(default=lambda p: {})
     """``train`` fields this kind sets itself (ACT: its own learning rate and batch size)."""
+    paper_latency_ms: float | None = None
+    """Inference latency per call in the paper's Table 2 (GPU), for the real-time runs at its latencies."""
 
 
 def _bikc(spec: ObsSpec, preset: Preset):
@@ -65,11 +67,11 @@ def _act(spec: ObsSpec, preset: Preset):
 
 
 KINDS: dict[str, PolicyKind] = {
-    "bikc": PolicyKind("bikc", "BiKC", _bikc),
-    "cp": PolicyKind("cp", "CP", _cp),
-    "dp": PolicyKind("dp", "DP", _dp),
+    "bikc": PolicyKind("bikc", "BiKC", _bikc, paper_latency_ms=26.0),
+    "cp": PolicyKind("cp", "CP", _cp, paper_latency_ms=23.0),
+    "dp": PolicyKind("dp", "DP", _dp, paper_latency_ms=114.0),
     "act": PolicyKind("act", "ACT", _act, horizon=lambda p: p.act.chunk_size, pad="episode",
-                      train_overrides=lambda p: {"lr": p.act.lr, "batch_size": p.act.batch_size}),
+                      train_overrides=lambda p: {"lr": p.act.lr, "batch_size": p.act.batch_size}, paper_latency_ms=26.0),
 }
 """The policy kinds, by name."""
 POLICY_KINDS = tuple(KINDS)
