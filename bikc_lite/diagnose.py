@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from .aloha import task_names, task_spec
+from .evaluate import add_settings_arguments
 
 
 def classify(rollout, task: str) -> dict:
@@ -95,19 +96,15 @@ def add_arguments(p) -> None:
                    help="also (or, without --seeds, only) measure the generator on the held-out windows of the "
                         "demos it was trained on: action error and chunk jitter by sampling steps, and for "
                         "consistency generators the noise dependence and the denoising error across sigma")
-    p.add_argument("--epsilon", type=float, default=None, help="BiKC switching threshold (default: the checkpoint's)")
-    p.add_argument("--action-smoothing", type=int, default=None, metavar="W",
-                   help="moving-average window applied to each chunk before execution (default: the checkpoint's)")
-    p.add_argument("--keypose-joints", default=None, choices=("all", "arms"),
-                   help="BiKC's arrival test on all 14 joints or the 12 arm joints (default: the checkpoint's)")
+    add_settings_arguments(p)  # the evaluation settings, as eval's
     p.add_argument("--json", default=None, help="also write the outcomes and counts here")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
     p.add_argument("--no-progress", action="store_true")
 
 
 def main(args) -> int:
-    from .evaluate import evaluate_policy
-    from .policies import check_smoothing, load_policy
+    from .evaluate import apply_settings, check_settings, evaluate_policy, settings_of
+    from .policies import load_policy
     from .utils import check_writable, write_json_or_print
 
     spec = task_spec(args.task)
@@ -119,6 +116,7 @@ def main(args) -> int:
     if args.offline is not None and not Path(args.offline).is_dir():
         raise FileNotFoundError(f"--offline {args.offline} is not a folder of episodes")
     out = check_writable(args.json, overwrite=args.overwrite, what="--json") if args.json else None
+    check_settings(**settings_of(args))
     policy = load_policy(args.checkpoint, task=args.task)
     offline = offline_report(policy, args.offline) if args.offline is not None else None
     if args.seeds is None:
@@ -127,14 +125,7 @@ def main(args) -> int:
                                       "offline": offline})
             print(f"wrote {out}")
         return 0
-    if args.epsilon is not None:
-        if not (np.isfinite(args.epsilon) and args.epsilon > 0):
-            raise ValueError(f"--epsilon must be a finite number > 0, got {args.epsilon}")
-        policy.keypose_threshold = float(args.epsilon)
-    if args.action_smoothing is not None:
-        policy.action_smoothing = check_smoothing(args.action_smoothing)
-    if args.keypose_joints is not None:
-        policy.keypose_joints = args.keypose_joints
+    apply_settings(policy, **settings_of(args))
     report, rollouts = evaluate_policy(policy, args.task, int(count), int(first), progress=not args.no_progress)
     outcomes = [classify(r, args.task) for r in rollouts]
     tax = taxonomy(outcomes)

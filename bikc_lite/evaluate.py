@@ -428,17 +428,9 @@ def demo_seeds_of(checkpoint_meta: dict) -> set[int]:
     return set(range(int(s["seed"]), int(s["seed"]) + int(s["episodes"])))
 
 
-def add_arguments(p) -> None:
-    p.add_argument("--task", required=True, help=" | ".join(task_names()))
-    p.add_argument("--checkpoint", required=True, help="folder written by `train`")
-    p.add_argument("--episodes", type=int, default=None, help="rollouts (default: the checkpoint preset's eval.episodes, 50)")
-    p.add_argument("--seed", type=int, default=None,
-                   help="first evaluation seed (default: the checkpoint preset's eval.seed, 1000)")
-    p.add_argument("--steps", type=int, default=None,
-                   help="steps per rollout (default: the task's, 400 transfer, 500 insertion, capped by eval.max_steps)")
-    p.add_argument("--json", required=True, help="where to write the results")
-    p.add_argument("--videos", type=int, default=0, help="record the first K rollouts")
-    p.add_argument("--video-dir", default=None, help="folder for the videos (default: beside --json)")
+def add_settings_arguments(p) -> None:
+    """The evaluation settings of a loaded policy, one option set for ``eval`` and ``diagnose``
+    (:func:`apply_settings` checks and applies them)."""
     p.add_argument("--epsilon", type=float, default=None,
                    help="BiKC keypose switching threshold (default: the checkpoint preset's eval.keypose_threshold)")
     p.add_argument("--epsilon-first", type=float, default=None,
@@ -453,6 +445,68 @@ def add_arguments(p) -> None:
     p.add_argument("--no-ensemble", action="store_true",
                    help="ACT: execute each chunk open-loop, one query every k steps (default: the checkpoint "
                         "preset's eval.temporal_ensemble, a query every step)")
+    p.add_argument("--sampling-steps", type=int, default=None, metavar="K",
+                   help="network calls per chunk: K-step consistency sampling for BiKC and CP (default 1, the paper's), "
+                        "K DDIM steps for DP (default diffusion.eval_steps); ACT has one")
+
+
+def check_settings(*, epsilon=None, epsilon_first=None, action_smoothing=None, keypose_joints=None,
+                   no_ensemble: bool = False, sampling_steps=None) -> None:
+    """The value checks of :func:`apply_settings`, for before a policy is loaded."""
+    from .policies import check_smoothing
+    from .policies.policy import check_sampling_steps
+
+    for flag, v in (("--epsilon", epsilon), ("--epsilon-first", epsilon_first)):
+        if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            raise ValueError(f"{flag} must be a finite number > 0, got {v}")
+    if keypose_joints is not None and keypose_joints not in ("all", "arms"):
+        raise ValueError(f"--keypose-joints must be 'all' or 'arms', got {keypose_joints!r}")
+    if action_smoothing is not None:
+        check_smoothing(action_smoothing)
+    if sampling_steps is not None:
+        check_sampling_steps(sampling_steps, "--sampling-steps")
+
+
+def apply_settings(policy, **settings) -> None:
+    """Check the evaluation settings (each None: the checkpoint preset's) and set them on ``policy``:
+    ``epsilon``, ``epsilon_first``, ``action_smoothing``, ``keypose_joints``, ``no_ensemble``,
+    ``sampling_steps``, the options of :func:`add_settings_arguments` by their names (also for notebooks)."""
+    check_settings(**settings)
+    get = settings.get
+    if get("sampling_steps") is not None:
+        if policy.kind == "act":
+            raise ValueError("--sampling-steps does not apply to ACT (one decoder pass per chunk)")
+        policy.sampling_steps = get("sampling_steps")
+    if get("action_smoothing") is not None:
+        policy.action_smoothing = get("action_smoothing")
+    if get("epsilon") is not None:
+        policy.keypose_threshold = float(get("epsilon"))
+    if get("epsilon_first") is not None:
+        policy.first_keypose_threshold = float(get("epsilon_first"))
+    if get("no_ensemble"):
+        policy.temporal_ensemble = False
+    if get("keypose_joints") is not None:
+        policy.keypose_joints = get("keypose_joints")
+
+
+def settings_of(args) -> dict:
+    """The :func:`apply_settings` keywords of parsed ``eval`` / ``diagnose`` options."""
+    return {k: getattr(args, k) for k in ("epsilon", "epsilon_first", "action_smoothing", "keypose_joints",
+                                          "no_ensemble", "sampling_steps")}
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--task", required=True, help=" | ".join(task_names()))
+    p.add_argument("--checkpoint", required=True, help="folder written by `train`")
+    p.add_argument("--episodes", type=int, default=None, help="rollouts (default: the checkpoint preset's eval.episodes, 50)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="first evaluation seed (default: the checkpoint preset's eval.seed, 1000)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="steps per rollout (default: the task's, 400 transfer, 500 insertion, capped by eval.max_steps)")
+    p.add_argument("--json", required=True, help="where to write the results")
+    p.add_argument("--videos", type=int, default=0, help="record the first K rollouts")
+    p.add_argument("--video-dir", default=None, help="folder for the videos (default: beside --json)")
+    add_settings_arguments(p)
     p.add_argument("--realtime", action="store_true",
                    help="the world does not wait: inference time costs control steps (bikc_lite/realtime.py)")
     p.add_argument("--latency", default="measured", metavar="measured|paper|MS",
@@ -462,9 +516,6 @@ def add_arguments(p) -> None:
     p.add_argument("--blocking", action="store_true",
                    help="with --realtime: a synchronous loop, the arm holds still during each inference and then "
                         "executes the chunk from its start (default: it goes on executing while the next chunk is computed)")
-    p.add_argument("--sampling-steps", type=int, default=None, metavar="K",
-                   help="network calls per chunk: K-step consistency sampling for BiKC and CP (default 1, the paper's), "
-                        "K DDIM steps for DP (default diffusion.eval_steps); ACT has one")
     p.add_argument("--batch", type=int, default=1, metavar="N",
                    help="step N episodes in lockstep with one batched generator call (paused evaluation only; "
                         "the same episodes, each with its own noise; latencies become those of batched calls)")
@@ -527,66 +578,39 @@ def summary_lines(report: dict) -> list[str]:
     return lines
 
 
-def main(args) -> int:
-    from .policies import check_smoothing, load_policy, read_checkpoint_meta
-    from .policies.policy import check_sampling_steps
-    from .viz import save_video
-
-    # Everything that can be checked is checked here, before the (minutes of) rollouts.
+def _check_args(args) -> Path:
+    """What can be checked before loading anything; returns the --json path."""
     out = check_writable(args.json, overwrite=args.overwrite, what="--json", flag="--overwrite")
     task_spec(args.task)
     if args.episodes is not None and args.episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
     if args.steps is not None and args.steps < 1:
         raise ValueError(f"--steps must be a positive number of steps per rollout, got {args.steps}")
-    if args.epsilon is not None and not (math.isfinite(args.epsilon) and args.epsilon > 0):
-        raise ValueError(f"--epsilon must be a finite number > 0, got {args.epsilon}")
-    if args.epsilon_first is not None and not (math.isfinite(args.epsilon_first) and args.epsilon_first > 0):
-        raise ValueError(f"--epsilon-first must be a finite number > 0, got {args.epsilon_first}")
-    if args.action_smoothing is not None:
-        check_smoothing(args.action_smoothing)
-    policy = load_policy(args.checkpoint, task=args.task)
-    ec = policy.preset.eval
-    if args.epsilon is not None:
-        policy.keypose_threshold = float(args.epsilon)
-    if args.epsilon_first is not None:
-        policy.first_keypose_threshold = float(args.epsilon_first)
-    if args.action_smoothing is not None:
-        policy.action_smoothing = args.action_smoothing
-    if args.no_ensemble:
-        policy.temporal_ensemble = False
-    if args.keypose_joints is not None:
-        policy.keypose_joints = args.keypose_joints
-    if args.sampling_steps is not None:
-        check_sampling_steps(args.sampling_steps, "--sampling-steps")
-        if policy.kind == "act":
-            raise ValueError("--sampling-steps does not apply to ACT (one decoder pass per chunk)")
-        policy.sampling_steps = args.sampling_steps
-    if args.realtime:
-        from .realtime import PAPER_LATENCY_MS, RealTimePolicy
-
-        lat = args.latency
-        if lat == "measured":
-            ms = None
-        elif lat == "paper":
-            ms = PAPER_LATENCY_MS[policy.kind]
-        else:
-            try:
-                ms = float(lat)
-            except ValueError:
-                raise ValueError(f"--latency must be 'measured', 'paper' or a number of ms, got {lat!r}") from None
-        if args.blocking:
-            from .realtime import BlockingPolicy
-
-            if args.lead:
-                raise ValueError("--lead does not apply to --blocking (the arm waits for every chunk)")
-            policy = BlockingPolicy(policy, latency_ms=ms)
-        else:
-            policy = RealTimePolicy(policy, latency_ms=ms, lead=args.lead)
-    elif args.latency != "measured" or args.lead or args.blocking:
+    if not args.realtime and (args.latency != "measured" or args.lead or args.blocking):
         raise ValueError("--latency, --lead and --blocking only apply with --realtime")
-    check_batch(args.batch, policy)
-    check_workers(args.workers, policy)
+    if args.realtime and args.blocking and args.lead:
+        raise ValueError("--lead does not apply to --blocking (the arm waits for every chunk)")
+    return out
+
+
+def realtime_wrapped(policy, latency: str, lead: int = 0, blocking: bool = False):
+    """``policy`` executed in real time (:mod:`bikc_lite.realtime`): ``latency`` 'measured', 'paper' (the
+    kind's Table 2 latency) or a number of ms; asynchronous, or with ``blocking`` synchronous."""
+    from .realtime import PAPER_LATENCY_MS, BlockingPolicy, RealTimePolicy
+
+    if latency == "measured":
+        ms = None
+    elif latency == "paper":
+        ms = PAPER_LATENCY_MS[policy.kind]
+    else:
+        try:
+            ms = float(latency)
+        except ValueError:
+            raise ValueError(f"--latency must be 'measured', 'paper' or a number of ms, got {latency!r}") from None
+    return BlockingPolicy(policy, latency_ms=ms) if blocking else RealTimePolicy(policy, latency_ms=ms, lead=lead)
+
+
+def _seeds(args, ec) -> tuple[int, int]:
     episodes = ec.episodes if args.episodes is None else args.episodes
     seed = ec.seed if args.seed is None else args.seed
     if episodes < 1:
@@ -594,12 +618,16 @@ def main(args) -> int:
     if seed < 0 or seed + episodes - 1 > 2**32 - 1:
         raise ValueError(f"--seed {seed} with {episodes} episodes uses seeds {seed}..{seed + episodes - 1}; "
                          f"seeds must lie in 0..2**32 - 1")
-    steps = rollout_steps(args.task, ec, args.steps)
-    meta = read_checkpoint_meta(args.checkpoint)
-    clash = demo_seeds_of(meta) & set(range(seed, seed + episodes))
+    from .policies import read_checkpoint_meta
+
+    clash = demo_seeds_of(read_checkpoint_meta(args.checkpoint)) & set(range(seed, seed + episodes))
     if clash:
         raise ValueError(f"evaluation seeds {min(clash)}..{max(clash)} were demonstration seeds of this checkpoint; "
                          f"choose --seed outside them (e.g. {EvalConfig.seed})")
+    return episodes, seed
+
+
+def _video_plan(args, out: Path, seed: int, episodes: int) -> Path:
     vdir = Path(args.video_dir) if args.video_dir else out.parent / (out.stem + "_videos")
     videos = _video_paths(vdir, seed, episodes, args.videos)
     if any(v.resolve() == out.resolve() for v in videos):
@@ -610,16 +638,14 @@ def main(args) -> int:
         from .viz import _ensure_ffmpeg
 
         _ensure_ffmpeg()  # a missing encoder is said now, not after the rollouts
+    return vdir
 
-    report, rollouts = evaluate_policy(policy, args.task, episodes, seed, steps=steps,
-                                       videos=args.videos, progress=not args.no_progress, batch=args.batch,
-                                       workers=args.workers)
-    report = json_report(report, policy, str(Path(args.checkpoint).resolve()))
-    recorded = [(vdir / f"rollout_seed{r.seed}.mp4", r.frames) for r in rollouts if r.frames]
-    if args.videos:
-        report["videos"] = [str(path) for path, _ in recorded]
-    # The JSON first (printed in full to stdout if it cannot be written), then the summary, the
-    # videos last: neither a failing video nor a closed stdout (`| head`) loses a result.
+
+def _write_results(out: Path, report: dict, recorded: list, vdir: Path, overwrite: bool) -> None:
+    """The JSON first (printed in full to stdout if it cannot be written), then the summary, the
+    videos last: neither a failing video nor a closed stdout (`| head`) loses a result."""
+    from .viz import save_video
+
     try:
         write_json_or_print(out, report)
     except OSError:
@@ -631,7 +657,7 @@ def main(args) -> int:
     written = []
     try:
         for path, frames in recorded:
-            written.append(str(save_video(path, frames, fps=50, overwrite=args.overwrite)))
+            written.append(str(save_video(path, frames, fps=50, overwrite=overwrite)))
     except BaseException:
         report["videos"] = written  # the JSON lists only the videos that exist
         with contextlib.suppress(OSError):
@@ -641,4 +667,29 @@ def main(args) -> int:
         raise
     if recorded:
         print(f"wrote {len(recorded)} video{'s' if len(recorded) > 1 else ''} in {vdir}")
+
+
+def main(args) -> int:
+    from .policies import load_policy
+
+    # Everything that can be checked is checked here, before the (minutes of) rollouts.
+    out = _check_args(args)
+    check_settings(**settings_of(args))
+    policy = load_policy(args.checkpoint, task=args.task)
+    apply_settings(policy, **settings_of(args))
+    if args.realtime:
+        policy = realtime_wrapped(policy, args.latency, args.lead, args.blocking)
+    check_batch(args.batch, policy)
+    check_workers(args.workers, policy)
+    episodes, seed = _seeds(args, policy.preset.eval)
+    steps = rollout_steps(args.task, policy.preset.eval, args.steps)
+    vdir = _video_plan(args, out, seed, episodes)
+    report, rollouts = evaluate_policy(policy, args.task, episodes, seed, steps=steps,
+                                       videos=args.videos, progress=not args.no_progress, batch=args.batch,
+                                       workers=args.workers)
+    report = json_report(report, policy, str(Path(args.checkpoint).resolve()))
+    recorded = [(vdir / f"rollout_seed{r.seed}.mp4", r.frames) for r in rollouts if r.frames]
+    if args.videos:
+        report["videos"] = [str(path) for path, _ in recorded]
+    _write_results(out, report, recorded, vdir, args.overwrite)
     return 0

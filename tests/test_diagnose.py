@@ -81,3 +81,20 @@ def test_offline_diagnosis_of_a_checkpoint(tmp_path, capsys):
     assert off["jitter"]["ratio"] > 0 and len(off["denoising_error"]) == 13 and set(off["by_steps"]) == {"1", "2"}
     assert cli(["diagnose", "--task", "transfer_cube", "--checkpoint", str(tmp_path / "cp")]) == 2
     assert "needs --seeds" in capsys.readouterr().err
+
+
+def test_diagnose_takes_every_evaluation_setting_of_eval():
+    """One option set: every policy setting eval accepts, diagnose accepts under the same name and default."""
+    import argparse
+
+    from bikc_lite import diagnose, evaluate
+
+    def settings(add):
+        p = argparse.ArgumentParser()
+        add(p)
+        return {a.dest: a.default for a in p._actions
+                if a.dest in ("epsilon", "epsilon_first", "action_smoothing", "keypose_joints", "no_ensemble",
+                              "sampling_steps")}
+
+    ev, dg = settings(evaluate.add_arguments), settings(diagnose.add_arguments)
+    assert len(ev) == 6 and dg == ev
