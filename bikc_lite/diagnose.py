@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from .aloha import task_names, task_spec
-from .evaluate import add_settings_arguments
+from .eval_cli import add_settings_arguments
 
 
 def classify(rollout, task: str) -> dict:
@@ -103,7 +103,8 @@ def add_arguments(p) -> None:
 
 
 def main(args) -> int:
-    from .evaluate import apply_settings, check_settings, evaluate_policy, settings_of
+    from .eval_cli import apply_settings, check_settings, settings_of
+    from .evaluate import evaluate_policy
     from .policies import load_policy
     from .utils import check_writable, write_json_or_print
 

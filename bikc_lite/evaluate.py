@@ -1,4 +1,4 @@
-"""Closed-loop evaluation in simulation (paper Sec. 5): ``python -m bikc_lite eval ...``.
+"""Closed-loop evaluation in simulation (paper Sec. 5); its command line is :mod:`bikc_lite.eval_cli`.
 
 N rollouts on seeds S, S+1, ... (never the demonstration seeds), ``eval_steps`` of the
 task (:data:`bikc_lite.aloha.TASKS`: 400 for Transfer, 500 for Insertion) by default.
@@ -13,21 +13,16 @@ product — and cumulatively (fraction of all episodes reaching the stage).
 
 from __future__ import annotations
 
-import contextlib
-import json
-import math
 import statistics
-import sys
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 
-from .aloha import task_names, task_spec
+from .aloha import task_spec
 from .config import EvalConfig
-from .utils import check_writable, versions, write_json, write_json_or_print
+from .utils import versions
 from .utils import progress as progress_bar
 
 
@@ -155,6 +150,26 @@ def rollout(policy, task, seed: int, steps: int, *, record: bool = False, camera
                    calls, stats)
 
 
+def _batched_chunks(policy, pols: list, ids: list[int]) -> dict[int, np.ndarray]:
+    """One generator call for the episodes ``pols`` whose chunk is due: each one's inputs (its keypose
+    target updated), the batched sample with each one's torch generator, each one's finished chunk by id."""
+    import torch
+
+    tc = time.perf_counter()
+    n_events = [len(p.keypose_events) for p in pols]
+    inputs = [p.chunk_inputs() for p in pols]
+    hist = {k: torch.cat([h[k] for h, _ in inputs]) for k in inputs[0][0]}
+    target = torch.cat([t for _, t in inputs]) if inputs[0][1] is not None else None
+    out = policy.generator.sample(hist, target, rng=[p._rng for p in pols], steps=policy.sampling_steps)
+    ms = (time.perf_counter() - tc) * 1000
+    chunks = {}
+    for j, (i, p) in enumerate(zip(ids, pols)):
+        chunks[i] = p.finish_chunk(out[j])
+        p.latencies_ms.append(ms)
+        p.keypose_calls.append(len(p.keypose_events) > n_events[j])
+    return chunks
+
+
 def rollout_batch(policy, tasks: Sequence, seeds: Sequence[int], steps: int, *, videos: int = 0,
                   camera: str = "top", size: tuple[int, int] = (240, 320), ghost=None,
                   frame_stride: int = 1) -> list[Rollout]:
@@ -169,8 +184,6 @@ def rollout_batch(policy, tasks: Sequence, seeds: Sequence[int], steps: int, *, 
     in (not one robot's latency). Real-time wrappers are refused: their timing is one robot's.
     """
     import copy
-
-    import torch
 
     from .viz import label_frames, tint_ghost
 
@@ -200,17 +213,7 @@ def rollout_batch(policy, tasks: Sequence, seeds: Sequence[int], steps: int, *, 
             if pols[i].needs_chunk:
                 due.append(i)
         if due:
-            tc = time.perf_counter()
-            n_events = [len(pols[i].keypose_events) for i in due]
-            inputs = [pols[i].chunk_inputs() for i in due]
-            hist = {k: torch.cat([h[k] for h, _ in inputs]) for k in inputs[0][0]}
-            target = torch.cat([t for _, t in inputs]) if inputs[0][1] is not None else None
-            out = policy.generator.sample(hist, target, rng=[pols[i]._rng for i in due], steps=policy.sampling_steps)
-            ms = (time.perf_counter() - tc) * 1000
-            for j, i in enumerate(due):
-                chunks[i] = pols[i].finish_chunk(out[j])
-                pols[i].latencies_ms.append(ms)
-                pols[i].keypose_calls.append(len(pols[i].keypose_events) > n_events[j])
+            chunks = _batched_chunks(policy, [pols[i] for i in due], due)
         for i in range(n):
             action = pols[i].next_action(chunks.get(i))
             obs[i], reward = tasks[i].step(action, images=needs_images)
@@ -284,9 +287,8 @@ def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfi
         bar = progress_bar(range(0, episodes, batch), f"rollouts ({batch} at a time)", progress)
         for first in bar:
             seeds = list(range(seed + first, seed + min(episodes, first + batch)))
-            got = rollout_batch(policy, tasks[:len(seeds)], seeds, steps, videos=max(0, videos - first),
-                                camera=video_camera, size=video_size, ghost=ghost, frame_stride=frame_stride)
-            for r in got:
+            for r in rollout_batch(policy, tasks[:len(seeds)], seeds, steps, videos=max(0, videos - first),
+                                   camera=video_camera, size=video_size, ghost=ghost, frame_stride=frame_stride):
                 rollouts.append(r)
                 if on_rollout:
                     on_rollout(r)
@@ -303,6 +305,16 @@ def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfi
             ok = sum(x.max_reward >= spec.stage_rewards[-1] for x in rollouts)
             if progress:
                 bar.set_postfix(success=f"{ok}/{len(rollouts)}")
+    return _report(policy, task_name, episodes, seed, steps, rollouts, batch=batch, workers=workers), rollouts
+
+
+
+
+def _report(policy, task_name: str, episodes: int, seed: int, steps: int, rollouts: list, *,
+            batch: int, workers: int) -> dict:
+    """The ``eval --json`` report of ``rollouts`` (minus the checkpoint/policy fields the command adds)."""
+    spec = task_spec(task_name)
+    obs_mode = getattr(policy, "obs_mode", "state")
     max_rewards = [r.max_reward for r in rollouts]
     cond, cum, overall = stage_rates(max_rewards, spec.stage_rewards, spec.stage_names)
     # the first call of the first episode is a warm-up (lazy initialisation, caches) and is left out
@@ -342,8 +354,7 @@ def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfi
             "world_steps_per_episode": float(np.mean([len(r.rewards) for r in rollouts])),
             "dropped_actions_per_episode": float(np.mean([r.realtime["dropped_actions"] for r in rollouts])),
             "delays_per_episode": [r.realtime["delays"] for r in rollouts]}
-    return report, rollouts
-
+    return report
 
 def _is_realtime(policy) -> bool:
     from .realtime import BlockingPolicy, RealTimePolicy
@@ -414,282 +425,3 @@ def _stats(x: list[float]) -> dict:
         return {"n": 0, "mean": None, "p50": None, "p95": None, "max": None}
     return {"n": len(x), "mean": float(np.mean(x)), "p50": float(statistics.median(x)),
             "p95": float(np.percentile(x, 95)), "max": float(np.max(x))}
-
-
-def demo_seeds_of(checkpoint_meta: dict) -> set[int]:
-    """Seeds of the demonstrations a checkpoint was trained on (from the demos' summary.json)."""
-    demos = (checkpoint_meta.get("train") or {}).get("demos")
-    if not demos:
-        return set()
-    summary = Path(demos) / "summary.json"
-    if not summary.is_file():
-        return set()
-    s = json.loads(summary.read_text())
-    return set(range(int(s["seed"]), int(s["seed"]) + int(s["episodes"])))
-
-
-def add_settings_arguments(p) -> None:
-    """The evaluation settings of a loaded policy, one option set for ``eval`` and ``diagnose``
-    (:func:`apply_settings` checks and applies them)."""
-    p.add_argument("--epsilon", type=float, default=None,
-                   help="BiKC keypose switching threshold (default: the checkpoint preset's eval.keypose_threshold)")
-    p.add_argument("--epsilon-first", type=float, default=None,
-                   help="BiKC: a separate threshold for arriving at the first predicted target only, e.g. 0.3 "
-                        "(default: the checkpoint preset's eval.first_keypose_threshold, unset: --epsilon for all)")
-    p.add_argument("--action-smoothing", type=int, default=None, metavar="W",
-                   help="moving-average window applied to each chunk before execution, odd, 1 = off "
-                        "(default: the checkpoint preset's eval.action_smoothing)")
-    p.add_argument("--keypose-joints", default=None, choices=("all", "arms"),
-                   help="BiKC's arrival test on all 14 joints (the paper) or the 12 arm joints "
-                        "(default: the checkpoint preset's eval.keypose_joints)")
-    p.add_argument("--no-ensemble", action="store_true",
-                   help="ACT: execute each chunk open-loop, one query every k steps (default: the checkpoint "
-                        "preset's eval.temporal_ensemble, a query every step)")
-    p.add_argument("--sampling-steps", type=int, default=None, metavar="K",
-                   help="network calls per chunk: K-step consistency sampling for BiKC and CP (default 1, the paper's), "
-                        "K DDIM steps for DP (default diffusion.eval_steps); ACT has one")
-
-
-def check_settings(*, epsilon=None, epsilon_first=None, action_smoothing=None, keypose_joints=None,
-                   no_ensemble: bool = False, sampling_steps=None) -> None:
-    """The value checks of :func:`apply_settings`, for before a policy is loaded."""
-    from .policies import check_smoothing
-    from .policies.policy import check_sampling_steps
-
-    for flag, v in (("--epsilon", epsilon), ("--epsilon-first", epsilon_first)):
-        if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-            raise ValueError(f"{flag} must be a finite number > 0, got {v}")
-    if keypose_joints is not None and keypose_joints not in ("all", "arms"):
-        raise ValueError(f"--keypose-joints must be 'all' or 'arms', got {keypose_joints!r}")
-    if action_smoothing is not None:
-        check_smoothing(action_smoothing)
-    if sampling_steps is not None:
-        check_sampling_steps(sampling_steps, "--sampling-steps")
-
-
-def apply_settings(policy, **settings) -> None:
-    """Check the evaluation settings (each None: the checkpoint preset's) and set them on ``policy``:
-    ``epsilon``, ``epsilon_first``, ``action_smoothing``, ``keypose_joints``, ``no_ensemble``,
-    ``sampling_steps``, the options of :func:`add_settings_arguments` by their names (also for notebooks)."""
-    check_settings(**settings)
-    get = settings.get
-    if get("sampling_steps") is not None:
-        if policy.kind == "act":
-            raise ValueError("--sampling-steps does not apply to ACT (one decoder pass per chunk)")
-        policy.sampling_steps = get("sampling_steps")
-    if get("action_smoothing") is not None:
-        policy.action_smoothing = get("action_smoothing")
-    if get("epsilon") is not None:
-        policy.keypose_threshold = float(get("epsilon"))
-    if get("epsilon_first") is not None:
-        policy.first_keypose_threshold = float(get("epsilon_first"))
-    if get("no_ensemble"):
-        policy.temporal_ensemble = False
-    if get("keypose_joints") is not None:
-        policy.keypose_joints = get("keypose_joints")
-
-
-def settings_of(args) -> dict:
-    """The :func:`apply_settings` keywords of parsed ``eval`` / ``diagnose`` options."""
-    return {k: getattr(args, k) for k in ("epsilon", "epsilon_first", "action_smoothing", "keypose_joints",
-                                          "no_ensemble", "sampling_steps")}
-
-
-def add_arguments(p) -> None:
-    p.add_argument("--task", required=True, help=" | ".join(task_names()))
-    p.add_argument("--checkpoint", required=True, help="folder written by `train`")
-    p.add_argument("--episodes", type=int, default=None, help="rollouts (default: the checkpoint preset's eval.episodes, 50)")
-    p.add_argument("--seed", type=int, default=None,
-                   help="first evaluation seed (default: the checkpoint preset's eval.seed, 1000)")
-    p.add_argument("--steps", type=int, default=None,
-                   help="steps per rollout (default: the task's, 400 transfer, 500 insertion, capped by eval.max_steps)")
-    p.add_argument("--json", required=True, help="where to write the results")
-    p.add_argument("--videos", type=int, default=0, help="record the first K rollouts")
-    p.add_argument("--video-dir", default=None, help="folder for the videos (default: beside --json)")
-    add_settings_arguments(p)
-    p.add_argument("--realtime", action="store_true",
-                   help="the world does not wait: inference time costs control steps (bikc_lite/realtime.py)")
-    p.add_argument("--latency", default="measured", metavar="measured|paper|MS",
-                   help="with --realtime: each call's measured time, the paper's GPU latency of this policy "
-                        "(BiKC 26, CP 23, DP 114, ACT 26 ms), or a fixed number of ms")
-    p.add_argument("--lead", type=int, default=0, help="with --realtime: request each chunk this many steps early")
-    p.add_argument("--blocking", action="store_true",
-                   help="with --realtime: a synchronous loop, the arm holds still during each inference and then "
-                        "executes the chunk from its start (default: it goes on executing while the next chunk is computed)")
-    p.add_argument("--batch", type=int, default=1, metavar="N",
-                   help="step N episodes in lockstep with one batched generator call (paused evaluation only; "
-                        "the same episodes, each with its own noise; latencies become those of batched calls)")
-    p.add_argument("--workers", type=int, default=1, metavar="N",
-                   help="evaluate the seeds in N parallel processes of one math thread each (paused evaluation only)")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace an existing --json file and existing videos of the same seeds")
-    p.add_argument("--no-progress", action="store_true")
-
-
-def _video_paths(vdir: Path, seed: int, episodes: int, videos: int) -> list[Path]:
-    """The files ``eval --videos`` writes: one ``rollout_seed<seed>.mp4`` per recorded rollout."""
-    return [vdir / f"rollout_seed{seed + i}.mp4" for i in range(max(0, min(videos, episodes)))]
-
-
-def check_video_outputs(paths: Sequence[Path], vdir: Path, *, overwrite: bool, label: str) -> None:
-    """Before any rollout: ``vdir`` is (or can become) a writable folder and no video in ``paths``
-    clashes with an existing file (replaced only with ``overwrite``). ``label`` names the folder
-    in the errors (the flag it came from)."""
-    if not paths:
-        return
-    if vdir.exists() and not vdir.is_dir():
-        raise NotADirectoryError(f"{label} {vdir} is a file, not a folder; choose a folder for the videos")
-    folders = [p for p in paths if p.is_dir()]
-    if folders:
-        raise IsADirectoryError(f"video path {folders[0]} is a folder; move it away or choose another {label}")
-    clash = [p.name for p in paths if p.exists()]
-    if clash and not overwrite:
-        raise FileExistsError(f"{label} {vdir} already holds {', '.join(clash)}; pass --overwrite to replace "
-                              f"{'it' if len(clash) == 1 else 'them'}, or choose another --video-dir")
-    check_writable(paths[0], overwrite=True, what=f"video file (in {label})")
-
-
-def summary_lines(report: dict) -> list[str]:
-    """The two lines ``eval`` prints: per-stage success and overall; latency per chunk."""
-    names = report["stage_names"]
-    rates = ", ".join(f"{n} {100 * report['stage_success'][n]:.0f}%" if report["stage_success"][n] is not None
-                      else f"{n} -" for n in names)
-    lat = report["latency_ms"]
-    ms = "-" if lat["mean"] is None else (f"p50 {lat['p50']:.2f} ms, p95 {lat['p95']:.2f} ms, max {lat['max']:.2f} ms, "
-                                          f"mean {lat['mean']:.2f} ms")
-    kp = (report.get("latency_ms_by_call") or {}).get("with_keypose") or {}
-    if kp.get("n"):
-        ms += f" (the {kp['n']} calls that also predicted a keypose: p50 {kp['p50']:.2f} ms, max {kp['max']:.2f} ms)"
-    overall = f"overall {100 * report['overall_success']:.0f}% of {report['episodes']}"
-    lines = [f"{report['policy']} on {report['task']}: {rates}; {overall}", f"latency per chunk: {ms}"]
-    if "realtime" in report:
-        rt = report["realtime"]
-        lines.append(f"real time, {rt.get('execution', 'asynchronous')} ({'measured' if rt['latency_ms'] == 'measured' else str(rt['latency_ms']) + ' ms'} "
-                     f"latency, lead {rt['lead']}): delay mean {rt['delay_steps']['mean']:.2f} / max "
-                     f"{rt['delay_steps']['max']} steps, {rt['idle_steps_per_episode']:.1f} idle steps and "
-                     f"{rt['dropped_actions_per_episode']:.1f} dropped actions per episode, "
-                     f"episode {report['duration_s']['mean']:.1f} s of wall time")
-    if "modes" in report:
-        h, won = report["modes"]["histogram"], report["modes"]["success_by_mode"]
-        lines.append("grasp order (bikc_lite/modes.py): " + ", ".join(f"{m} {h[m]} ({won[m]} successful)" for m in h))
-        if "reach_histogram" in report["modes"]:
-            lines.append("reach order (which gripper opened first): "
-                         + ", ".join(f"{m} {v}" for m, v in report["modes"]["reach_histogram"].items()))
-    return lines
-
-
-def _check_args(args) -> Path:
-    """What can be checked before loading anything; returns the --json path."""
-    out = check_writable(args.json, overwrite=args.overwrite, what="--json", flag="--overwrite")
-    task_spec(args.task)
-    if args.episodes is not None and args.episodes < 1:
-        raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
-    if args.steps is not None and args.steps < 1:
-        raise ValueError(f"--steps must be a positive number of steps per rollout, got {args.steps}")
-    if not args.realtime and (args.latency != "measured" or args.lead or args.blocking):
-        raise ValueError("--latency, --lead and --blocking only apply with --realtime")
-    if args.realtime and args.blocking and args.lead:
-        raise ValueError("--lead does not apply to --blocking (the arm waits for every chunk)")
-    return out
-
-
-def realtime_wrapped(policy, latency: str, lead: int = 0, blocking: bool = False):
-    """``policy`` executed in real time (:mod:`bikc_lite.realtime`): ``latency`` 'measured', 'paper' (the
-    kind's Table 2 latency) or a number of ms; asynchronous, or with ``blocking`` synchronous."""
-    from .realtime import PAPER_LATENCY_MS, BlockingPolicy, RealTimePolicy
-
-    if latency == "measured":
-        ms = None
-    elif latency == "paper":
-        ms = PAPER_LATENCY_MS[policy.kind]
-    else:
-        try:
-            ms = float(latency)
-        except ValueError:
-            raise ValueError(f"--latency must be 'measured', 'paper' or a number of ms, got {latency!r}") from None
-    return BlockingPolicy(policy, latency_ms=ms) if blocking else RealTimePolicy(policy, latency_ms=ms, lead=lead)
-
-
-def _seeds(args, ec) -> tuple[int, int]:
-    episodes = ec.episodes if args.episodes is None else args.episodes
-    seed = ec.seed if args.seed is None else args.seed
-    if episodes < 1:
-        raise ValueError(f"--episodes must be at least 1, got {episodes}")
-    if seed < 0 or seed + episodes - 1 > 2**32 - 1:
-        raise ValueError(f"--seed {seed} with {episodes} episodes uses seeds {seed}..{seed + episodes - 1}; "
-                         f"seeds must lie in 0..2**32 - 1")
-    from .policies import read_checkpoint_meta
-
-    clash = demo_seeds_of(read_checkpoint_meta(args.checkpoint)) & set(range(seed, seed + episodes))
-    if clash:
-        raise ValueError(f"evaluation seeds {min(clash)}..{max(clash)} were demonstration seeds of this checkpoint; "
-                         f"choose --seed outside them (e.g. {EvalConfig.seed})")
-    return episodes, seed
-
-
-def _video_plan(args, out: Path, seed: int, episodes: int) -> Path:
-    vdir = Path(args.video_dir) if args.video_dir else out.parent / (out.stem + "_videos")
-    videos = _video_paths(vdir, seed, episodes, args.videos)
-    if any(v.resolve() == out.resolve() for v in videos):
-        raise ValueError(f"--json {out} is also the path of a video; choose another --json or --video-dir")
-    check_video_outputs(videos, vdir, overwrite=args.overwrite,
-                        label="--video-dir" if args.video_dir else f"video folder (beside --json {out})")
-    if videos:
-        from .viz import _ensure_ffmpeg
-
-        _ensure_ffmpeg()  # a missing encoder is said now, not after the rollouts
-    return vdir
-
-
-def _write_results(out: Path, report: dict, recorded: list, vdir: Path, overwrite: bool) -> None:
-    """The JSON first (printed in full to stdout if it cannot be written), then the summary, the
-    videos last: neither a failing video nor a closed stdout (`| head`) loses a result."""
-    from .viz import save_video
-
-    try:
-        write_json_or_print(out, report)
-    except OSError:
-        print("\n".join(summary_lines(report)), flush=True)
-        raise
-    for line in summary_lines(report):
-        print(line, flush=True)
-    print(f"wrote {out}")
-    written = []
-    try:
-        for path, frames in recorded:
-            written.append(str(save_video(path, frames, fps=50, overwrite=overwrite)))
-    except BaseException:
-        report["videos"] = written  # the JSON lists only the videos that exist
-        with contextlib.suppress(OSError):
-            write_json(out, report)
-        print(f"note: the results are in {out}; only {len(written)} of {len(recorded)} videos were written",
-              file=sys.stderr)
-        raise
-    if recorded:
-        print(f"wrote {len(recorded)} video{'s' if len(recorded) > 1 else ''} in {vdir}")
-
-
-def main(args) -> int:
-    from .policies import load_policy
-
-    # Everything that can be checked is checked here, before the (minutes of) rollouts.
-    out = _check_args(args)
-    check_settings(**settings_of(args))
-    policy = load_policy(args.checkpoint, task=args.task)
-    apply_settings(policy, **settings_of(args))
-    if args.realtime:
-        policy = realtime_wrapped(policy, args.latency, args.lead, args.blocking)
-    check_batch(args.batch, policy)
-    check_workers(args.workers, policy)
-    episodes, seed = _seeds(args, policy.preset.eval)
-    steps = rollout_steps(args.task, policy.preset.eval, args.steps)
-    vdir = _video_plan(args, out, seed, episodes)
-    report, rollouts = evaluate_policy(policy, args.task, episodes, seed, steps=steps,
-                                       videos=args.videos, progress=not args.no_progress, batch=args.batch,
-                                       workers=args.workers)
-    report = json_report(report, policy, str(Path(args.checkpoint).resolve()))
-    recorded = [(vdir / f"rollout_seed{r.seed}.mp4", r.frames) for r in rollouts if r.frames]
-    if args.videos:
-        report["videos"] = [str(path) for path, _ in recorded]
-    _write_results(out, report, recorded, vdir, args.overwrite)
-    return 0

@@ -321,20 +321,7 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
         shutil.rmtree(folder)
     folder.mkdir(parents=True)
     try:
-        if storage == "float16":
-            half_precision_copy(run / "policy.pt", folder / "policy.pt")
-        elif storage == "int8":
-            int8_copy(run / "policy.pt", folder / "policy.pt")
-        else:
-            shutil.copyfile(run / "policy.pt", folder / "policy.pt")
-        # The shipped copy is evaluated, and loads, with the evaluation settings of its preset as
-        # this version defines them (switching threshold, chunk smoothing): a run trained before a
-        # setting was added would otherwise fall back to the field's default. Training is unaffected.
-        eval_settings = dataclasses.asdict(base.eval)
-        if meta["preset"].get("eval") != eval_settings:
-            meta = {**meta, "preset": {**meta["preset"], "eval": eval_settings}}
-        write_json(folder / "policy.json", meta)
-        shutil.copyfile(report_path, folder / "train.json")
+        eval_settings = _stage(run, folder, storage, meta, base)
         policy = load_policy(folder, task=task, kind=kind, device="cpu")
         steps = rollout_steps(task, policy.preset.eval)
         results = {}
@@ -342,15 +329,11 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
             r, _ = evaluate_policy(policy, task, episodes, s, steps=steps, progress=progress)
             results[s] = json_report(r, policy, f"data/pretrained/{folder_name(task, order)}/{kind}")
         write_json(folder / "eval.json", results[seed])
-        first = results[seed]
         e = {
             "task": task, "policy": kind, **({"order": order} if order else {}),
             "obs": meta["obs"], "seed": rep["seed"], "preset": rep["preset"],
             "command": "python -m bikc_lite " + shlex.join(train_command(rep, steps_flag)),
-            "demos": {"command": f"python -m bikc_lite demos --task {task} --episodes {n_demos} --seed {demo_seed} "
-                                 + (f"--order {order} " if order else "") + "--out {demos} --no-progress",
-                      "seeds": [demo_seed, demo_seed + n_demos - 1],
-                      "sha256": file_digests(sorted(demos.glob("*.hdf5"))) if demos.is_dir() else None},
+            "demos": _demos_entry(task, demos, n_demos, demo_seed, order),
             "commit": commit or rep.get("commit"),
             **({"note": note} if note else {}),
             "steps": {"generator": rep["generator"]["steps"],
@@ -358,27 +341,67 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
             "train_seconds": rep.get("train_seconds", rep["wall_seconds"]), "machine": machine, "versions": rep.get("versions"),
             "weights": STORAGE[storage],
             "eval_settings": {k: eval_settings[k] for k in ("keypose_threshold", "action_smoothing")},
-            "results": {"seed": seed, "episodes": episodes, "overall_success": first["overall_success"],
-                        "stage_names": list(spec.stage_names), "stage_success": first["stage_success"],
-                        "stage_success_cumulative": first["stage_success_cumulative"],
-                        "latency_ms_per_chunk": first.get("latency_ms"),
-                        **({"modes": first["modes"]["histogram"]} if "modes" in first else {}),
-                        **({"second_block": {"seed": second_seed, "overall_success": results[second_seed]["overall_success"],
-                                             "stage_success": results[second_seed]["stage_success"],
-                                             **({"modes": results[second_seed]["modes"]["histogram"]}
-                                                if "modes" in results[second_seed] else {})}}
-                           if second_seed is not None else {})},
+            "results": _results_entry(results, seed, second_seed, episodes, spec),
             "sha256": file_digests([folder / f for f in FILES]),
         }
         m = read_manifest(root)
         m["policies"] = [x for x in m["policies"] if _key(x) != (task, kind, order)] + [e]
-        m["policies"].sort(key=lambda x: (x["task"], x.get("order") or "", ["bikc", "cp", "dp"].index(x["policy"])
-                                          if x["policy"] in ("bikc", "cp", "dp") else 9))
+        m["policies"].sort(key=lambda x: (x["task"], x.get("order") or "", _kind_rank(x["policy"])))
         _swap_in(folder, final, m, root)
     except BaseException:
         shutil.rmtree(folder, ignore_errors=True)  # the shipped policy and the manifest are as they were
         raise
     return e
+
+
+def _demos_entry(task: str, demos: Path, n: int, seed: int, order: str | None) -> dict:
+    """The manifest's ``demos``: the command that regenerates them, their seeds and every file's sha256."""
+    return {"command": f"python -m bikc_lite demos --task {task} --episodes {n} --seed {seed} "
+                       + (f"--order {order} " if order else "") + "--out {demos} --no-progress",
+            "seeds": [seed, seed + n - 1],
+            "sha256": file_digests(sorted(demos.glob("*.hdf5"))) if demos.is_dir() else None}
+
+
+def _kind_rank(kind: str) -> int:
+    """Manifest order of the policy kinds: the registry's (bikc, cp, dp, then the rest)."""
+    from .policies.registry import POLICY_KINDS
+
+    return POLICY_KINDS.index(kind) if kind in POLICY_KINDS else len(POLICY_KINDS)
+
+
+def _stage(run: Path, folder: Path, storage: str, meta: dict, base) -> dict:
+    """Write the shipped files into ``folder``: the weights in ``storage``, ``policy.json`` with the
+    evaluation settings of its preset as this version defines them (switching threshold, chunk
+    smoothing: a run trained before a setting was added would otherwise fall back to the field's
+    default; training is unaffected) and ``train.json``. Returns those evaluation settings."""
+    if storage == "float16":
+        half_precision_copy(run / "policy.pt", folder / "policy.pt")
+    elif storage == "int8":
+        int8_copy(run / "policy.pt", folder / "policy.pt")
+    else:
+        shutil.copyfile(run / "policy.pt", folder / "policy.pt")
+    eval_settings = dataclasses.asdict(base.eval)
+    if meta["preset"].get("eval") != eval_settings:
+        meta = {**meta, "preset": {**meta["preset"], "eval": eval_settings}}
+    write_json(folder / "policy.json", meta)
+    shutil.copyfile(run / "train.json", folder / "train.json")
+    return eval_settings
+
+
+def _results_entry(results: dict, seed: int, second_seed: int | None, episodes: int, spec) -> dict:
+    """The manifest's ``results``: the first block in full, the second's overall and per-stage rates."""
+    first = results[seed]
+    out = {"seed": seed, "episodes": episodes, "overall_success": first["overall_success"],
+           "stage_names": list(spec.stage_names), "stage_success": first["stage_success"],
+           "stage_success_cumulative": first["stage_success_cumulative"],
+           "latency_ms_per_chunk": first.get("latency_ms"),
+           **({"modes": first["modes"]["histogram"]} if "modes" in first else {})}
+    if second_seed is not None:
+        second = results[second_seed]
+        out["second_block"] = {"seed": second_seed, "overall_success": second["overall_success"],
+                               "stage_success": second["stage_success"],
+                               **({"modes": second["modes"]["histogram"]} if "modes" in second else {})}
+    return out
 
 
 def _swap_in(staged: Path, final: Path, manifest: dict, root: Path) -> None:

@@ -72,6 +72,29 @@ def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, floa
     return lo, hi
 
 
+def two_proportion_test(k1: int, n1: int, k2: int, n2: int) -> tuple[float, float]:
+    """Pooled two-proportion z-test of k1/n1 against k2/n2: ``(z, two-sided p)``.
+
+    z = (p1 - p2) / sqrt(p (1 - p) (1/n1 + 1/n2)) with the pooled p = (k1 + k2) / (n1 + n2);
+    p = erfc(|z| / sqrt 2). Equal rates at 0% or 100% give (0, 1).
+    """
+    for k, n in ((k1, n1), (k2, n2)):
+        if n < 1 or not 0 <= k <= n:
+            raise ValueError(f"two_proportion_test: need 0 <= successes <= n and n >= 1, got {k} of {n}")
+    pooled = (k1 + k2) / (n1 + n2)
+    var = pooled * (1 - pooled) * (1 / n1 + 1 / n2)
+    if var == 0:
+        return 0.0, 1.0
+    z = (k1 / n1 - k2 / n2) / math.sqrt(var)
+    return z, math.erfc(abs(z) / math.sqrt(2))
+
+
+def _successes(report: Mapping) -> tuple[int, int]:
+    """(successes, episodes) of an ``eval`` report."""
+    r = list(report["max_reward_per_episode"])
+    return sum(x >= report["stage_rewards"][-1] for x in r), len(r)
+
+
 def overall_with_interval(report: Mapping) -> tuple[float, float, float]:
     """``(overall success, Wilson low, Wilson high)`` of one evaluation report (fractions)."""
     n = len(report["max_reward_per_episode"])
@@ -222,10 +245,11 @@ def comparison_sentences(reports: Mapping[str, Mapping[str, Mapping]], kinds: Se
 
     Per task: which methods' overall success is consistent with the paper's (the paper's
     value inside our 95% Wilson interval) and which is above or below; the best method here
-    and in the paper, and whether the intervals separate them; BiKC's weakest sub-stage here
-    and in the paper; BiKC minus CP (the keypose's contribution) here and in the paper; and
-    the latency ratio DP / BiKC beside ``latency_reference``, the paper's ratio on its real robot's
-    computer (Table 2: DP 114 ms, BiKC 26 ms; DP named ``dp_label``, e.g. 'DP-10').
+    and in the paper, and which others a two-proportion test (p < 0.05) does not separate from it;
+    BiKC's weakest sub-stage here and in the paper; BiKC minus CP (the keypose's contribution) here,
+    with its two-proportion test, and in the paper; and the latency ratio DP / BiKC beside
+    ``latency_reference``, the paper's ratio on its real robot's computer (Table 2: DP 114 ms, BiKC
+    26 ms; DP named ``dp_label``, e.g. 'DP-10').
     """
     out = []
     for task, by_kind in reports.items():
@@ -233,64 +257,12 @@ def comparison_sentences(reports: Mapping[str, Mapping[str, Mapping]], kinds: Se
         present = [k for k in kinds if k in by_kind]
         ours = {k: overall_with_interval(by_kind[k]) for k in present}
         theirs = {k: paper_overall(task, PAPER_NAMES[k], paper) for k in present}
-        n = len(by_kind[present[0]]["max_reward_per_episode"])
-        inside = [PAPER_NAMES[k] for k in present if ours[k][1] <= theirs[k] <= ours[k][2]]
-        below = [f"{PAPER_NAMES[k]} ({_pct(ours[k][0])}% vs {_pct(theirs[k])}%)" for k in present
-                 if ours[k][2] < theirs[k]]
-        above = [f"{PAPER_NAMES[k]} ({_pct(ours[k][0])}% vs {_pct(theirs[k])}%)" for k in present
-                 if ours[k][1] > theirs[k]]
-        s = f"{title}, overall success over {n} episodes: the paper's value lies " + (
-            f"inside our 95% interval for {_join(inside)}" if inside else "outside our 95% interval for every method")
-        if below:
-            s += f"; we are below it for {_join(below)}"
-        if above:
-            s += f"; we are above it for {_join(above)}"
-        out.append(s + ".")
-        top = max(ours[k][0] for k in present)
-        best = [k for k in present if ours[k][0] == top]
-        best_paper = max(present, key=lambda k: theirs[k])
-        s = (f"{title}: the best overall here is {_join([PAPER_NAMES[k] for k in best])} ({_pct(top)}%"
-             + (", a tie" if len(best) > 1 else "") + f"), in the paper {PAPER_NAMES[best_paper]} "
-             f"({_pct(theirs[best_paper])}%)")
-        lo_best = min(ours[k][1] for k in best)
-        close = [k for k in present if k not in best and ours[k][2] >= lo_best]
-        if close:
-            s += (f"; {_join([PAPER_NAMES[k] for k in close])} overlap{'s' if len(close) == 1 else ''} its 95% "
-                  f"interval, so {n} episodes do not separate them")
-        out.append(s + ".")
+        out.append(_agreement_sentence(title, by_kind, present, ours, theirs))
+        out.append(_best_sentence(title, by_kind, present, ours, theirs))
         if "bikc" in by_kind:
-            cond = by_kind["bikc"]["stage_success"]
-            known = {nm: v for nm, v in cond.items() if v is not None}
-            names = by_kind["bikc"]["stage_names"]
-            pp = dict(zip(names, paper[task]["BiKC"]))
-            low = min(pp.values())
-            weakest_p = [nm for nm in names if pp[nm] == low]
-            at_p = f"{_join([repr(nm) for nm in weakest_p])} ({low}%)"
-            if known and min(known.values()) >= 1.0:
-                s = f"{title}: BiKC completes every stage it attempts here; in the paper it loses most at {at_p}."
-            elif known:
-                weakest = min(known, key=known.get)
-                s = (f"{title}: BiKC loses the largest share of its attempts at '{weakest}' here "
-                     f"(conditional {_pct(known[weakest])}%), in the paper at {at_p}")
-                s += " — the same stage." if weakest in weakest_p else " — a different stage."
-            else:
-                s = f"{title}: no BiKC episode attempted any stage."
-            out.append(s)
+            out.append(_weakest_stage_sentence(title, by_kind["bikc"], paper[task]["BiKC"]))
         if "bikc" in by_kind and "cp" in by_kind:
-            # differences of the rounded percentages the sentences and tables display, so that a
-            # reader who subtracts the printed numbers gets the printed difference
-            d_ours = float(_pct(ours["bikc"][0])) - float(_pct(ours["cp"][0]))
-            d_paper = float(_pct(theirs["bikc"])) - float(_pct(theirs["cp"]))
-            if round(d_ours) == 0:
-                tail = " — no difference here"
-            elif (d_ours > 0) == (d_paper > 0):
-                tail = " — the paper's sign"
-            else:
-                tail = " — the opposite sign to the paper's"
-            overlap = ours["bikc"][1] <= ours["cp"][2] and ours["cp"][1] <= ours["bikc"][2]
-            out.append(f"{title}: the keypose's contribution (BiKC minus CP, the same generator without keyposes) "
-                       f"is {d_ours:+.0f} points overall here and {d_paper:+.0f} in the paper{tail}"
-                       + ("; our two 95% intervals overlap." if overlap else "; our two 95% intervals do not overlap."))
+            out.append(_keypose_sentence(title, by_kind, ours, theirs))
         ratio = latency_ratio(by_kind)
         if ratio is not None:
             side = "above" if ratio > latency_reference else "below"
@@ -299,6 +271,74 @@ def comparison_sentences(reports: Mapping[str, Mapping[str, Mapping]], kinds: Se
                        f"{side} the {latency_reference:.1f}x of the paper's real-robot computer (its Table 2); "
                        f"the paper does not measure latency in simulation.")
     return out
+
+
+def _agreement_sentence(title, by_kind, present, ours, theirs) -> str:
+    n = len(by_kind[present[0]]["max_reward_per_episode"])
+    inside = [PAPER_NAMES[k] for k in present if ours[k][1] <= theirs[k] <= ours[k][2]]
+    below = [f"{PAPER_NAMES[k]} ({_pct(ours[k][0])}% vs {_pct(theirs[k])}%)" for k in present if ours[k][2] < theirs[k]]
+    above = [f"{PAPER_NAMES[k]} ({_pct(ours[k][0])}% vs {_pct(theirs[k])}%)" for k in present if ours[k][1] > theirs[k]]
+    s = f"{title}, overall success over {n} episodes: the paper's value lies " + (
+        f"inside our 95% interval for {_join(inside)}" if inside else "outside our 95% interval for every method")
+    if below:
+        s += f"; we are below it for {_join(below)}"
+    if above:
+        s += f"; we are above it for {_join(above)}"
+    return s + "."
+
+
+def _best_sentence(title, by_kind, present, ours, theirs) -> str:
+    top = max(ours[k][0] for k in present)
+    best = [k for k in present if ours[k][0] == top]
+    best_paper = max(present, key=lambda k: theirs[k])
+    s = (f"{title}: the best overall here is {_join([PAPER_NAMES[k] for k in best])} ({_pct(top)}%"
+         + (", a tie" if len(best) > 1 else "") + f"), in the paper {PAPER_NAMES[best_paper]} "
+         f"({_pct(theirs[best_paper])}%)")
+    tests = {k: two_proportion_test(*_successes(by_kind[best[0]]), *_successes(by_kind[k]))
+             for k in present if k not in best}
+    close = [k for k, (_, p) in tests.items() if p >= 0.05]
+    apart = [k for k, (_, p) in tests.items() if p < 0.05]
+    if apart:
+        s += "; a two-proportion test separates it from " + _join(
+            [f"{PAPER_NAMES[k]} (p = {tests[k][1]:.2g})" for k in apart])
+    if close:
+        s += "; it does not separate it from " + _join([f"{PAPER_NAMES[k]} (p = {tests[k][1]:.2g})" for k in close])
+    return s + "."
+
+
+def _weakest_stage_sentence(title, bikc: Mapping, paper_rates: Sequence[int]) -> str:
+    known = {nm: v for nm, v in bikc["stage_success"].items() if v is not None}
+    names = bikc["stage_names"]
+    pp = dict(zip(names, paper_rates))
+    low = min(pp.values())
+    weakest_p = [nm for nm in names if pp[nm] == low]
+    at_p = f"{_join([repr(nm) for nm in weakest_p])} ({low}%)"
+    if known and min(known.values()) >= 1.0:
+        return f"{title}: BiKC completes every stage it attempts here; in the paper it loses most at {at_p}."
+    if not known:
+        return f"{title}: no BiKC episode attempted any stage."
+    weakest = min(known, key=known.get)
+    s = (f"{title}: BiKC loses the largest share of its attempts at '{weakest}' here "
+         f"(conditional {_pct(known[weakest])}%), in the paper at {at_p}")
+    return s + (" — the same stage." if weakest in weakest_p else " — a different stage.")
+
+
+def _keypose_sentence(title, by_kind, ours, theirs) -> str:
+    # differences of the rounded percentages the sentences and tables display, so that a
+    # reader who subtracts the printed numbers gets the printed difference
+    d_ours = float(_pct(ours["bikc"][0])) - float(_pct(ours["cp"][0]))
+    d_paper = float(_pct(theirs["bikc"])) - float(_pct(theirs["cp"]))
+    if round(d_ours) == 0:
+        tail = " — no difference here"
+    elif (d_ours > 0) == (d_paper > 0):
+        tail = " — the paper's sign"
+    else:
+        tail = " — the opposite sign to the paper's"
+    z, p = two_proportion_test(*_successes(by_kind["bikc"]), *_successes(by_kind["cp"]))
+    return (f"{title}: the keypose's contribution (BiKC minus CP, the same generator without keyposes) "
+            f"is {d_ours:+.0f} points overall here and {d_paper:+.0f} in the paper{tail}; "
+            f"two-proportion test here: z = {z:+.2f}, p = {p:.2g}"
+            + (" (separated at 5%)." if p < 0.05 else " (not separated at 5%)."))
 
 
 # --------------------------------------------------------------------------- keyposes in closed loop

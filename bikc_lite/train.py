@@ -150,23 +150,9 @@ def fit(model: torch.nn.Module, loss_fn, train_set, val_batches, *, steps: int, 
         return state["result"]
     batches = _Epochs(train_set, tc.batch_size, len(train_set) > tc.batch_size, g)
     if state is not None:
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["opt"])
-        for grp in opt.param_groups:  # the saved groups carry the writer's fused/foreach flags
-            grp.update({k: opt.defaults[k] for k in ("fused", "foreach") if k in opt.defaults})
-        start, losses, val, metric = state["step"], state["losses"], state["val"], state.get("metric", [])
-        earlier, starts = float(state.get("seconds", 0.0)), list(state.get("starts", [0]))
-        if "seconds" not in state:
-            print(f"note: {resume.name} does not record how long steps 0-{start} took; the reported "
-                  f"training time covers steps {start}-{steps} only")
-        torch.set_rng_state(state["rng"])
-        batches.restore(state.get("data", {}))
-        print(f"resuming {name} from step {start} ({resume})")
+        start, losses, val, metric, earlier, starts = _restore(state, model, opt, batches, resume, name, steps)
     model.to(device).train()
-    # NOTE(bikc): inference uses an EMA of the weights for every model (DP's EMAModel, power 0.75); CT's target stays theta- = theta (mu = 0).
-    ema = EMA(model, tc.ema_power, tc.ema_max_decay) if tc.ema_power > 0 else None
-    if ema is not None and state is not None and "ema" in state:
-        ema.shadow.load_state_dict(state["ema"])
+    ema = _ema(model, tc, state)
     bar = progress_bar(range(start, steps), f"train {name}", progress, mininterval=1.0)
     t0 = time.perf_counter()
     for step in bar:
@@ -187,9 +173,7 @@ def fit(model: torch.nn.Module, loss_fn, train_set, val_batches, *, steps: int, 
             if val_metric is not None:
                 metric.append((done, float(val_metric(scored, val_batches))))
         if progress and step % 20 == 0:
-            rate = (step - start + 1) / max(1e-9, time.perf_counter() - t0)
-            bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}", **({"val": f"{val[-1][1]:.4f}"} if val else {}),
-                            it_s=f"{rate:.1f}")
+            _postfix(bar, losses, val, (step - start + 1) / max(1e-9, time.perf_counter() - t0))
         if resume is not None and done % tc.checkpoint_every == 0 and done < steps:
             with atomic_path(resume) as tmp:
                 torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": done, "steps": steps,
@@ -210,6 +194,38 @@ def fit(model: torch.nn.Module, loss_fn, train_set, val_batches, *, steps: int, 
             torch.save({"done": True, "model": model.state_dict(), "result": result, "steps": steps,
                         "rng": torch.get_rng_state(), "fingerprint": fingerprint}, tmp)
     return result
+
+
+def _restore(state: dict, model, opt, batches: _Epochs, resume: Path, name: str, steps: int):
+    """Load a resume state into the model, optimizer, global RNG and batch position; returns
+    (start step, losses, val, metric, earlier seconds, segment starts)."""
+    model.load_state_dict(state["model"])
+    opt.load_state_dict(state["opt"])
+    for grp in opt.param_groups:  # the saved groups carry the writer's fused/foreach flags
+        grp.update({k: opt.defaults[k] for k in ("fused", "foreach") if k in opt.defaults})
+    start = state["step"]
+    if "seconds" not in state:
+        print(f"note: {resume.name} does not record how long steps 0-{start} took; the reported "
+              f"training time covers steps {start}-{steps} only")
+    torch.set_rng_state(state["rng"])
+    batches.restore(state.get("data", {}))
+    print(f"resuming {name} from step {start} ({resume})")
+    return (start, state["losses"], state["val"], state.get("metric", []), float(state.get("seconds", 0.0)),
+            list(state.get("starts", [0])))
+
+
+def _ema(model, tc, state: dict | None) -> "EMA | None":
+    """The run's weight average (None with ema_power 0), restored from a resume state."""
+    # NOTE(bikc): inference uses an EMA of the weights for every model (DP's EMAModel, power 0.75); CT's target stays theta- = theta (mu = 0).
+    ema = EMA(model, tc.ema_power, tc.ema_max_decay) if tc.ema_power > 0 else None
+    if ema is not None and state is not None and "ema" in state:
+        ema.shadow.load_state_dict(state["ema"])
+    return ema
+
+
+def _postfix(bar, losses: list, val: list, rate: float) -> None:
+    bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}", **({"val": f"{val[-1][1]:.4f}"} if val else {}),
+                    it_s=f"{rate:.1f}")
 
 
 class EMA:

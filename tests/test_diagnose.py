@@ -87,7 +87,7 @@ def test_diagnose_takes_every_evaluation_setting_of_eval():
     """One option set: every policy setting eval accepts, diagnose accepts under the same name and default."""
     import argparse
 
-    from bikc_lite import diagnose, evaluate
+    from bikc_lite import diagnose, eval_cli
 
     def settings(add):
         p = argparse.ArgumentParser()
@@ -96,5 +96,5 @@ def test_diagnose_takes_every_evaluation_setting_of_eval():
                 if a.dest in ("epsilon", "epsilon_first", "action_smoothing", "keypose_joints", "no_ensemble",
                               "sampling_steps")}
 
-    ev, dg = settings(evaluate.add_arguments), settings(diagnose.add_arguments)
+    ev, dg = settings(eval_cli.add_arguments), settings(diagnose.add_arguments)
     assert len(ev) == 6 and dg == ev

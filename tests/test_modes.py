@@ -141,7 +141,8 @@ def test_demos_command_rejects_order_on_transfer(tmp_path, capsys):
 
 
 def test_eval_report_has_modes(both_demos):
-    from bikc_lite.evaluate import evaluate_policy, summary_lines
+    from bikc_lite.eval_cli import summary_lines
+    from bikc_lite.evaluate import evaluate_policy
 
     eps = [read_episode(p, images=False) for p in both_demos[:2]]
     reports = [evaluate_policy(ReplayPolicy(ep.action), "insertion", 1, seed=ep.seed, steps=len(ep.action),

@@ -110,6 +110,22 @@ def test_sentences_follow_the_numbers():
     # a tie at the top is called a tie
     tie = {"transfer_cube": {k: _report("transfer_cube", [4, 0]) for k in ("dp", "cp", "bikc")}}
     assert "a tie" in report.comparison_sentences(tie)[1]
+    # separation by a two-proportion test: 0 of 100 against the others' paper-like rates
+    assert "separates it from BiKC (p = " in text and "two-proportion test here: z = " in text
+
+
+def test_two_proportion_test_against_the_chi_square_test():
+    """The pooled z-test's two-sided p is the uncorrected chi-square test's of the 2x2 table (z^2 = chi^2)."""
+    from scipy.stats import chi2_contingency
+
+    for k1, n1, k2, n2 in ((35, 50, 22, 50), (44, 100, 41, 100), (3, 20, 15, 40), (0, 30, 5, 30)):
+        z, p = report.two_proportion_test(k1, n1, k2, n2)
+        chi2, p_ref, _, _ = chi2_contingency([[k1, n1 - k1], [k2, n2 - k2]], correction=False)
+        assert z * z == pytest.approx(chi2, rel=1e-9) and p == pytest.approx(p_ref, rel=1e-9)
+        assert (z > 0) == (k1 / n1 > k2 / n2)
+    assert report.two_proportion_test(5, 5, 7, 7) == (0.0, 1.0)
+    with pytest.raises(ValueError, match="0 <= successes <= n"):
+        report.two_proportion_test(6, 5, 1, 5)
 
 
 def test_latency_ratio_missing():
