@@ -22,7 +22,7 @@ COMMANDS = {
     "train": ("bikc_lite.train", "train BiKC (keypose predictor + trajectory generator), CP or DP"),
     "eval": ("bikc_lite.eval_cli", "closed-loop evaluation of a trained policy in simulation"),
     "diagnose": ("bikc_lite.diagnose", "classify where closed-loop episodes fail (any seeds, demo seeds included)"),
-    "pretrained": ("bikc_lite.pretrained", "the policies shipped in data/pretrained: list, verify, reproduce, add"),
+    "pretrained": ("bikc_lite.pretrained_cli", "the policies shipped in data/pretrained: list, verify, reproduce, add"),
     "notebooks": ("bikc_lite.run_notebooks", "execute every notebook in order (the main job)"),
 }
 

@@ -185,10 +185,9 @@ def fit(model: torch.nn.Module, loss_fn, train_set, val_batches, *, steps: int, 
     if ema is not None:  # inference uses the averaged weights
         model.load_state_dict(ema.shadow.state_dict())
     model.eval()
-    ran = steps - start
     result = {"losses": losses, "val": val, "val_metric": metric, "seconds": earlier + seconds,
-              "segment_seconds": seconds, "steps_per_second": ran / seconds if seconds > 0 else float("nan"),
-              "segments": starts + [start]}
+              "segment_seconds": seconds, "segments": starts + [start],
+              "steps_per_second": (steps - start) / seconds if seconds > 0 else float("nan")}
     if resume is not None:
         with atomic_path(resume) as tmp:
             torch.save({"done": True, "model": model.state_dict(), "result": result, "steps": steps,

@@ -49,15 +49,22 @@ def test_reference_is_the_lesson_trained_longer():
 
 
 def test_every_config_field_has_a_docstring():
-    tree = ast.parse(inspect.getsource(config))
-    for node in tree.body:
-        if isinstance(node, ast.ClassDef):
-            body = node.body
-            for i, stmt in enumerate(body):
-                if isinstance(stmt, ast.AnnAssign):
-                    nxt = body[i + 1] if i + 1 < len(body) else None
-                    assert isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant), \
-                        f"{node.name}.{stmt.target.id} has no docstring"
+    from bikc_lite import config_sections
+
+    checked = set()
+    for module in (config, config_sections):
+        for node in ast.parse(inspect.getsource(module)).body:
+            if isinstance(node, ast.ClassDef):
+                body = node.body
+                for i, stmt in enumerate(body):
+                    if isinstance(stmt, ast.AnnAssign):
+                        nxt = body[i + 1] if i + 1 < len(body) else None
+                        assert isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant), \
+                            f"{node.name}.{stmt.target.id} has no docstring"
+                        checked.add(node.name)
+    # every section of a preset was among the classes read
+    assert {type(getattr(config.get_preset("smoke"), f.name)).__name__
+            for f in dataclasses.fields(config.Preset) if f.name != "name"} <= checked
     assert all(dataclasses.is_dataclass(c) for c in (config.Preset, config.ToyConfig))
 
 

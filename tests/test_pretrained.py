@@ -7,7 +7,7 @@ import shlex
 import pytest
 import torch
 
-from bikc_lite import pretrained
+from bikc_lite import pretrained, pretrained_cli
 from bikc_lite.__main__ import main as cli
 from bikc_lite.config import get_preset
 from bikc_lite.policies import load_policy
@@ -113,7 +113,7 @@ def test_add_then_verify_and_each_kind_of_damage_is_found(smoke_run, tmp_path):
     for a, b in zip(ship.generator.parameters(), orig.generator.parameters()):
         assert torch.equal(a, b.detach().to(torch.float16).float())
     # the command line reads the same manifest
-    assert "transfer_cube" in "\n".join(pretrained.table_rows(root))
+    assert "transfer_cube" in "\n".join(pretrained_cli.table_rows(root))
     # a changed byte, a changed result, an unlisted policy: each is named
     pt = root / "transfer_cube" / "cp" / "policy.pt"
     data = bytearray(pt.read_bytes())
@@ -283,8 +283,8 @@ def test_docs_shipped_table_is_the_manifest():
     from pathlib import Path
 
     text = (Path(__file__).resolve().parents[1] / "docs" / "shipped.md").read_text()
-    begin, end = text.index(pretrained.GENERATED_BEGIN), text.index(pretrained.GENERATED_END)
-    block = text[begin + len(pretrained.GENERATED_BEGIN):end].strip()
-    assert block == pretrained.markdown_table(), (
+    begin, end = text.index(pretrained_cli.GENERATED_BEGIN), text.index(pretrained_cli.GENERATED_END)
+    block = text[begin + len(pretrained_cli.GENERATED_BEGIN):end].strip()
+    assert block == pretrained_cli.markdown_table(), (
         "docs/shipped.md is out of date: paste the output of `python -m bikc_lite pretrained list --markdown` "
         "between its generated markers")
