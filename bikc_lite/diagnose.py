@@ -66,9 +66,12 @@ def offline_report(policy, demos, *, batches: int | None = None) -> dict:
     from .metrics import generator_report
     from .runs import heldout_sets
 
-    if policy.kind == "act":
-        raise ValueError("--offline measures the 16-step chunk generators (bikc, cp, dp); ACT predicts "
-                         f"{policy.preset.act.chunk_size}-step chunks from other windows")
+    from .policies.registry import KINDS
+
+    if not KINDS[policy.kind].samples_chunks:
+        sampled = ", ".join(k for k, v in KINDS.items() if v.samples_chunks)
+        raise ValueError(f"--offline measures the sampled chunk generators ({sampled}); {KINDS[policy.kind].title} "
+                         f"predicts its chunks otherwise, from other windows")
     pre = policy.preset
     held = heldout_sets(policy.task, demos, policy.generator.spec.keys, policy.normalizer, pre, policy.seed)
     val = fixed_batches(held["traj"], batches or pre.train.val_batches, pre.train.batch_size, policy.seed)

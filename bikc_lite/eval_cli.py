@@ -79,8 +79,10 @@ def apply_settings(policy, **settings) -> None:
     check_settings(**settings)
     get = settings.get
     if get("sampling_steps") is not None:
-        if policy.kind == "act":
-            raise ValueError("--sampling-steps does not apply to ACT (one decoder pass per chunk)")
+        from .policies.registry import KINDS
+
+        if not KINDS[policy.kind].samples_chunks:
+            raise ValueError(f"--sampling-steps does not apply to {KINDS[policy.kind].title} (one decoder pass per chunk)")
         policy.sampling_steps = get("sampling_steps")
     if get("action_smoothing") is not None:
         policy.action_smoothing = get("action_smoothing")

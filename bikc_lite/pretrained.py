@@ -190,14 +190,14 @@ def entry_problems(e: dict, root: Path | None = None) -> list[str]:
     project's (so its folder could lie outside ``root``), or a demos command that is not the project's
     own ``demos`` invocation."""
     from .aloha import task_names
-    from .policies import POLICY_KINDS
+    from .policies.registry import policy_kinds
 
     root = Path(root or ROOT)
     what = f"manifest entry {e.get('task')!r}/{e.get('policy')!r}"
     out = []
-    if e.get("task") not in task_names() or e.get("policy") not in POLICY_KINDS or e.get("order") not in (None, "A", "B", "both"):
+    if e.get("task") not in task_names() or e.get("policy") not in policy_kinds() or e.get("order") not in (None, "A", "B", "both"):
         return [f"{what}: task, policy or order is not one of the project's ({', '.join(task_names())}; "
-                f"{', '.join(POLICY_KINDS)}; order A, B or both); not followed"]
+                f"{', '.join(policy_kinds())}; order A, B or both); not followed"]
     folder = policy_dir(e["task"], e["policy"], root, e.get("order")).resolve()
     if root.resolve() not in folder.parents:
         out.append(f"{what}: its folder {folder} lies outside {root}; not followed")
@@ -323,9 +323,10 @@ def _demos_entry(task: str, demos: Path, n: int, seed: int, order: str | None) -
 
 def _kind_rank(kind: str) -> int:
     """Manifest order of the policy kinds: the registry's (bikc, cp, dp, then the rest)."""
-    from .policies.registry import POLICY_KINDS
+    from .policies.registry import policy_kinds
 
-    return POLICY_KINDS.index(kind) if kind in POLICY_KINDS else len(POLICY_KINDS)
+    kinds = policy_kinds()
+    return kinds.index(kind) if kind in kinds else len(kinds)
 
 
 def _stage(run: Path, folder: Path, storage: str, meta: dict, base) -> dict:

@@ -78,7 +78,7 @@ def add_arguments(p) -> None:
 
 
 def main(args) -> int:
-    from .policies import POLICY_KINDS
+    from .policies.registry import policy_kinds
 
     if args.action == "list":
         print(markdown_table() if getattr(args, "markdown", False) else "\n".join(table_rows()))
@@ -91,7 +91,7 @@ def main(args) -> int:
         print(f"{n} shipped policies, {len(problems)} problems")
         return 1 if problems else 0
     if args.action == "reproduce":
-        check_choice("policy", args.policy, POLICY_KINDS)
+        check_choice("policy", args.policy, policy_kinds())
         task_spec(args.task)
         return P.reproduce(args.task, args.policy, Path(args.out), demos=args.demos, order=args.order)
     e = P.add(Path(args.run), machine=args.machine, commit=args.commit, note=args.note, half=args.half,

@@ -25,7 +25,8 @@ from .cli import override
 from .config import TRAINING_SECTIONS, Preset, get_preset, preset_name
 from .datasets import fixed_batches
 from .metrics import action_error, generator_report, keypose_error
-from .policies import KINDS, OBS_MODES, POLICY_KINDS, Policy, build_policy, obs_spec
+from .policies import KINDS, OBS_MODES, Policy, build_policy, obs_spec
+from .policies.registry import policy_kinds
 from .utils import adamw, atomic_path, check_writable, cosine_lr, file_digests, git_commit, seed_everything, versions, write_json
 from .utils import progress as progress_bar
 
@@ -286,7 +287,7 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
     from .policies import default_device
 
     preset = preset or get_preset()
-    check_choice("policy", kind, POLICY_KINDS)
+    check_choice("policy", kind, policy_kinds())
     spec = obs_spec(task, obs_mode, preset.policy)  # checks the task and the observation mode
     # the checkpoint's stored preset names the steps actually run, so a --steps run is never
     # mistaken for one trained with the preset's own budget (runs.load_or_train compares presets)
@@ -384,7 +385,7 @@ def _summary(r: dict) -> dict:
 
 def add_arguments(p) -> None:
     p.add_argument("--task", required=True, help=" | ".join(task_names()))
-    p.add_argument("--policy", required=True, help=" | ".join(POLICY_KINDS))
+    p.add_argument("--policy", required=True, help=" | ".join(policy_kinds()))
     p.add_argument("--demos", required=True, help="folder of episode_<i>.hdf5 files")
     p.add_argument("--out", required=True, help="checkpoint folder to write")
     p.add_argument("--preset", default=None, help="smoke | lesson | reference | paper (default: $BIKC_LITE_PRESET or lesson)")

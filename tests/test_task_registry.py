@@ -1,6 +1,6 @@
-"""A task is one module and one registry entry: a toy task defined and registered inside this test
-(a spec, a staged reward, a schedule) runs through demos, keyposes, train and eval without any
-other module knowing its name."""
+"""A task is one module and one registry entry, and so is a policy kind: a toy task (a spec, a staged
+reward, a schedule) and a toy kind (its network builder), defined and registered inside this test,
+run through demos, keyposes, train and eval without any other module knowing their names."""
 
 from __future__ import annotations
 
@@ -88,3 +88,32 @@ def test_registry_refuses_a_taken_name_and_a_malformed_spec(toy_task):
                                stage_names=("a", "b"), stage_rewards=(4,), reward_labels=("",) * 5, keypose_names=()))
     with pytest.raises(ValueError, match="unknown task 'no_such_task'"):
         make_task("no_such_task")
+
+
+def test_a_toy_policy_kind_registered_in_a_test_trains_and_evaluates(tmp_path):
+    """DP sampled with 2 DDIM calls per chunk, as a kind of its own: one builder and one registry entry."""
+    from bikc_lite.config import get_preset
+    from bikc_lite.eval_cli import apply_settings
+    from bikc_lite.policies import PolicyKind, policy_kinds, register_kind
+    from bikc_lite.policies.generator import build_generator
+    from bikc_lite.policies.objectives import DiffusionObjective
+    from bikc_lite.policies.registry import unregister_kind
+
+    def build(spec, preset):
+        return build_generator(spec, preset.policy, DiffusionObjective(preset.diffusion, 2), with_keypose=False), None
+
+    register_kind(PolicyKind("dp_two", "DP-2", build, paper_latency_ms=None))
+    try:
+        assert "dp_two" in policy_kinds()
+        generate_demos("transfer_cube", 2, 0, tmp_path / "demos", progress=False)
+        policy, report = train_policy("transfer_cube", "dp_two", tmp_path / "demos", tmp_path / "run",
+                                      preset=get_preset("smoke"), progress=False)
+        assert policy.kind == "dp_two" and policy.predictor is None
+        apply_settings(policy, sampling_steps=3)  # a sampled kind takes the number of calls per chunk
+        ev, rollouts = evaluate_policy(policy, "transfer_cube", 1, seed=1000, steps=40, progress=False)
+        assert policy.generator.calls > 0 and len(rollouts[0].rewards) == 40
+        with pytest.raises(ValueError, match="already registered"):
+            register_kind(PolicyKind("dp_two", "DP-2", build))
+    finally:
+        unregister_kind("dp_two")
+    assert "dp_two" not in policy_kinds()

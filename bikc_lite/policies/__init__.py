@@ -16,10 +16,10 @@ from .policy import (CHECKPOINT_FORMAT, KEYPOSE_JOINTS, KeyposeEvent, Policy, ch
                      default_device, load_policy,
                      read_checkpoint_meta, smooth_chunk)
 from .predictor import DecoderLayer, KeyposePredictor
-from .registry import KINDS, POLICY_KINDS, PolicyKind, build_networks, build_policy
+from .registry import KINDS, POLICY_KINDS, PolicyKind, build_networks, build_policy, policy_kinds, register_kind
 
 __all__ = [
-    "CHECKPOINT_FORMAT", "KINDS", "OBS_MODES", "POLICY_KINDS", "ConsistencyObjective", "DecoderLayer",
+    "CHECKPOINT_FORMAT", "KINDS", "policy_kinds", "register_kind", "OBS_MODES", "POLICY_KINDS", "ConsistencyObjective", "DecoderLayer",
     "DiffusionObjective", "KeyposeEvent", "KeyposePredictor", "ObsSpec", "ObservationEncoder", "Policy",
     "PolicyKind", "TrajectoryGenerator", "build_generator", "build_networks", "build_policy", "check_choice",
     "check_keypose_joints", "check_smoothing", "default_device", "KEYPOSE_JOINTS",

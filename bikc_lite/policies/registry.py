@@ -44,6 +44,9 @@ class PolicyKind:
     """``train`` fields this kind sets itself (ACT: its own learning rate and batch size)."""
     paper_latency_ms: float | None = None
     """Inference latency per call in the paper's Table 2 (GPU), for the real-time runs at its latencies."""
+    samples_chunks: bool = True
+    """Whether its chunks are samples of a generator objective (the number of network calls per chunk can
+    be chosen, and ``diagnose --offline`` measures them); ACT decodes one chunk deterministically."""
 
 
 def _bikc(spec: ObsSpec, preset: Preset):
@@ -71,18 +74,44 @@ KINDS: dict[str, PolicyKind] = {
     "cp": PolicyKind("cp", "CP", _cp, paper_latency_ms=23.0),
     "dp": PolicyKind("dp", "DP", _dp, paper_latency_ms=114.0),
     "act": PolicyKind("act", "ACT", _act, horizon=lambda p: p.act.chunk_size, pad="episode",
-                      train_overrides=lambda p: {"lr": p.act.lr, "batch_size": p.act.batch_size}, paper_latency_ms=26.0),
+                      train_overrides=lambda p: {"lr": p.act.lr, "batch_size": p.act.batch_size}, paper_latency_ms=26.0,
+                      samples_chunks=False),
 }
 """The policy kinds, by name."""
 POLICY_KINDS = tuple(KINDS)
-"""Valid policy names."""
+"""Valid policy names (:func:`policy_kinds` is always current)."""
+
+
+def register_kind(kind: PolicyKind, *, replace: bool = False) -> PolicyKind:
+    """Add a policy kind under ``kind.name``: its module builds the networks, and every command
+    (train, eval, diagnose, pretrained) reads what else it needs from the entry."""
+    global POLICY_KINDS
+    if not kind.name.isidentifier() or kind.name != kind.name.lower():
+        raise ValueError(f"a policy kind's name must be a lower-case identifier, got {kind.name!r}")
+    if kind.name in KINDS and not replace:
+        raise ValueError(f"policy kind {kind.name!r} is already registered")
+    KINDS[kind.name] = kind
+    POLICY_KINDS = tuple(KINDS)
+    return kind
+
+
+def unregister_kind(name: str) -> None:
+    """Remove a registered kind (for tests that register a toy kind)."""
+    global POLICY_KINDS
+    KINDS.pop(name, None)
+    POLICY_KINDS = tuple(KINDS)
+
+
+def policy_kinds() -> tuple[str, ...]:
+    """The registered policy kind names, in order."""
+    return tuple(KINDS)
 
 
 def build_networks(kind: str, task: str, obs_mode: str, preset: Preset | None = None):
     """Freshly initialized networks ``(generator, predictor or None)`` of ``kind`` for ``task`` and ``obs_mode``
     (from the current torch seed); names are validated as in :func:`build_policy`."""
     preset = preset or get_preset()
-    entry = KINDS[check_choice("policy", kind, POLICY_KINDS)]
+    entry = KINDS[check_choice("policy", kind, policy_kinds())]
     return entry.build(obs_spec(task, obs_mode, preset.policy), preset)
 
 
@@ -93,7 +122,7 @@ def build_policy(kind: str, task: str, obs_mode: str, normalizer, preset: Preset
     Raises a ValueError naming the valid kinds, tasks or observation modes.
     """
     preset = preset or get_preset()
-    check_choice("policy", kind, POLICY_KINDS)
+    check_choice("policy", kind, policy_kinds())
     obs_spec(task, obs_mode, preset.policy)  # validates before seeding
     torch.manual_seed(seed)
     generator, predictor = build_networks(kind, task, obs_mode, preset)
