@@ -17,28 +17,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import shutil
-import subprocess
 import sys
-import tempfile
-import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _run(cmd: list[str], cwd: Path, threads: int) -> float:
-    """Run ``python -m bikc_lite ...`` in ``cwd`` (whose bikc_lite it imports); return the wall seconds."""
-    env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads),
-               MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), PYTHONPATH=str(cwd))
-    t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "bikc_lite", *cmd], cwd=cwd, env=env,
-                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    seconds = time.perf_counter() - t0
-    if proc.returncode:
-        raise SystemExit(f"failed in {cwd}: python -m bikc_lite {' '.join(cmd)}\n{proc.stdout[-3000:]}")
-    return seconds
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _baseline import ROOT, baseline_worktree, run as _run  # noqa: E402
 
 
 def _successes(path: Path) -> int:
@@ -61,11 +44,7 @@ def main(argv=None) -> int:
     if args.episodes < 1 or args.threads < 1 or args.train_steps < 0:
         p.error("--episodes and --threads must be >= 1, --train-steps >= 0")
     batch = args.batch or args.episodes
-    work = Path(tempfile.mkdtemp(prefix="bikc_bench_"))
-    base = work / "baseline"
-    try:
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(base), args.baseline],
-                       check=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    with baseline_worktree(args.baseline) as (base, work):
         rows = []
         for kind in args.kinds:
             ckpt = ROOT / "data" / "pretrained" / "insertion" / kind
@@ -91,10 +70,6 @@ def main(argv=None) -> int:
                           "--no-progress"], cwd, args.threads)
                     rates.append(json.loads((out / "train.json").read_text())["generator"]["steps_per_second"])
                 rows.append((f"train {kind} (steps/s, {args.train_steps} steps)", rates[0], rates[1], ""))
-    finally:
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(base)],
-                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        shutil.rmtree(work, ignore_errors=True)
     print(f"baseline {args.baseline} vs this checkout, {args.threads} thread(s), seeds {args.seed}-"
           f"{args.seed + args.episodes - 1}, batch {batch}")
     print(f"{'what':40s} {'baseline':>10s} {'this':>10s} {'ratio':>7s}  successes (baseline / this)")
