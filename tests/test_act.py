@@ -86,6 +86,7 @@ def test_kl_matches_torch_closed_form():
     assert torch.allclose(kl_to_standard_normal(torch.zeros(2, 3), torch.zeros(2, 3)), torch.zeros(2))
 
 
+@pytest.mark.slow
 def test_act_fits_a_small_deterministic_task_in_seconds():
     # chunk i = qpos * (i + 1) / k: a function of the joints alone; the decoder must learn it through z = 0
     torch.manual_seed(0)

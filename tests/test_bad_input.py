@@ -227,6 +227,7 @@ def _same(a: dict, b: dict) -> bool:
                for k in a[part])
 
 
+@pytest.mark.slow
 def test_train_resumes_only_its_own_run(pristine, tmp_path, capsys, monkeypatch):
     """T43-T47: a resume file of another run (other seed, --set, demos, policy; even with --overwrite)
     was picked up silently. Now it is named, discarded, and the result equals a clean run."""

@@ -199,6 +199,7 @@ def test_sampling_steps_sets_the_network_calls_per_chunk(smoke_checkpoint, tmp_p
     assert "--sampling-steps must be a whole number" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_parallel_workers_give_the_rollouts_of_one_process(smoke_checkpoint):
     from bikc_lite.policies import load_policy
 

@@ -115,6 +115,7 @@ def test_two_jobs_run_two_notebooks_at_once(tmp_path, monkeypatch):
     assert [(marks / f"{n}.threads").read_text() for n in ("01", "02")] == [want, want]
 
 
+@pytest.mark.slow
 def test_a_failure_with_two_jobs_stops_the_queue(tmp_path, monkeypatch):
     """The first notebook fails at once; the one already running finishes; the third never starts."""
     from bikc_lite import run_notebooks as R
@@ -154,6 +155,7 @@ def test_runs_with_image_observations(name, tmp_path, monkeypatch):
     assert any(d.name.endswith("_top_120x160") for d in (tmp_path / "data" / "demos").iterdir())
 
 
+@pytest.mark.slow
 def test_ctrl_c_with_two_jobs_ends_the_workers_and_their_kernels(tmp_path):
     """Reliability review (bde19e7), medium: Ctrl-C in `notebooks` with two jobs hung and left orphan
     workers. Now the workers are ended at once (their kernels follow them) and the run exits 130."""

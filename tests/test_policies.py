@@ -134,6 +134,7 @@ def _tiny_traj_batch():
     return obs, target, {"obs": {k: rep(v) for k, v in obs.items()}, "action": rep(target)}
 
 
+@pytest.mark.slow
 def test_ct_generator_learns_a_tiny_batch():
     # One-step samples of a CT generator trained on 2 fixed chunks land near their chunk.
     torch.manual_seed(0)
@@ -145,6 +146,7 @@ def test_ct_generator_learns_a_tiny_batch():
     assert after < 0.2 < before, (before, after)
 
 
+@pytest.mark.slow
 def test_dp_generator_overfits_a_tiny_batch():
     # The epsilon-prediction loss on a fixed set of chunks falls far below its start (~1).
     torch.manual_seed(0)

@@ -165,6 +165,7 @@ def test_verify_command_fails_on_a_damaged_manifest(tmp_path, monkeypatch, capsy
     assert "not valid JSON" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_reproduce_retrains_the_shipped_policy_from_its_manifest(smoke_run, tmp_path, monkeypatch, capsys):
     root = tmp_path / "pretrained"
     e = pretrained.add(smoke_run / "run", machine="test", root=root, episodes=1, second_seed=None)

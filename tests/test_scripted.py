@@ -104,6 +104,7 @@ def test_noise_is_seeded_and_changes_the_plan():
         scripted.Demonstrator("transfer_cube", noise=-1)
 
 
+@pytest.mark.slow
 def test_cli_writes_episodes_and_summary(tmp_path, capsys):
     out = tmp_path / "tc"
     rc = cli(["demos", "--task", "transfer_cube", "--episodes", "2", "--seed", "5", "--out", str(out),

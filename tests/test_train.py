@@ -21,6 +21,7 @@ def image_demos(tmp_path_factory):
     return paths[0].parent
 
 
+@pytest.mark.slow
 def test_image_policy_trains_saves_and_acts(image_demos, tmp_path, capsys):
     out = tmp_path / "ck"
     rc = cli(["train", "--task", "transfer_cube", "--policy", "bikc", "--obs", "image", "--demos", str(image_demos),
