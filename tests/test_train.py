@@ -183,3 +183,29 @@ def test_adamw_first_step_matches_the_closed_form():
     major, minor = (int(x) for x in torch.__version__.split(".")[:2])
     if (major, minor) >= (2, 4):
         assert opt.defaults["fused"] is True
+
+
+@pytest.mark.parametrize("n,batch", [(37, 8), (64, 8), (5, 8)])
+def test_epochs_give_the_shuffling_dataloaders_batches(n, batch):
+    """fit's batch order is a shuffling DataLoader's with the same generator, epoch after epoch
+    (drop_last as fit sets it), and leaves the generator in the same state."""
+    from torch.utils.data import DataLoader
+
+    from bikc_lite.train import _Epochs
+
+    class Numbers:
+        def __len__(self):
+            return n
+
+        def __getitem__(self, i):
+            return torch.tensor(i)
+
+        def batch(self, idx):
+            return torch.as_tensor(idx)
+
+    g_ref, g = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+    loader = DataLoader(Numbers(), batch_size=batch, shuffle=True, drop_last=n > batch, generator=g_ref)
+    want = [b.tolist() for _ in range(4) for b in loader]
+    epochs = _Epochs(Numbers(), batch, n > batch, g)
+    assert [next(epochs).tolist() for _ in want] == want
+    assert torch.equal(g.get_state(), g_ref.get_state())
