@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from bikc_lite.__main__ import main as cli
 from bikc_lite.config import get_preset
