@@ -122,8 +122,11 @@ def test_a_failure_with_two_jobs_stops_the_queue(tmp_path, monkeypatch):
 
     nbs = tmp_path / "notebooks"
     nbs.mkdir()
-    _tiny(nbs, "01_bad.ipynb", "raise ValueError('broken on purpose')")
-    _tiny(nbs, "02_slow.ipynb", "import time\ntime.sleep(3)")
+    failed = tmp_path / "bad_failed"
+    # the slow one outlasts the failure by construction (not by a guess at kernel start-up times on
+    # a loaded machine): it waits until the bad one has raised, then long enough for the parent to see it
+    _tiny(nbs, "01_bad.ipynb", f"open({str(failed)!r}, 'w').close()\nraise ValueError('broken on purpose')")
+    _tiny(nbs, "02_slow.ipynb", _wait_for(failed), "import time\ntime.sleep(8)")
     _tiny(nbs, "03_late.ipynb", f"open({str(tmp_path / 'late_ran')!r}, 'w').close()")
     monkeypatch.setattr(R, "REPO", tmp_path)
     with pytest.raises(NotebookFailed, match=r"(?s)01_bad.ipynb: cell 0 failed.*broken on purpose"):
