@@ -66,11 +66,17 @@ def set_field(config, name: str, text: str, where: str, label: str | None = None
     Unknown fields and unreadable values raise a ValueError (prefixed by ``where``) naming what is
     valid; ``label`` names the config in it (default: its class name).
     """
+    return dataclasses.replace(config, **{name: parse_field(config, name, text, where, label)})
+
+
+def parse_field(config, name: str, text: str, where: str, label: str | None = None):
+    """The value of ``text`` for field ``name`` of the dataclass ``config``, by the field's declared type;
+    errors as :func:`set_field`'s."""
     fields = {f.name: f for f in dataclasses.fields(config)}
     if name not in fields:
         raise ValueError(f"{where}: {label or type(config).__name__} has no field {name!r}; valid: {', '.join(fields)}")
     annotation = fields[name].type if isinstance(fields[name].type, str) else fields[name].type.__name__
-    return dataclasses.replace(config, **{name: parse_value(text, annotation, where)})
+    return parse_value(text, annotation, where)
 
 
 def split_assignment(item: str, dotted: bool) -> tuple[str, str, str]:
@@ -105,10 +111,15 @@ def override(preset: Preset, assignments, sections=SECTIONS) -> Preset:
     the checkpoint stores the changed values, so such a run is never taken for one of the
     preset's own (:func:`bikc_lite.runs.load_or_train` compares whole presets).
     """
+    changes: dict[str, dict] = {}
     for item in assignments or ():
         section, name, text = split_assignment(item, dotted=True)
         if section not in sections:
             raise ValueError(f"--set {item!r}: unknown section {section!r} here; valid: {', '.join(sections)}")
-        sub = set_field(getattr(preset, section), name, text, f"--set {item!r}", section)
-        preset = preset.replace(**{section: sub})
+        changes.setdefault(section, {})[name] = parse_field(getattr(preset, section), name, text, f"--set {item!r}",
+                                                            section)
+    # one replace per section, so that fields checked together (consistency.training=cd with its
+    # consistency.teacher) can be set in any order; a later assignment of the same field wins
+    for section, values in changes.items():
+        preset = preset.replace(**{section: dataclasses.replace(getattr(preset, section), **values)})
     return preset

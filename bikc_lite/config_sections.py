@@ -7,8 +7,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 
-CONSISTENCY_TRAININGS = ("ct", "ect")
-"""Valid values of ``consistency.training``: the paper's discrete CT, or continuous ECT."""
+CONSISTENCY_TRAININGS = ("ct", "ect", "cd")
+"""Valid values of ``consistency.training``: the paper's discrete CT, continuous ECT, or distillation
+from a diffusion teacher (CD)."""
 
 
 def _require(section: str, checks) -> None:
@@ -66,6 +67,10 @@ class ConsistencyConfig:
     the rest is split equally into the stages 1 .. ect_stages - 1. None: all stages are equal."""
     ect_top_fraction: float = 0.0
     """'ect' only: the fraction of each batch trained at exactly t = sigma_max, the level one-step sampling starts from."""
+    teacher: str | None = None
+    """'cd' only: the checkpoint folder of a trained diffusion policy of the same task, observations and
+    demos (``dp`` for a CP student, ``kdp``, the keypose-conditioned one, for a BiKC student) whose DDIM
+    steps between its own noise levels give the consistency targets."""
 
     def __post_init__(self):
         _require("consistency", [
@@ -80,7 +85,9 @@ class ConsistencyConfig:
             ("lognormal_std", self.lognormal_std, self.lognormal_std > 0, "> 0"),
             ("two_step_sigma", self.two_step_sigma, self.sigma_min < self.two_step_sigma < self.sigma_max,
              f"between sigma_min and sigma_max ({self.sigma_min}, {self.sigma_max})"),
-            ("training", self.training, self.training in CONSISTENCY_TRAININGS, "'ct' or 'ect'"),
+            ("training", self.training, self.training in CONSISTENCY_TRAININGS, "'ct', 'ect' or 'cd'"),
+            ("teacher", self.teacher, (self.teacher is not None) == (self.training == "cd"),
+             "a diffusion policy's checkpoint folder with training='cd' (and only then)"),
             ("ect_stages", self.ect_stages, self.ect_stages >= 1, ">= 1"),
             ("ect_std", self.ect_std, self.ect_std > 0, "> 0"),
             ("ect_warmup_fraction", self.ect_warmup_fraction,

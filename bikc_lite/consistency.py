@@ -292,6 +292,42 @@ def ect_loss(net: Network, x: torch.Tensor, cond, k: int, total_steps: int,
     return per.mean(), {"stage": stage, "mean_gap_ratio": float((r / t).mean())}
 
 
+def cd_levels(teacher_sigmas: torch.Tensor, cfg: ConsistencyConfig = ConsistencyConfig()) -> torch.Tensor:
+    """The ascending grid of consistency distillation: sigma_min, the teacher's own levels strictly
+    between sigma_min and sigma_max, and sigma_max (where one-step sampling starts), float64."""
+    inner = [float(s) for s in teacher_sigmas if cfg.sigma_min < float(s) < cfg.sigma_max]
+    return torch.tensor([cfg.sigma_min] + inner + [cfg.sigma_max], dtype=torch.float64)
+
+
+def cd_loss(net: Network, x: torch.Tensor, cond, levels: torch.Tensor, teacher: Callable,
+            cfg: ConsistencyConfig = ConsistencyConfig(), *,
+            rng: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
+    """Consistency distillation (Song et al. 2023, Algorithm 2) from a teacher denoiser, batch mean and info.
+
+    A pair sigma_n < sigma_{n+1} of ``levels`` (:func:`cd_levels`; n drawn as in
+    :func:`index_probabilities`) and one z per sample: the student sees x_hi = x + sigma_{n+1} z;
+    the teacher's deterministic step (DDIM, the Euler step of the probability-flow ODE)
+    x_lo = D + (sigma_n / sigma_{n+1})(x_hi - D), D = ``teacher(x_hi, sigma_{n+1})``, gives the point the
+    target network theta^- = stopgrad(theta) sees. Loss lambda d(f_theta(x_hi, sigma_{n+1}),
+    f_theta-(x_lo, sigma_n)) with lambda = 1 / (sigma_{n+1} - sigma_n) and d the pseudo-Huber distance,
+    as :func:`ct_pair_loss`: only the target point differs from consistency training's x + sigma_n z.
+    """
+    probs = index_probabilities(levels, cfg)
+    idx = torch.multinomial(probs, x.shape[0], replacement=True, generator=rng)
+    z = torch.randn(x.shape, generator=rng, dtype=x.dtype).to(x.device)
+    sig_lo = levels[idx].to(x.dtype).to(x.device)
+    sig_hi = levels[idx + 1].to(x.dtype).to(x.device)
+    x_hi = x + _bcast(sig_hi, x) * z
+    student = denoise(net, x_hi, sig_hi, cond, cfg)
+    with torch.no_grad():
+        d = teacher(x_hi, levels[idx + 1])
+        x_lo = d + _bcast(sig_lo / sig_hi, x) * (x_hi - d)
+        target = denoise(net, x_lo, sig_lo, cond, cfg)
+    weight = 1.0 / (sig_hi - sig_lo)
+    per = weight * pseudo_huber(student, target, huber_c(x[0].numel(), cfg.huber_c_scale))
+    return per.mean(), {"n_points": len(levels)}
+
+
 @torch.no_grad()
 def sample_onestep(net: Network, shape: tuple, cond=None,
                    cfg: ConsistencyConfig = ConsistencyConfig(), *,
@@ -353,8 +389,11 @@ def sampling_sigmas(k: int, cfg: ConsistencyConfig = ConsistencyConfig()) -> lis
 
 def training_levels(cfg: ConsistencyConfig = ConsistencyConfig()) -> torch.Tensor | None:
     """The noise levels the network is trained at by the end of a 'ct' run (the final curriculum
-    grid, N = s1 + 1 Karras points), or None for 'ect', which trains on continuous sigma."""
+    grid, N = s1 + 1 Karras points), or None for 'ect', which trains on continuous sigma, and for 'cd',
+    whose grid is the teacher's (about a hundred levels, :func:`cd_levels`)."""
     if cfg.training == "ect":
+        return None
+    if cfg.training == "cd":  # the teacher's levels, known where the objective holds the teacher
         return None
     return karras_sigmas(cfg.s1 + 1, cfg.sigma_min, cfg.sigma_max, cfg.rho)
 

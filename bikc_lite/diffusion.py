@@ -80,6 +80,38 @@ class DDPM:
         pred = net(self.add_noise(x0, noise, t), t.to(x0.dtype), cond)
         return F.mse_loss(pred, noise)
 
+    # -- the same model as a denoiser of x + sigma z (a consistency-distillation teacher) --------
+    def sigmas(self) -> torch.Tensor:
+        """The noise level of each timestep in the variance-exploding form, sigma_t = sqrt((1 - ab_t) / ab_t),
+        ascending, float64 ``(T,)``: x_t / sqrt(ab_t) = x_0 + sigma_t eps."""
+        ab = self.alphas_cumprod
+        return ((1 - ab) / ab).sqrt()
+
+    def timestep_of(self, sigma: torch.Tensor) -> torch.Tensor:
+        """The (fractional) timestep whose sigma_t is ``sigma``: linear in ln sigma between the two
+        neighbouring timesteps, clamped to [0, T-1]; exact integers at the T levels of :meth:`sigmas`."""
+        ls = self.sigmas().log()
+        q = torch.as_tensor(sigma, dtype=torch.float64).log().clamp(float(ls[0]), float(ls[-1]))
+        hi = torch.searchsorted(ls, q).clamp(1, len(ls) - 1)
+        lo = hi - 1
+        return lo.double() + (q - ls[lo]) / (ls[hi] - ls[lo])
+
+    def denoiser(self, net: Network, cond=None) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+        """``D(x, sigma)``: the model's clean sample for x = x_0 + sigma eps (``x`` ``(B, ...)``, ``sigma``
+        ``(B,)``), clipped to [-1, 1] when ``cfg.clip_sample`` as the sampler does. The network sees
+        x_t = sqrt(ab) x with ab = 1 / (1 + sigma^2) at the timestep of :meth:`timestep_of`; one DDIM step
+        from sigma to sigma' is then x' = D + (sigma' / sigma)(x - D) in the same form."""
+
+        def denoise(x: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+            sig = torch.as_tensor(sigma, dtype=torch.float64).reshape(-1)
+            t = self.timestep_of(sig).to(x.dtype).to(x.device)
+            ab = (1.0 / (1.0 + sig ** 2)).to(x.dtype).to(x.device)
+            eps = net(_bcast(ab.sqrt(), x) * x, t, cond)
+            x0 = x - _bcast(sig.to(x.dtype).to(x.device), x) * eps
+            return x0.clamp(-1.0, 1.0) if self.cfg.clip_sample else x0
+
+        return denoise
+
     # -- sampling ---------------------------------------------------------------
     def timesteps(self, k: int) -> list[int]:
         """The k timesteps visited, descending ('leading' spacing: T//k * (k-1), ..., 0)."""

@@ -319,11 +319,14 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
             p.unlink()
     policy = build_policy(kind, task, obs_mode, data["normalizer"], preset, device, seed)
     norm = data["normalizer"]
+    teacher = _attach_teacher(policy, preset, data["normalizer"], device)
     t_all = time.perf_counter()
     report = {"task": task, "policy": kind, "obs": obs_mode, "preset": preset.name, "overrides": list(overrides),
               "seed": seed, "device": device,
               "demos": str(demos), "train_episodes": len(data["train_files"]), "val_episodes": len(data["val_files"]),
               "keyposes": data["keyposes"], "versions": versions(), "commit": git_commit()}
+    if teacher:
+        report["teacher"] = teacher
     traj_tr, traj_va = data["traj"]
     traj_val = fixed_batches(traj_va, tc.val_batches, tc.batch_size, seed)
     if policy.predictor is not None:
@@ -354,6 +357,36 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
     for p in out.glob("resume_*.pt"):  # the run's outputs are saved: its resume states are done with
         p.unlink()
     return policy, report
+
+
+def _attach_teacher(policy: Policy, preset: Preset, normalizer, device) -> dict | None:
+    """With consistency.training='cd', load ``consistency.teacher`` and hand it to the generator's objective;
+    the teacher must be a diffusion policy of the same task, observations, horizon, keypose input and
+    normalizer (the same demos). Returns what the report records of it (folder, kind, weights sha256)."""
+    objective = policy.generator.objective
+    if getattr(objective, "cfg", None) is None or getattr(objective.cfg, "training", None) != "cd":
+        return None
+    from .policies.objectives import DiffusionTeacher
+    from .policies.policy import load_policy
+
+    folder = Path(preset.consistency.teacher)
+    if not (folder / "policy.pt").exists():
+        raise FileNotFoundError(f"consistency.teacher {folder} holds no trained policy (policy.pt); train one with "
+                                f"`train --policy {'kdp' if policy.predictor is not None else 'dp'}` on the same demos")
+    teacher = load_policy(folder, task=policy.task, obs_mode=policy.obs_mode, device=device)
+    want = "kdp" if policy.generator.uses_keypose else "dp"
+    problems = []
+    if teacher.generator.uses_keypose != policy.generator.uses_keypose:
+        problems.append(f"its generator {'is' if teacher.generator.uses_keypose else 'is not'} keypose-conditioned "
+                        f"and the student's {'is' if policy.generator.uses_keypose else 'is not'} (use a {want} teacher)")
+    if teacher.generator.horizon != policy.generator.horizon:
+        problems.append(f"its chunks have {teacher.generator.horizon} actions, the student's {policy.generator.horizon}")
+    if not teacher.normalizer.same_as(normalizer):
+        problems.append("its normalizer differs from the one of these demos (train the teacher on the same demos)")
+    if problems:
+        raise ValueError(f"consistency.teacher {folder} cannot teach this {policy.kind} policy: " + "; ".join(problems))
+    objective.teacher = DiffusionTeacher(teacher.generator)
+    return {"folder": str(folder), "policy": teacher.kind, **file_digests([folder / "policy.pt"])}
 
 
 def _warn_keypose_settings(info: dict, task: str) -> None:

@@ -75,7 +75,12 @@ class TrajectoryGenerator(nn.Module):
     def loss(self, batch: dict, step: int, total_steps: int, rng: torch.Generator | None = None):
         """The objective's loss on a T_traj batch (``obs``, ``action``, ``target_keypose``); (loss, info dict)."""
         cond = self.condition(batch["obs"], batch.get("target_keypose"))
-        return self.objective.loss(self.unet, batch["action"], cond, step, total_steps, rng=rng)
+        teacher = getattr(self.objective, "teacher", None)
+        if teacher is None:
+            return self.objective.loss(self.unet, batch["action"], cond, step, total_steps, rng=rng)
+        teacher_cond = teacher.condition(batch["obs"], batch.get("target_keypose"))
+        return self.objective.loss(self.unet, batch["action"], cond, step, total_steps, rng=rng,
+                                   teacher_cond=teacher_cond)
 
     @torch.no_grad()
     def sample(self, obs: dict, target_keypose: torch.Tensor | None = None, *,

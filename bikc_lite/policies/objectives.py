@@ -22,6 +22,36 @@ from ..config import ConsistencyConfig, DiffusionConfig
 from ..diffusion import DDPM
 
 
+class DiffusionTeacher:
+    """A trained diffusion generator (a :class:`~bikc_lite.policies.generator.TrajectoryGenerator` with a
+    :class:`DiffusionObjective`) frozen as the teacher of consistency distillation.
+
+    Copies of the student (its EMA) share it rather than copy it, and it is never saved with the
+    student: only the student's weights are the policy.
+    """
+
+    def __init__(self, generator):
+        if not isinstance(getattr(generator, "objective", None), DiffusionObjective):
+            raise ValueError("a consistency-distillation teacher must be a diffusion generator (policy dp or kdp), "
+                             f"got one trained with {getattr(generator.objective, 'name', generator.objective)!r}")
+        self.generator = generator.eval()
+        for p in generator.parameters():
+            p.requires_grad_(False)
+        self.ddpm = generator.objective.ddpm
+
+    def __deepcopy__(self, memo):
+        return self
+
+    @torch.no_grad()
+    def condition(self, obs: dict, target_keypose: torch.Tensor | None = None) -> torch.Tensor:
+        """The teacher's own global condition for a batch (its encoder [and keypose embedding])."""
+        return self.generator.condition(obs, target_keypose if self.generator.uses_keypose else None)
+
+    def denoiser(self, cond):
+        """D(x, sigma) of the teacher for this batch's condition (:meth:`bikc_lite.diffusion.DDPM.denoiser`)."""
+        return self.ddpm.denoiser(self.generator.unet, cond)
+
+
 class ConsistencyObjective:
     """Consistency training (:func:`bikc_lite.consistency.ct_loss`) and k-step consistency sampling."""
 
@@ -31,14 +61,27 @@ class ConsistencyObjective:
 
     def __init__(self, cfg: ConsistencyConfig):
         self.cfg = cfg
+        self.teacher: DiffusionTeacher | None = None
+        """training='cd' only: the frozen diffusion teacher (``train`` attaches it from ``consistency.teacher``)."""
 
-    def loss(self, net, x, cond, step: int, total_steps: int, rng: torch.Generator | None = None):
-        """lambda d(f(x + sigma_hi z), stopgrad f(x + sigma_lo z)), batch mean, and an info dict.
+    def loss(self, net, x, cond, step: int, total_steps: int, rng: torch.Generator | None = None,
+             teacher_cond=None):
+        """lambda d(f(x + sigma_hi z), stopgrad f(x_lo, sigma_lo)), batch mean, and an info dict.
 
         ``consistency.training`` 'ct' (the paper's): pairs of neighbouring levels of the N(k)
-        grid, info {'n_points': N(k)}; 'ect': continuous t with a gap that shrinks from
-        denoising (:func:`~bikc_lite.consistency.ect_loss`), info {'stage', 'mean_gap_ratio'}.
+        grid, x_lo = x + sigma_lo z, info {'n_points': N(k)}; 'ect': continuous t with a gap that
+        shrinks from denoising (:func:`~bikc_lite.consistency.ect_loss`), info {'stage',
+        'mean_gap_ratio'}; 'cd': neighbouring levels of the teacher's grid, x_lo the teacher's DDIM
+        step from x + sigma_hi z (:func:`~bikc_lite.consistency.cd_loss`), with the teacher's own
+        condition ``teacher_cond`` of the batch.
         """
+        if self.cfg.training == "cd":
+            if self.teacher is None or teacher_cond is None:
+                raise ValueError("consistency.training='cd' needs its teacher attached (train loads it from "
+                                 "consistency.teacher) and the teacher's condition of the batch")
+            # NOTE(bikc): training='cd' distills the consistency generator from a trained diffusion policy (Consistency Policy's recipe); the paper trains it from scratch.
+            levels = cm.cd_levels(self.teacher.ddpm.sigmas(), self.cfg)
+            return cm.cd_loss(net, x, cond, levels, self.teacher.denoiser(teacher_cond), self.cfg, rng=rng)
         if self.cfg.training == "ect":
             # NOTE(bikc): training='ect' replaces the paper's discrete CT curriculum by ECT's continuous, shrinking-gap consistency training that starts as denoising.
             return cm.ect_loss(net, x, cond, step, total_steps, self.cfg, rng=rng)

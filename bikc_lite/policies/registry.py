@@ -7,6 +7,7 @@ entry in :data:`KINDS`.
 - ``bikc``: keypose predictor + keypose-conditioned consistency generator (the paper's method);
 - ``cp``: the consistency generator without keypose (the paper's CP baseline);
 - ``dp``: the same network trained and sampled as a diffusion model (DP, DDIM-10);
+- ``kdp``: BiKC with DP's diffusion generator (keypose-conditioned, DDIM-10): not in the paper;
 - ``act``: ACT's CVAE transformer over long chunks, with temporal ensembling (:mod:`.act`).
 """
 
@@ -63,6 +64,11 @@ def _dp(spec: ObsSpec, preset: Preset):
     return build_generator(spec, preset.policy, objective, with_keypose=False), None
 
 
+def _kdp(spec: ObsSpec, preset: Preset):
+    objective = DiffusionObjective(preset.diffusion, preset.diffusion.eval_steps)
+    return build_generator(spec, preset.policy, objective, with_keypose=True), KeyposePredictor(spec, preset.policy)
+
+
 def _act(spec: ObsSpec, preset: Preset):
     from .act import build_act
 
@@ -76,6 +82,9 @@ KINDS: dict[str, PolicyKind] = {
     "act": PolicyKind("act", "ACT", _act, horizon=lambda p: p.act.chunk_size, pad="episode",
                       train_overrides=lambda p: {"lr": p.act.lr, "batch_size": p.act.batch_size}, paper_latency_ms=26.0,
                       samples_chunks=False),
+    # not in the paper: BiKC's keypose predictor and keypose-conditioned generator trained and sampled as
+    # DP's diffusion model (DDIM-10); the teacher of a distilled BiKC, and a keypose ablation of DP
+    "kdp": PolicyKind("kdp", "BiKC-DP", _kdp),
 }
 """The policy kinds, by name."""
 POLICY_KINDS = tuple(KINDS)
