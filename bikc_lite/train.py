@@ -312,14 +312,14 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
     fingerprint = {"preset": preset.to_dict(), "seed": seed, "policy": kind, "task": task, "obs_mode": obs_mode,
                    "demos": file_digests(data["train_files"] + data["val_files"]),
                    "keyposes": data["keyposes"]["configs"]}
+    policy = build_policy(kind, task, obs_mode, data["normalizer"], preset, device, seed)
+    norm = data["normalizer"]
+    teacher = _attach_teacher(policy, preset, data["normalizer"], device)
     out.mkdir(parents=True, exist_ok=True)  # only now: a run refused above leaves no folder behind
     check_writable(out / "policy.pt", overwrite=True, protect=False, what="--out")  # before training, not at save
     if overwrite:  # --overwrite discards what an earlier run left, resume states included
         for p in out.glob("resume_*.pt"):
             p.unlink()
-    policy = build_policy(kind, task, obs_mode, data["normalizer"], preset, device, seed)
-    norm = data["normalizer"]
-    teacher = _attach_teacher(policy, preset, data["normalizer"], device)
     t_all = time.perf_counter()
     report = {"task": task, "policy": kind, "obs": obs_mode, "preset": preset.name, "overrides": list(overrides),
               "seed": seed, "device": device,

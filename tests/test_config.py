@@ -163,7 +163,10 @@ def test_a_checkpoint_from_before_the_act_section_still_matches_its_preset():
     ("train.lr=-1", "train.lr must be > 0"),
     ("policy.action_horizon=17", "policy.action_horizon must be between 1 and the chunk's horizon (16)"),
     ("consistency.sigma_min=20", "consistency.sigma_min must be > 0 and below sigma_max"),
-    ("consistency.training=ict", "consistency.training must be 'ct' or 'ect'"),
+    ("consistency.training=ict", "consistency.training must be 'ct', 'ect' or 'cd'"),
+    ("consistency.training=cd", "consistency.teacher must be a diffusion policy's checkpoint folder with training='cd'"),
+    ("consistency.teacher=runs/dp", "consistency.teacher must be a diffusion policy's checkpoint folder with training='cd' "
+                                    "(and only then), got 'runs/dp'"),
     ("consistency.ect_top_fraction=1.5", "consistency.ect_top_fraction must be in [0, 1]"),
 ])
 def test_set_values_are_range_checked_where_the_field_is_defined(assignment, needle):
@@ -175,3 +178,15 @@ def test_set_values_are_range_checked_where_the_field_is_defined(assignment, nee
         override(config.get_preset("reference"), [assignment])
     for name in ("smoke", "lesson", "reference", "paper"):  # every preset itself is in range
         config.get_preset(name)
+
+
+def test_set_applies_the_assignments_of_a_section_together_in_any_order():
+    """consistency.training=cd is valid only with a teacher: the two may be given in either order."""
+    from bikc_lite.cli import override
+
+    for items in (["consistency.training=cd", "consistency.teacher=runs/dp"],
+                  ["consistency.teacher=runs/dp", "consistency.training=cd"]):
+        c = override(config.get_preset("reference"), items).consistency
+        assert (c.training, c.teacher) == ("cd", "runs/dp")
+    later = override(config.get_preset("reference"), ["train.lr=0.1", "train.lr=0.2"])
+    assert later.train.lr == 0.2  # the later assignment of a field wins
