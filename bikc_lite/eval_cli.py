@@ -123,9 +123,12 @@ def add_arguments(p) -> None:
     p.add_argument("--blocking", action="store_true",
                    help="with --realtime: a synchronous loop, the arm holds still during each inference and then "
                         "executes the chunk from its start (default: it goes on executing while the next chunk is computed)")
-    p.add_argument("--batch", type=int, default=1, metavar="N",
+    p.add_argument("--batch", type=int, default=None, metavar="N",
                    help="step N episodes in lockstep with one batched generator call (paused evaluation only; "
-                        "the same episodes, each with its own noise; latencies become those of batched calls)")
+                        "the same episodes, each with its own noise; latencies become those of batched calls). "
+                        f"Default: the whole block, at most {E.AUTO_BATCH['state']} episodes at once "
+                        f"({E.AUTO_BATCH['image']} with image observations); 1 with --realtime; "
+                        "--batch 1 measures one episode's latency per call")
     p.add_argument("--workers", type=int, default=1, metavar="N",
                    help="evaluate the seeds in N parallel processes of one math thread each (paused evaluation only)")
     p.add_argument("--overwrite", action="store_true",
@@ -168,7 +171,10 @@ def summary_lines(report: dict) -> list[str]:
     if kp.get("n"):
         ms += f" (the {kp['n']} calls that also predicted a keypose: p50 {kp['p50']:.2f} ms, max {kp['max']:.2f} ms)"
     overall = f"overall {100 * report['overall_success']:.0f}% of {report['episodes']}"
-    lines = [f"{report['policy']} on {report['task']}: {rates}; {overall}", f"latency per chunk: {ms}"]
+    batch = report.get("batch", 1)
+    per = (f"latency per batched call ({batch} episodes in lockstep; not one robot's latency: --batch 1 measures it)"
+           if batch > 1 else "latency per chunk")
+    lines = [f"{report['policy']} on {report['task']}: {rates}; {overall}", f"{per}: {ms}"]
     if "realtime" in report:
         rt = report["realtime"]
         lines.append(f"real time, {rt.get('execution', 'asynchronous')} ({'measured' if rt['latency_ms'] == 'measured' else str(rt['latency_ms']) + ' ms'} "
@@ -286,9 +292,9 @@ def main(args) -> int:
     apply_settings(policy, **settings_of(args))
     if args.realtime:
         policy = realtime_wrapped(policy, args.latency, args.lead, args.blocking)
-    check_batch(args.batch, policy)
     check_workers(args.workers, policy)
     episodes, seed = _seeds(args, policy.preset.eval)
+    args.batch = E.auto_batch(policy, episodes) if args.batch is None else check_batch(args.batch, policy)
     steps = rollout_steps(args.task, policy.preset.eval, args.steps)
     vdir = _video_plan(args, out, seed, episodes)
     report, rollouts = E.evaluate_policy(policy, args.task, episodes, seed, steps=steps,

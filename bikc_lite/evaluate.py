@@ -400,6 +400,18 @@ def check_workers(workers, policy=None) -> int:
                         "latency on")
 
 
+AUTO_BATCH = {"state": 50, "image": 10}
+"""The most episodes ``eval`` steps in lockstep by default, by observation mode (each image episode
+keeps a renderer of its own)."""
+
+
+def auto_batch(policy, episodes: int) -> int:
+    """``eval``'s default batch: the whole block of ``episodes`` up to :data:`AUTO_BATCH`, 1 in real time."""
+    if _is_realtime(policy):
+        return 1
+    return max(1, min(int(episodes), AUTO_BATCH.get(getattr(policy, "obs_mode", "state"), 1)))
+
+
 def check_batch(batch, policy=None) -> int:
     """A valid rollout batch: an integer >= 1, and 1 for real-time execution (one robot's latency)."""
     return _check_count(batch, "--batch", "episodes", policy,

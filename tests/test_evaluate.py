@@ -181,6 +181,26 @@ def test_batched_eval_refuses_realtime(smoke_checkpoint, tmp_path, capsys):
     assert rc == 2 and "--batch must be a whole number of episodes >= 1" in capsys.readouterr().err
 
 
+def test_eval_batches_the_whole_block_by_default_and_one_episode_in_real_time(smoke_checkpoint, tmp_path, capsys):
+    import json
+
+    from bikc_lite.evaluate import AUTO_BATCH
+
+    def run(*extra):
+        out = tmp_path / f"r{len(list(tmp_path.iterdir()))}.json"
+        rc = cli(["eval", "--task", "transfer_cube", "--checkpoint", str(smoke_checkpoint), "--episodes", "3",
+                  "--steps", "16", "--json", str(out), "--no-progress", *extra])
+        assert rc == 0
+        return json.loads(out.read_text())["batch"], capsys.readouterr().out
+
+    batch, printed = run()
+    assert batch == 3 and "latency per batched call (3 episodes in lockstep" in printed
+    assert run("--batch", "1")[0] == 1 and "latency per chunk:" in run("--batch", "1")[1]
+    assert run("--batch", "2")[0] == 2
+    assert run("--realtime", "--latency", "10")[0] == 1
+    assert AUTO_BATCH["state"] >= 50  # a 50-seed block in one batch
+
+
 def test_sampling_steps_sets_the_network_calls_per_chunk(smoke_checkpoint, tmp_path, capsys):
     from bikc_lite.policies import load_policy
 
