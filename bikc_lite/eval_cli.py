@@ -131,6 +131,9 @@ def add_arguments(p) -> None:
                         "--batch 1 measures one episode's latency per call")
     p.add_argument("--workers", type=int, default=1, metavar="N",
                    help="evaluate the seeds in N parallel processes of one math thread each (paused evaluation only)")
+    p.add_argument("--belt-speed", type=float, default=None, metavar="M/S",
+                   help="tasks with a belt (conveyor): its speed; default: the speed of the demos the policy was "
+                        "trained on (the task's 0.074 for policies that do not record one)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an existing --json file and existing videos of the same seeds")
     p.add_argument("--no-progress", action="store_true")
@@ -171,6 +174,8 @@ def summary_lines(report: dict) -> list[str]:
     if kp.get("n"):
         ms += f" (the {kp['n']} calls that also predicted a keypose: p50 {kp['p50']:.2f} ms, max {kp['max']:.2f} ms)"
     overall = f"overall {100 * report['overall_success']:.0f}% of {report['episodes']}"
+    if report.get("belt_speed") is not None:
+        overall += f", belt at {report['belt_speed']:.3f} m/s"
     batch = report.get("batch", 1)
     per = (f"latency per batched call ({batch} episodes in lockstep; not one robot's latency: --batch 1 measures it)"
            if batch > 1 else "latency per chunk")
@@ -203,7 +208,28 @@ def _check_args(args) -> Path:
         raise ValueError("--latency, --lead and --blocking only apply with --realtime")
     if args.realtime and args.blocking and args.lead:
         raise ValueError("--lead does not apply to --blocking (the arm waits for every chunk)")
+    if getattr(args, "belt_speed", None) is not None:
+        from .sim.tasks import check_belt_speed
+
+        check_belt_speed(args.task, args.belt_speed)
     return out
+
+
+def belt_speed_for(policy, task: str, asked: float | None) -> float | None:
+    """The belt speed to evaluate ``policy`` at on ``task`` (None: the task has no belt): ``asked``, or the
+    speed of the demos it was trained on (``train.json``'s belt_speed; the task's default when it records
+    none). Says so on stderr when the two differ: a policy evaluated at a speed it never saw."""
+    from .sim.tasks import check_belt_speed
+
+    default = task_spec(task).belt_speed
+    if not default:
+        return None
+    trained = policy.train_info.get("belt_speed", default) if policy.train_info.get("task") in (None, task) else None
+    speed = check_belt_speed(task, trained if asked is None else asked)
+    if trained is not None and abs(float(trained) - speed) > 1e-9:
+        print(f"note: this policy was trained on demos with the belt at {float(trained):.3f} m/s; evaluating it at "
+              f"{speed:.3f} m/s", file=sys.stderr)
+    return speed
 
 
 def realtime_wrapped(policy, latency: str, lead: int = 0, blocking: bool = False):
@@ -299,7 +325,8 @@ def main(args) -> int:
     vdir = _video_plan(args, out, seed, episodes)
     report, rollouts = E.evaluate_policy(policy, args.task, episodes, seed, steps=steps,
                                        videos=args.videos, progress=not args.no_progress, batch=args.batch,
-                                       workers=args.workers)
+                                       workers=args.workers,
+                                       belt_speed=belt_speed_for(policy, args.task, args.belt_speed))
     report = json_report(report, policy, str(Path(args.checkpoint).resolve()))
     recorded = [(vdir / f"rollout_seed{r.seed}.mp4", r.frames) for r in rollouts if r.frames]
     if args.videos:

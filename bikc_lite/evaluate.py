@@ -245,7 +245,8 @@ def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfi
                     steps: int | None = None, videos: int = 0, video_camera: str = "top",
                     video_size: tuple[int, int] = (240, 320), progress: bool = True,
                     on_rollout: Callable[[Rollout], None] | None = None,
-                    frame_stride: int = 1, batch: int = 1, workers: int = 1) -> tuple[dict, list[Rollout]]:
+                    frame_stride: int = 1, batch: int = 1, workers: int = 1,
+                    belt_speed: float | None = None) -> tuple[dict, list[Rollout]]:
     """Evaluate ``policy`` on ``episodes`` seeds from ``seed``; return (report, rollouts).
 
     ``workers`` > 1 splits the seeds into that many contiguous blocks evaluated in parallel
@@ -255,6 +256,8 @@ def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfi
     The first ``videos`` rollouts keep frames, one every ``frame_stride`` steps (:func:`rollout`).
     ``batch`` > 1 steps that many episodes in lockstep with one batched generator call
     (:func:`rollout_batch`); the episodes are the same, the latencies become those of batched calls.
+
+    ``belt_speed`` (m/s, tasks with a belt): None is the task's default; the report records it.
 
     The report has the ``eval --json`` schema minus the checkpoint/policy fields the
     command adds. The first chunk inference of the first episode is excluded from the
@@ -270,20 +273,22 @@ def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfi
     cams, size = (), (240, 320)
     if obs_mode == "image":
         cams, size = (policy.spec.camera,), tuple(policy.spec.image_size)
-    task = make_task(task_name, cameras=cams, image_size=size)
-    ghost = make_task(task_name) if videos and getattr(policy, "predictor", None) is not None else None
+    task = make_task(task_name, cameras=cams, image_size=size, belt_speed=belt_speed)
+    ghost = (make_task(task_name, belt_speed=belt_speed) if videos and getattr(policy, "predictor", None) is not None
+             else None)
     rollouts: list[Rollout] = []
     batch = check_batch(batch, policy)
     workers = check_workers(workers, policy)
     if workers > 1 and episodes > 1:
         rollouts = _parallel_rollouts(policy, task_name, episodes, seed, steps, min(workers, episodes), batch=batch,
                                       videos=videos, video_camera=video_camera, video_size=video_size,
-                                      frame_stride=frame_stride, progress=progress)
+                                      frame_stride=frame_stride, progress=progress, belt_speed=belt_speed)
         for r in rollouts:
             if on_rollout:
                 on_rollout(r)
     elif batch > 1:
-        tasks = [task] + [make_task(task_name, cameras=cams, image_size=size) for _ in range(min(batch, episodes) - 1)]
+        tasks = [task] + [make_task(task_name, cameras=cams, image_size=size, belt_speed=belt_speed)
+                          for _ in range(min(batch, episodes) - 1)]
         bar = progress_bar(range(0, episodes, batch), f"rollouts ({batch} at a time)", progress)
         for first in bar:
             seeds = list(range(seed + first, seed + min(episodes, first + batch)))
@@ -305,7 +310,10 @@ def evaluate_policy(policy, task_name: str, episodes: int, seed: int = EvalConfi
             ok = sum(x.max_reward >= spec.stage_rewards[-1] for x in rollouts)
             if progress:
                 bar.set_postfix(success=f"{ok}/{len(rollouts)}")
-    return _report(policy, task_name, episodes, seed, steps, rollouts, batch=batch, workers=workers), rollouts
+    report = _report(policy, task_name, episodes, seed, steps, rollouts, batch=batch, workers=workers)
+    if spec.belt_speed:
+        report["belt_speed"] = task.belt_speed
+    return report, rollouts
 
 
 

@@ -23,6 +23,7 @@ from torch.utils.data import default_collate
 from .aloha import check_choice, task_names, task_spec
 from .cli import override
 from .config import TRAINING_SECTIONS, Preset, get_preset, preset_name
+from .data import belt_speed_of
 from .datasets import fixed_batches
 from .metrics import action_error, generator_report, keypose_error
 from .policies import KINDS, OBS_MODES, Policy, build_policy, obs_spec
@@ -325,6 +326,9 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
               "seed": seed, "device": device,
               "demos": str(demos), "train_episodes": len(data["train_files"]), "val_episodes": len(data["val_files"]),
               "keyposes": data["keyposes"], "versions": versions(), "commit": git_commit()}
+    belt = belt_speed_of(data["train_files"] + data["val_files"], task)
+    if belt is not None:
+        report["belt_speed"] = belt  # eval runs the belt at this speed unless told otherwise
     if teacher:
         report["teacher"] = teacher
     traj_tr, traj_va = data["traj"]

@@ -51,11 +51,14 @@ def episode_order(order: str | None, index: int) -> str | None:
 
 
 def default_demo_dir(task: str, camera: str | None = None, image_size: tuple[int, int] | None = None,
-                     order: str | None = None) -> Path:
+                     order: str | None = None, belt_speed: float | None = None) -> Path:
     """``data/demos/<task>`` for state-only demos, ``data/demos/<task>_<camera>_<H>x<W>`` with images;
-    ``_order_<order>`` is appended for one-arm-first Insertion demos (``order`` A, B or both)."""
+    ``_order_<order>`` is appended for one-arm-first Insertion demos (``order`` A, B or both), and
+    ``_belt<mm/s>`` for a belt at other than the task's default speed."""
     T._check_task(task)
     suffix = f"_order_{check_demo_order(task, order)}" if order else ""
+    if belt_speed is not None and abs(T.check_belt_speed(task, belt_speed) - task_spec(task).belt_speed) > 1e-12:
+        suffix += f"_belt{round(1000 * float(belt_speed))}"
     if camera is None:
         return data_root() / "demos" / f"{task}{suffix}"
     h, w = image_size or (240, 320)
@@ -73,7 +76,8 @@ def parse_image_size(text: str) -> tuple[int, int]:
 def _episode_attrs(ep: RecordedEpisode) -> dict:
     return {"task": ep.task, "success": bool(ep.success), "max_reward": ep.max_reward,
             "ee_success": bool(ep.ee_success), "ee_max_reward": int(ep.ee_rewards.max()),
-            "noise": ep.noise, "episode_len": len(ep.action), **({"order": ep.order} if ep.order else {})}
+            "noise": ep.noise, "episode_len": len(ep.action), **({"order": ep.order} if ep.order else {}),
+            **({"belt_speed": ep.belt_speed} if ep.belt_speed is not None else {})}
 
 
 def _write(ep: RecordedEpisode, path: Path, overwrite: bool) -> None:
@@ -84,21 +88,23 @@ def _write(ep: RecordedEpisode, path: Path, overwrite: bool) -> None:
                   extra=_episode_attrs(ep), overwrite=overwrite)
 
 
-def _settings(task, seed, camera, image_size, noise, order=None) -> dict:
+def _settings(task, seed, camera, image_size, noise, order=None, belt_speed=None) -> dict:
+    belt = {"belt_speed": T.check_belt_speed(task, belt_speed)} if task_spec(task).belt_speed else {}
     return {"task": task, "seed": int(seed), "camera": camera,
-            "image_size": list(image_size) if camera else None, "noise": float(noise), "order": order}
+            "image_size": list(image_size) if camera else None, "noise": float(noise), "order": order, **belt}
 
 
 def generate_demos(task: str, episodes: int, seed: int, out_dir, *, camera: str | None = None,
                    image_size: tuple[int, int] = (240, 320), noise: float = 0.0, overwrite: bool = False,
                    progress: bool = True, start: int = 0, previous: dict | None = None,
-                   order: str | None = None) -> dict:
+                   order: str | None = None, belt_speed: float | None = None) -> dict:
     """Record episodes ``start..episodes-1`` (episode i uses seed ``seed + i``) into ``out_dir``.
 
     Writes ``episode_<i>.hdf5`` files and then ``summary.json``; returns the summary dict.
     ``previous`` is an earlier summary of the same settings whose per-episode lists cover
     episodes ``0..start-1`` (used when extending a folder). ``order`` (Insertion only): A,
-    B or both (:func:`episode_order`); each episode file then names its order.
+    B or both (:func:`episode_order`); each episode file then names its order. ``belt_speed`` (m/s,
+    tasks with a belt; None: the task's default) is recorded in every episode file and the summary.
     """
     from ..gl import import_mujoco
 
@@ -117,7 +123,7 @@ def generate_demos(task: str, episodes: int, seed: int, out_dir, *, camera: str 
     maxr = list(previous["max_reward_per_episode"]) if previous else []
     ee_succ = list(previous.get("ee_success_per_episode", [])) if previous else []
     t0 = time.perf_counter()
-    demo = Demonstrator(task, camera=camera, image_size=image_size, noise=noise)
+    demo = Demonstrator(task, camera=camera, image_size=image_size, noise=noise, belt_speed=belt_speed)
     try:
         from tqdm.auto import tqdm
 
@@ -142,6 +148,8 @@ def generate_demos(task: str, episodes: int, seed: int, out_dir, *, camera: str 
                                  for s, thr in zip(task_spec(task).stage_names, task_spec(task).stage_rewards)},
         "bikc_lite_version": __version__, "order": order,
     }
+    if task_spec(task).belt_speed:
+        summary["belt_speed"] = demo.joint.belt_speed
     if order is not None:
         summary["order_per_episode"] = [episode_order(order, i) for i in range(episodes)]
     write_json(out / "summary.json", summary)
@@ -161,27 +169,28 @@ def read_summary(out_dir) -> dict | None:
 
 def ensure_demos(task: str, episodes: int, seed: int, out_dir, *, camera: str | None = None,
                  image_size: tuple[int, int] | None = None, noise: float = 0.0,
-                 progress: bool = True, order: str | None = None) -> list[Path]:
+                 progress: bool = True, order: str | None = None, belt_speed: float | None = None) -> list[Path]:
     """Paths of ``episodes`` scripted demos in ``out_dir``, generating them only when needed.
 
     A folder whose ``summary.json`` has the same task, seed, camera, image size and noise is
     reused: its first ``episodes`` files are returned when it holds at least that many,
     otherwise the missing ones (seeds ``seed + i``) are added. A missing or empty folder
     is filled. Any other content (different settings, no summary) is never overwritten:
-    FileExistsError says what is there. ``order``: see :func:`generate_demos`.
+    FileExistsError says what is there. ``order``, ``belt_speed``: see :func:`generate_demos` (a
+    summary from before belt speeds were recorded counts as the task's default speed).
     """
     from ..utils import folder_lock
 
     image_size = tuple(image_size) if image_size is not None else (240, 320)
     out = Path(out_dir)
-    want = _settings(task, seed, camera, image_size, noise, check_demo_order(task, order))
+    want = _settings(task, seed, camera, image_size, noise, check_demo_order(task, order), belt_speed)
     with folder_lock(out):  # another process filling the same folder finishes first; then its demos are reused
         return _ensure_locked(task, episodes, seed, out, want, camera=camera, image_size=image_size, noise=noise,
-                              progress=progress, order=order)
+                              progress=progress, order=order, belt_speed=want.get("belt_speed"))
 
 
 def _ensure_locked(task: str, episodes: int, seed: int, out: Path, want: dict, *, camera, image_size, noise,
-                   progress, order) -> list[Path]:
+                   progress, order, belt_speed) -> list[Path]:
     """The body of :func:`ensure_demos`, run while holding the folder's lock."""
     have = read_summary(out)
     if have is None:
@@ -189,9 +198,11 @@ def _ensure_locked(task: str, episodes: int, seed: int, out: Path, want: dict, *
             raise FileExistsError(f"{out} is not empty but has no summary.json (an interrupted run?); "
                                   f"delete it or rerun `python -m bikc_lite demos ... --out {out} --overwrite`")
         generate_demos(task, episodes, seed, out, camera=camera, image_size=image_size, noise=noise,
-                       progress=progress, order=order)
+                       progress=progress, order=order, belt_speed=belt_speed)
     else:
         got = {k: have.get(k) for k in want}
+        if "belt_speed" in want and got["belt_speed"] is None:  # recorded before the speed was a setting
+            got["belt_speed"] = task_spec(task).belt_speed
         if got.get("image_size") is not None:
             got["image_size"] = list(got["image_size"])
         if got != want:
@@ -204,7 +215,7 @@ def _ensure_locked(task: str, episodes: int, seed: int, out: Path, want: dict, *
                                     f"{missing[:5]} are missing; regenerate the folder with --overwrite")
         if n_have < episodes:
             generate_demos(task, episodes, seed, out, camera=camera, image_size=image_size, noise=noise,
-                           progress=progress, start=n_have, previous=have, order=order)
+                           progress=progress, start=n_have, previous=have, order=order, belt_speed=belt_speed)
     return [out / f"episode_{i}.hdf5" for i in range(episodes)]
 
 
@@ -275,6 +286,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--order", default=None, choices=DEMO_ORDERS,
                         help="insertion only: one arm takes its object first; A = left (socket) first, "
                              "B = right (peg) first, both = alternating A and B (default: both arms together, ACT's script)")
+    parser.add_argument("--belt-speed", type=float, default=None, metavar="M/S",
+                        help="tasks with a belt (conveyor): its speed, recorded in every episode (default: the "
+                             "task's, 0.074 m/s; up to 0.5)")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace episode files and summary.json already in --out")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -299,7 +313,10 @@ def main(args: argparse.Namespace) -> int:
     if not np.isfinite(args.noise) or not 0 <= args.noise <= MAX_NOISE:
         raise ValueError(f"--noise must be a number of metres in [0, {MAX_NOISE}], got {args.noise}")
     order = check_demo_order(args.task, getattr(args, "order", None))
-    out = Path(args.out) if args.out else default_demo_dir(args.task, args.camera, size, order)
+    belt = getattr(args, "belt_speed", None)
+    if belt is not None:
+        T.check_belt_speed(args.task, belt)
+    out = Path(args.out) if args.out else default_demo_dir(args.task, args.camera, size, order, belt)
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"--out {out} exists and is not a folder")
     parent = next(p for p in (out, *out.parents) if p.exists())
@@ -308,7 +325,8 @@ def main(args: argparse.Namespace) -> int:
     if args.seed + args.episodes - 1 > 2**32 - 1:
         raise ValueError(f"--seed {args.seed} + {args.episodes} episodes passes the largest seed 2**32 - 1")
     check_free_space(parent, _episode_bytes(args.task, args.camera, size) * args.episodes, f"--out {out}")
-    kw = dict(camera=args.camera, image_size=size, noise=args.noise, progress=not args.no_progress, order=order)
+    kw = dict(camera=args.camera, image_size=size, noise=args.noise, progress=not args.no_progress, order=order,
+              belt_speed=belt)
     if out.is_dir() and any(out.iterdir()):
         if not args.overwrite:
             raise FileExistsError(f"{out} is not empty; pass --overwrite to replace its episodes "
@@ -319,6 +337,7 @@ def main(args: argparse.Namespace) -> int:
     stages = ", ".join(f"{k} {v}/{s['episodes']}" for k, v in s["stage_success_counts"].items())
     print(f"{args.task}: {s['successes']}/{s['episodes']} successful replays "
           f"(EE rollouts {s['ee_successes']}/{s['episodes']}; stages: {stages}) "
+          f"{'' if s.get('belt_speed') is None else 'with the belt at %.3f m/s ' % s['belt_speed']}"
           f"in {s['seconds']:.1f} s, mujoco {s['mujoco_version']} -> {out}")
     print(f"{s['successes']}/{s['episodes']}")
     return 0

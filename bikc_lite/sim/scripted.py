@@ -85,6 +85,8 @@ class RecordedEpisode:
     images: dict = field(default_factory=dict)
     order: str | None = None
     """Insertion's demonstrated order ('A' left first, 'B' right first), None for both arms together."""
+    belt_speed: float | None = None
+    """The belt's speed (m/s) on a task with a belt (conveyor), None on the others."""
 
     @property
     def max_reward(self) -> int:
@@ -167,6 +169,7 @@ class Demonstrator:
         actions = ee_actions_to_joint(ee_qpos, ee_ctrl)[: self.joint.episode_len]
         ep = self.replay(seed, actions, first["object_poses"], ee_rewards, sched)
         ep.order = order
+        ep.belt_speed = self.joint.belt_speed if task_spec(self.task).belt_speed else None
         return ep
 
     def replay(self, seed, actions, object_poses, ee_rewards, sched) -> RecordedEpisode:

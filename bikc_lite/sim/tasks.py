@@ -89,7 +89,7 @@ class AlohaTask:
                  multisample: bool = False, belt_speed: float | None = None):
         self.name = _check_task(name)
         self.spec = task_spec(name)
-        self.belt_speed = _check_belt_speed(name, belt_speed)
+        self.belt_speed = check_belt_speed(name, belt_speed)
         self.mocap = bool(mocap)
         self.model = load_model(name, self.mocap)
         self.data = mujoco.MjData(self.model)
@@ -408,7 +408,9 @@ MAX_BELT_SPEED = 0.5
 """Fastest belt (m/s) a conveyor task accepts; beyond it the box leaves the table within a second."""
 
 
-def _check_belt_speed(name: str, speed) -> float:
+def check_belt_speed(name: str, speed) -> float:
+    """``speed`` (m/s) as a float for task ``name``, or the task's default when None; a ValueError for a
+    task without a belt or a speed outside [0, MAX_BELT_SPEED]."""
     default = task_spec(name).belt_speed
     if speed is None:
         return float(default)
