@@ -367,7 +367,7 @@ def _attach_teacher(policy: Policy, preset: Preset, normalizer, device) -> dict 
     """With consistency.training='cd', load ``consistency.teacher`` and hand it to the generator's objective;
     the teacher must be a diffusion policy of the same task, observations, horizon, keypose input and
     normalizer (the same demos). Returns what the report records of it (folder, kind, weights sha256)."""
-    objective = policy.generator.objective
+    objective = getattr(policy.generator, "objective", None)  # ACT's model has none
     if getattr(objective, "cfg", None) is None or getattr(objective.cfg, "training", None) != "cd":
         return None
     from .policies.objectives import DiffusionTeacher
