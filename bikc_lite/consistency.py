@@ -293,9 +293,9 @@ def ect_loss(net: Network, x: torch.Tensor, cond, k: int, total_steps: int,
 
 
 def cd_levels(teacher_sigmas: torch.Tensor, cfg: ConsistencyConfig = ConsistencyConfig()) -> torch.Tensor:
-    """The ascending grid of consistency distillation: sigma_min, the teacher's own levels strictly
-    between sigma_min and sigma_max, and sigma_max (where one-step sampling starts), float64."""
-    inner = [float(s) for s in teacher_sigmas if cfg.sigma_min < float(s) < cfg.sigma_max]
+    """The ascending grid of consistency distillation: sigma_min, the given teacher levels strictly
+    between sigma_min and sigma_max (in any order), and sigma_max (where one-step sampling starts), float64."""
+    inner = sorted(float(s) for s in teacher_sigmas if cfg.sigma_min < float(s) < cfg.sigma_max)
     return torch.tensor([cfg.sigma_min] + inner + [cfg.sigma_max], dtype=torch.float64)
 
 
@@ -390,7 +390,7 @@ def sampling_sigmas(k: int, cfg: ConsistencyConfig = ConsistencyConfig()) -> lis
 def training_levels(cfg: ConsistencyConfig = ConsistencyConfig()) -> torch.Tensor | None:
     """The noise levels the network is trained at by the end of a 'ct' run (the final curriculum
     grid, N = s1 + 1 Karras points), or None for 'ect', which trains on continuous sigma, and for 'cd',
-    whose grid is the teacher's (about a hundred levels, :func:`cd_levels`)."""
+    whose grid is the teacher's DDIM levels (:func:`cd_levels`)."""
     if cfg.training == "ect":
         return None
     if cfg.training == "cd":  # the teacher's levels, known where the objective holds the teacher

@@ -65,6 +65,24 @@ def test_cd_levels_hold_the_teachers_levels_between_the_ends():
     assert torch.equal(lv[1:-1], inside) and len(inside) > 80
 
 
+def test_the_objectives_grid_is_the_teachers_ddim_levels():
+    """With cd_steps = 10 the pairs are DP-10's own DDIM jumps (t = 90, 80, ..., 0), plus sigma_max above."""
+    from bikc_lite.policies.objectives import ConsistencyObjective, DiffusionTeacher
+
+    class Gen(torch.nn.Module):  # just enough of a diffusion generator to be a teacher
+        from bikc_lite.policies.objectives import DiffusionObjective as _D
+        objective = _D(DiffusionConfig())
+
+    obj = ConsistencyObjective(ConsistencyConfig(sigma_max=10.0, training="cd", teacher="x", cd_steps=10))
+    with pytest.raises(ValueError, match="needs the teacher"):
+        obj.cd_grid()
+    obj.teacher = DiffusionTeacher(Gen())
+    sig = DDPM(DiffusionConfig()).sigmas()
+    want = [0.002] + [float(sig[t]) for t in range(0, 100, 10)] + [10.0]
+    assert obj.cd_grid().tolist() == pytest.approx(want)
+    assert float(sig[90]) < 10.0 < float(sig[99])
+
+
 def test_distillation_from_a_point_mass_teacher_is_consistency_training():
     """For data at one point x the ODE paths are x + sigma z, straight lines: the exact teacher D = x makes
     the distillation target x + sigma_n z, consistency training's, so the two losses agree sample by sample."""

@@ -80,13 +80,24 @@ class ConsistencyObjective:
                 raise ValueError("consistency.training='cd' needs its teacher attached (train loads it from "
                                  "consistency.teacher) and the teacher's condition of the batch")
             # NOTE(bikc): training='cd' distills the consistency generator from a trained diffusion policy (Consistency Policy's recipe); the paper trains it from scratch.
-            levels = cm.cd_levels(self.teacher.ddpm.sigmas(), self.cfg)
-            return cm.cd_loss(net, x, cond, levels, self.teacher.denoiser(teacher_cond), self.cfg, rng=rng)
+            return cm.cd_loss(net, x, cond, self.cd_grid(), self.teacher.denoiser(teacher_cond), self.cfg, rng=rng)
         if self.cfg.training == "ect":
             # NOTE(bikc): training='ect' replaces the paper's discrete CT curriculum by ECT's continuous, shrinking-gap consistency training that starts as denoising.
             return cm.ect_loss(net, x, cond, step, total_steps, self.cfg, rng=rng)
         loss, info = cm.ct_loss(net, x, cond, step, total_steps, self.cfg, rng=rng)
         return loss, {"n_points": info.n_points}
+
+    def cd_grid(self) -> torch.Tensor:
+        """training='cd': sigma_min, the teacher's levels at its ``cd_steps`` DDIM timesteps, sigma_max (ascending).
+
+        A grid of all the teacher's ~100 levels was tried first: the consistency has to propagate
+        through every pair, and at 4 000 steps its one-step chunks were 8x worse than discrete CT's
+        (Insertion CP, docs/generator.md), its held-out error growing during training.
+        """
+        if self.teacher is None:
+            raise ValueError("the distillation grid needs the teacher (train attaches it from consistency.teacher)")
+        ddpm = self.teacher.ddpm
+        return cm.cd_levels(ddpm.sigmas()[ddpm.timesteps(self.cfg.cd_steps)], self.cfg)
 
     def sample(self, net, shape, cond, steps: int | None = None, rng: torch.Generator | None = None, device=None):
         """x = f(sigma_max z, sigma_max) (or ``steps`` levels of :func:`~bikc_lite.consistency.sampling_sigmas`), clipped to [-1, 1]."""
