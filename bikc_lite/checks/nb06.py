@@ -8,6 +8,9 @@
   :meth:`bikc_lite.policies.Policy.predict_action_chunk`).
 - :func:`check_ensemble_step`: ACT's temporal ensembling of the chunks that cover one step
   (reference: :func:`reference_ensemble_step`, the rule of :meth:`bikc_lite.policies.Policy.select_action`).
+- :func:`check_online_step`: one control step of online BiKC written from its parts, run in closed
+  loop beside the library's :class:`~bikc_lite.policies.Policy` on the same seeds: every action must
+  agree (the fallback is :func:`reference_online_step`).
 """
 
 from __future__ import annotations
@@ -18,8 +21,8 @@ import numpy as np
 
 from .core import run_check
 
-__all__ = ["check_ensemble_step", "check_stage_rates", "check_switch_steps", "reference_ensemble_step",
-           "reference_switch_steps"]
+__all__ = ["check_ensemble_step", "check_online_step", "check_stage_rates", "check_switch_steps", "new_memory",
+           "reference_ensemble_step", "reference_online_step", "reference_switch_steps", "run_online"]
 
 
 def check_stage_rates(fn: Callable, **kw) -> Callable:
@@ -120,3 +123,135 @@ def check_ensemble_step(fn: Callable, **kw) -> Callable:
         ((sparse, 6, 0.5), {}),                # chunk 0 has ended: chunks 3 and 6
     ]
     return run_check("ensemble_step", fn, reference_ensemble_step, cases, atol=1e-9, rtol=1e-7, **kw)
+
+
+def new_memory(policy, seed: int) -> dict:
+    """What online BiKC keeps between the steps of one episode, at its start: the observation history,
+    the queued actions, the target and last keypose (raw, None until the first prediction), the
+    episode's noise generator (seeded as :meth:`bikc_lite.policies.Policy.reset` seeds it), the step
+    count and the steps at which a new target was predicted."""
+    import torch
+
+    return {"history": [], "queue": [], "target": None, "last": None, "step": 0, "switches": [],
+            "rng": torch.Generator().manual_seed(int(seed))}
+
+
+def reference_online_step(policy, memory: dict, obs: dict) -> np.ndarray:
+    """One control step of online BiKC (paper Sec. 4, Fig. 1) from its parts; the raw action ``(14,)``.
+
+    Every observation enters the history. When the queue is empty a new chunk is made: the arrival
+    test ||q - target||_2 < epsilon (or no target yet: the last keypose is q) asks the predictor for
+    the next target from the current observation and the last keypose; the generator's one-step
+    sample f(sigma_max z, sigma_max) = c_skip x + c_out F(c_in x, c_noise, cond) with the episode's
+    z, clipped to [-1, 1], unnormalized and smoothed, fills the queue with its first H_a actions.
+    """
+    import torch
+
+    from .. import consistency as cm
+
+    pc, cfg = policy.preset.policy, policy.preset.consistency
+    memory["history"] = (memory["history"] + [policy.obs_tensors(obs)])[-pc.obs_horizon:]
+    if not memory["queue"]:
+        q = np.asarray(obs["qpos"], dtype=np.float64)
+        if memory["target"] is None or np.linalg.norm(q - memory["target"]) < policy.keypose_threshold:
+            memory["last"] = q.copy() if memory["target"] is None else memory["target"]
+            now = {k: v.unsqueeze(0) for k, v in memory["history"][-1].items()}
+            last = torch.as_tensor(policy.normalizer.normalize("qpos", memory["last"]), dtype=torch.float32)[None]
+            nxt = policy.predictor(now, last)[0].double().numpy()
+            memory["target"] = policy.normalizer.unnormalize("qpos", nxt)
+            memory["switches"].append(memory["step"])
+        target = torch.as_tensor(policy.normalizer.normalize("qpos", memory["target"]), dtype=torch.float32)[None]
+        cond = policy.generator.condition(policy.history_batch(memory["history"]), target)
+        x = cfg.sigma_max * torch.randn((1, policy.generator.horizon, 14), generator=memory["rng"])
+        sigma = torch.full((1,), cfg.sigma_max)
+        c_skip, c_out, c_in = cm.scalings(sigma, cfg.sigma_data, cfg.sigma_min)
+        out = policy.generator.unet(c_in * x, cfg.noise_input_scale * torch.log(sigma), cond)
+        chunk = (c_skip * x + c_out * out).clamp(-1.0, 1.0)
+        memory["queue"] = list(policy.finish_chunk(chunk[0])[: pc.action_horizon])
+    memory["step"] += 1
+    return memory["queue"].pop(0)
+
+
+def run_online(step_fn, policy, task, seed: int, steps: int) -> dict:
+    """``step_fn(policy, memory, obs)`` in closed loop on ``task`` (a simulator) from ``reset(seed)``;
+    ``step_fn`` None runs the library's own policy (``reset``, ``select_action``) in the same loop.
+
+    Returns {'qpos': the joints before each action (steps, 14), 'actions' (steps, 14), 'switches':
+    the steps at which a target was predicted, 'max_reward'}.
+    """
+    import torch
+
+    images = getattr(policy, "obs_mode", "state") == "image"
+    memory, obs, qpos, actions, best = new_memory(policy, seed), task.reset(seed), [], [], 0
+    policy.reset(seed)
+    with torch.no_grad():
+        for _ in range(steps):
+            qpos.append(np.asarray(obs["qpos"], dtype=np.float64).copy())
+            a = policy.select_action(obs) if step_fn is None else step_fn(policy, memory, obs)
+            actions.append(np.asarray(a, dtype=np.float64))
+            obs, r = task.step(actions[-1], images=images)
+            best = max(best, int(r))
+    switches = [e.step for e in policy.keypose_events] if step_fn is None else list(memory["switches"])
+    return {"qpos": np.stack(qpos), "actions": np.stack(actions), "switches": switches, "max_reward": best}
+
+
+def _untrained_bikc():
+    """A freshly initialized smoke-sized Transfer BiKC (its networks deterministic, its actions not useful),
+    for checking the exercise where no trained policy is given."""
+    from ..aloha import QPOS_DIM
+    from ..config import get_preset
+    from ..normalizer import Normalizer
+    from ..policies import build_policy
+
+    rng = np.random.default_rng(0)
+    q = rng.uniform(-1.0, 1.0, (64, QPOS_DIM))
+    norm = Normalizer.fit({"qpos": q, "action": q, "object_poses": rng.uniform(-0.5, 0.5, (64, 7))})
+    return build_policy("bikc", "transfer_cube", "state", norm, get_preset("smoke"), device="cpu", seed=0)
+
+
+def check_online_step(fn: Callable, policy=None, *, seeds: Sequence[int] = (1000, 1001), steps: int = 40,
+                      **kw) -> Callable:
+    """Exercise: ``online_step(policy, memory, obs) -> action (14,)``, one step of online BiKC.
+
+    Runs ``fn`` in closed loop for ``steps`` steps on Transfer from each of ``seeds`` and compares
+    its actions and target switches with the library's policy on the same seeds (the same
+    simulator, noise and networks, so they must agree to float rounding). ``policy``: a state BiKC
+    policy of Transfer (default: an untrained one, checked at its epsilon and at a loose one
+    that switches at every chunk).
+    """
+    from ..sim import make_task
+
+    pols = [policy] if policy is not None else [_untrained_bikc()]
+    if policy is None:
+        loose = _untrained_bikc()
+        loose.keypose_threshold = 100.0  # every arrival test passes: a new target at every chunk
+        pols.append(loose)
+    if pols[0].predictor is None:
+        raise ValueError("check_online_step needs a BiKC policy (one with a keypose predictor)")
+    spec = pols[0].spec
+    task = make_task("transfer_cube", **({"cameras": (spec.camera,), "image_size": tuple(spec.image_size)}
+                                         if pols[0].obs_mode == "image" else {}))
+    cases = {f"seed {sd}, epsilon {p.keypose_threshold:g}": (p, sd) for p in pols for sd in seeds}
+
+    def run(f):
+        def go(label):
+            p, sd = cases[label]
+            out = run_online(f, p, task, sd, steps)
+            return {"actions": out["actions"], "switch steps": np.asarray(out["switches"], dtype=float)}
+        return go
+
+    hints = [(lambda a, k, e, got: isinstance(got, dict) and len(got["switch steps"]) != len(e["switch steps"]),
+              "the switches differ: test arrival at every new chunk (when the queue is empty), with "
+              "||q - target|| < epsilon on the current qpos, and predict from the current observation")]
+    res = run_check("online_step", run(fn), run(None), [((label,), {}) for label in cases], atol=1e-5,
+                    rtol=1e-5, hints=hints, **kw)
+    chosen = fn if res.check.passed else reference_online_step
+
+    import functools
+
+    @functools.wraps(chosen)
+    def wrapper(*a, **k):
+        return chosen(*a, **k)
+
+    wrapper.check = res.check
+    return wrapper

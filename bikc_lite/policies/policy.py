@@ -139,8 +139,8 @@ class Policy:
         """Per entry of ``latencies_ms``: whether that call also ran the keypose predictor."""
         self._rng = torch.Generator().manual_seed(self.seed if seed is None else seed)
 
-    def _tensor_obs(self, raw: dict) -> dict:
-        """One raw observation -> normalized tensors without a batch axis."""
+    def obs_tensors(self, raw: dict) -> dict:
+        """One raw observation -> normalized tensors without a batch axis (what the history holds)."""
         spec = self.spec
         out = {"qpos": torch.as_tensor(self.normalizer.normalize("qpos", np.asarray(raw["qpos"])), dtype=torch.float32)}
         if spec.mode == "state":
@@ -154,13 +154,19 @@ class Policy:
             out[spec.image_key] = resize_images(img, spec.image_size)
         return out
 
-    def _batch(self, items: list[dict]) -> dict:
+    def history_batch(self, history: list[dict]) -> dict:
+        """The generator's observation input, a batch of one: the last ``obs_horizon`` entries of
+        ``history`` (from :meth:`obs_tensors`), the oldest repeated while there are fewer."""
+        if not history:
+            raise ValueError("history_batch needs at least one observation")
+        h = self.preset.policy.obs_horizon
+        items = [history[0]] * (h - len(history)) + list(history[-h:])
         return {k: torch.stack([it[k] for it in items]).unsqueeze(0).to(self.device) for k in items[0]}
 
     # -- acting -----------------------------------------------------------------------
     def observe(self, obs: dict) -> None:
         """Push one raw observation into the H_o-step history (called at every control step)."""
-        self._history.append(self._tensor_obs(obs))
+        self._history.append(self.obs_tensors(obs))
         self._history = self._history[-self.preset.policy.obs_horizon:]
         self._last_obs = obs
 
@@ -197,8 +203,6 @@ class Policy:
         if not self._history:
             raise ValueError("predict_action_chunk needs an observation first")
         obs, cur = self._last_obs, self._history[-1]
-        h = self.preset.policy.obs_horizon
-        hist = [self._history[0]] * (h - len(self._history)) + self._history
         target = None
         if self.predictor is not None:
             q = np.asarray(obs["qpos"], dtype=np.float64)
@@ -217,7 +221,7 @@ class Policy:
                     self._predict_target(cur, dev)
             target = torch.as_tensor(self.normalizer.normalize("qpos", self.target_keypose),
                                      dtype=torch.float32).unsqueeze(0).to(self.device)
-        return self._batch(hist), target
+        return self.history_batch(self._history), target
 
     def threshold_now(self) -> float:
         """The epsilon the arrival test uses for the target in force: ``first_keypose_threshold``
