@@ -67,13 +67,10 @@ class ConsistencyConfig:
     the rest is split equally into the stages 1 .. ect_stages - 1. None: all stages are equal."""
     ect_top_fraction: float = 0.0
     """'ect' only: the fraction of each batch trained at exactly t = sigma_max, the level one-step sampling starts from."""
-    cd_steps: int = 10
-    """'cd' only: the distillation grid is the teacher's DDIM timesteps for this many steps (10: DP-10's own,
-    t = 90, 80, ..., 0), between sigma_min and sigma_max; each pair is one of the teacher's DDIM jumps."""
     teacher: str | None = None
     """'cd' only: the checkpoint folder of a trained diffusion policy of the same task, observations and
     demos (``dp`` for a CP student, ``kdp``, the keypose-conditioned one, for a BiKC student) whose DDIM
-    steps between its own noise levels give the consistency targets."""
+    step between the two levels of each pair of CT's grid gives the consistency target."""
 
     def __post_init__(self):
         _require("consistency", [
@@ -89,7 +86,6 @@ class ConsistencyConfig:
             ("two_step_sigma", self.two_step_sigma, self.sigma_min < self.two_step_sigma < self.sigma_max,
              f"between sigma_min and sigma_max ({self.sigma_min}, {self.sigma_max})"),
             ("training", self.training, self.training in CONSISTENCY_TRAININGS, "'ct', 'ect' or 'cd'"),
-            ("cd_steps", self.cd_steps, self.cd_steps >= 1, ">= 1"),
             ("teacher", self.teacher, (self.teacher is not None) == (self.training == "cd"),
              "a diffusion policy's checkpoint folder with training='cd' (and only then)"),
             ("ect_stages", self.ect_stages, self.ect_stages >= 1, ">= 1"),

@@ -292,19 +292,12 @@ def ect_loss(net: Network, x: torch.Tensor, cond, k: int, total_steps: int,
     return per.mean(), {"stage": stage, "mean_gap_ratio": float((r / t).mean())}
 
 
-def cd_levels(teacher_sigmas: torch.Tensor, cfg: ConsistencyConfig = ConsistencyConfig()) -> torch.Tensor:
-    """The ascending grid of consistency distillation: sigma_min, the given teacher levels strictly
-    between sigma_min and sigma_max (in any order), and sigma_max (where one-step sampling starts), float64."""
-    inner = sorted(float(s) for s in teacher_sigmas if cfg.sigma_min < float(s) < cfg.sigma_max)
-    return torch.tensor([cfg.sigma_min] + inner + [cfg.sigma_max], dtype=torch.float64)
-
-
 def cd_loss(net: Network, x: torch.Tensor, cond, levels: torch.Tensor, teacher: Callable,
             cfg: ConsistencyConfig = ConsistencyConfig(), *,
             rng: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
     """Consistency distillation (Song et al. 2023, Algorithm 2) from a teacher denoiser, batch mean and info.
 
-    A pair sigma_n < sigma_{n+1} of ``levels`` (:func:`cd_levels`; n drawn as in
+    A pair sigma_n < sigma_{n+1} of the ascending grid ``levels`` (n drawn as in
     :func:`index_probabilities`) and one z per sample: the student sees x_hi = x + sigma_{n+1} z;
     the teacher's deterministic step (DDIM, the Euler step of the probability-flow ODE)
     x_lo = D + (sigma_n / sigma_{n+1})(x_hi - D), D = ``teacher(x_hi, sigma_{n+1})``, gives the point the
@@ -389,11 +382,9 @@ def sampling_sigmas(k: int, cfg: ConsistencyConfig = ConsistencyConfig()) -> lis
 
 def training_levels(cfg: ConsistencyConfig = ConsistencyConfig()) -> torch.Tensor | None:
     """The noise levels the network is trained at by the end of a 'ct' run (the final curriculum
-    grid, N = s1 + 1 Karras points), or None for 'ect', which trains on continuous sigma, and for 'cd',
-    whose grid is the teacher's DDIM levels (:func:`cd_levels`)."""
+    grid, N = s1 + 1 Karras points; 'cd' distills on the same grid), or None for 'ect', which trains on
+    continuous sigma."""
     if cfg.training == "ect":
-        return None
-    if cfg.training == "cd":  # the teacher's levels, known where the objective holds the teacher
         return None
     return karras_sigmas(cfg.s1 + 1, cfg.sigma_min, cfg.sigma_max, cfg.rho)
 

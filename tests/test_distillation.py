@@ -55,32 +55,17 @@ def test_denoiser_steps_are_the_ddim_sampler_in_variance_exploding_form(clip):
     assert torch.allclose(x, want, atol=1e-5)
 
 
-def test_cd_levels_hold_the_teachers_levels_between_the_ends():
-    cfg = ConsistencyConfig(sigma_max=10.0)
-    sig = DDPM(DiffusionConfig()).sigmas()
-    lv = cm.cd_levels(sig, cfg)
-    assert float(lv[0]) == cfg.sigma_min and float(lv[-1]) == 10.0
-    assert torch.all(lv[1:] > lv[:-1])
-    inside = sig[(sig > cfg.sigma_min) & (sig < 10.0)]
-    assert torch.equal(lv[1:-1], inside) and len(inside) > 80
+def test_distillation_uses_consistency_trainings_grid_and_curriculum():
+    """Only the target point differs from 'ct': the pairs are those of the N(k) Karras grid at each step."""
+    from bikc_lite.policies.objectives import ConsistencyObjective
 
-
-def test_the_objectives_grid_is_the_teachers_ddim_levels():
-    """With cd_steps = 10 the pairs are DP-10's own DDIM jumps (t = 90, 80, ..., 0), plus sigma_max above."""
-    from bikc_lite.policies.objectives import ConsistencyObjective, DiffusionTeacher
-
-    class Gen(torch.nn.Module):  # just enough of a diffusion generator to be a teacher
-        from bikc_lite.policies.objectives import DiffusionObjective as _D
-        objective = _D(DiffusionConfig())
-
-    obj = ConsistencyObjective(ConsistencyConfig(sigma_max=10.0, training="cd", teacher="x", cd_steps=10))
-    with pytest.raises(ValueError, match="needs the teacher"):
-        obj.cd_grid()
-    obj.teacher = DiffusionTeacher(Gen())
-    sig = DDPM(DiffusionConfig()).sigmas()
-    want = [0.002] + [float(sig[t]) for t in range(0, 100, 10)] + [10.0]
-    assert obj.cd_grid().tolist() == pytest.approx(want)
-    assert float(sig[90]) < 10.0 < float(sig[99])
+    cfg = ConsistencyConfig(sigma_max=10.0, training="cd", teacher="x")
+    obj = ConsistencyObjective(cfg)
+    for k in (0, 999, 1000, 4999):
+        want = cm.karras_sigmas(cm.curriculum_n(k, 5000, cfg.s0, cfg.s1), cfg.sigma_min, 10.0, cfg.rho)
+        assert torch.equal(obj.cd_grid(k, 5000), want)
+    assert len(obj.cd_grid(0, 5000)) == 11 and len(obj.cd_grid(4999, 5000)) == 161
+    assert cm.two_step_level(cfg) == cm.two_step_level(ConsistencyConfig(sigma_max=10.0))  # trained on CT's levels
 
 
 def test_distillation_from_a_point_mass_teacher_is_consistency_training():
@@ -94,7 +79,7 @@ def test_distillation_from_a_point_mass_teacher_is_consistency_training():
 
     cfg = ConsistencyConfig(sigma_max=10.0)
     x = torch.rand(SHAPE) * 2 - 1
-    levels = cm.cd_levels(DDPM(DiffusionConfig()).sigmas(), cfg)
+    levels = cm.karras_sigmas(21, cfg.sigma_min, cfg.sigma_max, cfg.rho)
     loss, info = cm.cd_loss(f, x, None, levels, lambda xs, s: x, cfg, rng=torch.Generator().manual_seed(5))
     g = torch.Generator().manual_seed(5)  # the same draws, in cd_loss's order
     idx = torch.multinomial(cm.index_probabilities(levels, cfg), SHAPE[0], replacement=True, generator=g)
@@ -109,7 +94,9 @@ def test_distilled_from_the_gaussian_denoiser_the_model_learns_the_closed_form_c
     f*(x, sigma) = s x / sqrt(s^2 + sigma^2). A small network distilled from the first approaches the
     second, one-step samples f(sigma_max z) get the data's spread, and an untrained one does not."""
     s, cfg = 0.5, ConsistencyConfig(sigma_max=10.0)
-    levels = cm.cd_levels(DDPM(DiffusionConfig()).sigmas(), cfg)
+    # a fine grid: each pair is one Euler (DDIM) step of the teacher, whose discretization error on the
+    # curved paths of Gaussian data is what a coarse grid distills (21 levels: std 0.43 instead of 0.5)
+    levels = cm.karras_sigmas(61, cfg.sigma_min, cfg.sigma_max, cfg.rho)
     torch.manual_seed(0)
     mlp = torch.nn.Sequential(torch.nn.Linear(2, 64), torch.nn.SiLU(), torch.nn.Linear(64, 64), torch.nn.SiLU(),
                               torch.nn.Linear(64, 1))

@@ -71,7 +71,7 @@ class ConsistencyObjective:
         ``consistency.training`` 'ct' (the paper's): pairs of neighbouring levels of the N(k)
         grid, x_lo = x + sigma_lo z, info {'n_points': N(k)}; 'ect': continuous t with a gap that
         shrinks from denoising (:func:`~bikc_lite.consistency.ect_loss`), info {'stage',
-        'mean_gap_ratio'}; 'cd': neighbouring levels of the teacher's grid, x_lo the teacher's DDIM
+        'mean_gap_ratio'}; 'cd': neighbouring levels of the N(k) grid, x_lo the teacher's DDIM
         step from x + sigma_hi z (:func:`~bikc_lite.consistency.cd_loss`), with the teacher's own
         condition ``teacher_cond`` of the batch.
         """
@@ -80,24 +80,26 @@ class ConsistencyObjective:
                 raise ValueError("consistency.training='cd' needs its teacher attached (train loads it from "
                                  "consistency.teacher) and the teacher's condition of the batch")
             # NOTE(bikc): training='cd' distills the consistency generator from a trained diffusion policy (Consistency Policy's recipe); the paper trains it from scratch.
-            return cm.cd_loss(net, x, cond, self.cd_grid(), self.teacher.denoiser(teacher_cond), self.cfg, rng=rng)
+            return cm.cd_loss(net, x, cond, self.cd_grid(step, total_steps), self.teacher.denoiser(teacher_cond),
+                              self.cfg, rng=rng)
         if self.cfg.training == "ect":
             # NOTE(bikc): training='ect' replaces the paper's discrete CT curriculum by ECT's continuous, shrinking-gap consistency training that starts as denoising.
             return cm.ect_loss(net, x, cond, step, total_steps, self.cfg, rng=rng)
         loss, info = cm.ct_loss(net, x, cond, step, total_steps, self.cfg, rng=rng)
         return loss, {"n_points": info.n_points}
 
-    def cd_grid(self) -> torch.Tensor:
-        """training='cd': sigma_min, the teacher's levels at its ``cd_steps`` DDIM timesteps, sigma_max (ascending).
+    def cd_grid(self, step: int, total_steps: int) -> torch.Tensor:
+        """training='cd': consistency training's own grid at this step, the N(k)-point Karras levels of the
+        curriculum, so that only the target point of each pair differs from 'ct'.
 
-        A grid of all the teacher's ~100 levels was tried first: the consistency has to propagate
-        through every pair, and at 4 000 steps its one-step chunks were 8x worse than discrete CT's
-        (Insertion CP, docs/generator.md), its held-out error growing during training.
+        Two grids of the teacher's own levels were tried first on Insertion CP: all ~100 of them (4 000
+        steps: 0.123 rad, jitter 52x) and DP-10's 12 DDIM levels; both fitted far slower than CT's grid,
+        and so did CT's own target on the DDIM grid (docs/generator.md): the grid, not the teacher, was
+        what failed.
         """
-        if self.teacher is None:
-            raise ValueError("the distillation grid needs the teacher (train attaches it from consistency.teacher)")
-        ddpm = self.teacher.ddpm
-        return cm.cd_levels(ddpm.sigmas()[ddpm.timesteps(self.cfg.cd_steps)], self.cfg)
+        cfg = self.cfg
+        return cm.karras_sigmas(cm.curriculum_n(step, total_steps, cfg.s0, cfg.s1), cfg.sigma_min, cfg.sigma_max,
+                                cfg.rho)
 
     def sample(self, net, shape, cond, steps: int | None = None, rng: torch.Generator | None = None, device=None):
         """x = f(sigma_max z, sigma_max) (or ``steps`` levels of :func:`~bikc_lite.consistency.sampling_sigmas`), clipped to [-1, 1]."""
