@@ -82,8 +82,7 @@ KINDS: dict[str, PolicyKind] = {
     "act": PolicyKind("act", "ACT", _act, horizon=lambda p: p.act.chunk_size, pad="episode",
                       train_overrides=lambda p: {"lr": p.act.lr, "batch_size": p.act.batch_size}, paper_latency_ms=26.0,
                       samples_chunks=False),
-    # not in the paper: BiKC's keypose predictor and keypose-conditioned generator trained and sampled as
-    # DP's diffusion model (DDIM-10); the teacher of a distilled BiKC, and a keypose ablation of DP
+    # NOTE(bikc): kind kdp (not in the paper) is BiKC's predictor and keypose-conditioned UNet trained and sampled as DP (DDIM-10): a distilled BiKC's teacher and a keypose ablation of DP.
     "kdp": PolicyKind("kdp", "BiKC-DP", _kdp),
 }
 """The policy kinds, by name."""
