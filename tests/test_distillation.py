@@ -55,16 +55,26 @@ def test_denoiser_steps_are_the_ddim_sampler_in_variance_exploding_form(clip):
     assert torch.allclose(x, want, atol=1e-5)
 
 
-def test_distillation_uses_consistency_trainings_grid_and_curriculum():
-    """Only the target point differs from 'ct': the pairs are those of the N(k) Karras grid at each step."""
-    from bikc_lite.policies.objectives import ConsistencyObjective
+def test_distillation_uses_consistency_trainings_grid_above_the_teachers_lowest_level():
+    """Only the target point differs from 'ct': the pairs are those of the N(k) Karras grid at each step,
+    without the levels below the teacher's lowest (where it was never trained), sigma_min kept."""
+    from bikc_lite.policies.objectives import ConsistencyObjective, DiffusionObjective, DiffusionTeacher
+
+    class Gen(torch.nn.Module):  # just enough of a diffusion generator to be a teacher
+        objective = DiffusionObjective(DiffusionConfig())
 
     cfg = ConsistencyConfig(sigma_max=10.0, training="cd", teacher="x")
     obj = ConsistencyObjective(cfg)
+    with pytest.raises(ValueError, match="needs the teacher"):
+        obj.cd_grid(0, 5000)
+    obj.teacher = DiffusionTeacher(Gen())
+    lowest = float(DDPM(DiffusionConfig()).sigmas()[0])
+    assert 0.02 < lowest < 0.03
     for k in (0, 999, 1000, 4999):
-        want = cm.karras_sigmas(cm.curriculum_n(k, 5000, cfg.s0, cfg.s1), cfg.sigma_min, 10.0, cfg.rho)
-        assert torch.equal(obj.cd_grid(k, 5000), want)
-    assert len(obj.cd_grid(0, 5000)) == 11 and len(obj.cd_grid(4999, 5000)) == 161
+        full = cm.karras_sigmas(cm.curriculum_n(k, 5000, cfg.s0, cfg.s1), cfg.sigma_min, 10.0, cfg.rho).tolist()
+        want = full[:1] + [v for v in full[1:] if v >= lowest]
+        assert obj.cd_grid(k, 5000).tolist() == want
+    assert len(obj.cd_grid(4999, 5000)) == 1 + sum(v >= lowest for v in cm.karras_sigmas(161, 0.002, 10.0).tolist())
     assert cm.two_step_level(cfg) == cm.two_step_level(ConsistencyConfig(sigma_max=10.0))  # trained on CT's levels
 
 

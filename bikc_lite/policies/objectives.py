@@ -89,17 +89,23 @@ class ConsistencyObjective:
         return loss, {"n_points": info.n_points}
 
     def cd_grid(self, step: int, total_steps: int) -> torch.Tensor:
-        """training='cd': consistency training's own grid at this step, the N(k)-point Karras levels of the
-        curriculum, so that only the target point of each pair differs from 'ct'.
+        """training='cd': consistency training's own grid at this step (the N(k)-point Karras levels of the
+        curriculum) without its levels below the teacher's lowest one, sigma_min kept: only the target
+        point of each pair differs from 'ct'.
 
-        Two grids of the teacher's own levels were tried first on Insertion CP: all ~100 of them (4 000
-        steps: 0.123 rad, jitter 52x) and DP-10's 12 DDIM levels; both fitted far slower than CT's grid,
-        and so did CT's own target on the DDIM grid (docs/generator.md): the grid, not the teacher, was
-        what failed.
+        Below its lowest level (sigma 0.025 for 100 cosine steps) a diffusion teacher was never trained,
+        and its DDIM chain on the full grid ends 0.0064 rad from the demonstrations on Insertion against
+        0.0032 without those levels (DP-10's own sampler: 0.0027). Grids of the teacher's own levels
+        (all ~100, or DP-10's 12) fitted far slower than CT's grid, and so did CT's own target on them
+        (docs/generator.md).
         """
+        if self.teacher is None:
+            raise ValueError("the distillation grid needs the teacher (train attaches it from consistency.teacher)")
         cfg = self.cfg
-        return cm.karras_sigmas(cm.curriculum_n(step, total_steps, cfg.s0, cfg.s1), cfg.sigma_min, cfg.sigma_max,
+        grid = cm.karras_sigmas(cm.curriculum_n(step, total_steps, cfg.s0, cfg.s1), cfg.sigma_min, cfg.sigma_max,
                                 cfg.rho)
+        lowest = float(self.teacher.ddpm.sigmas()[0])
+        return torch.cat([grid[:1], grid[1:][grid[1:] >= lowest]])
 
     def sample(self, net, shape, cond, steps: int | None = None, rng: torch.Generator | None = None, device=None):
         """x = f(sigma_max z, sigma_max) (or ``steps`` levels of :func:`~bikc_lite.consistency.sampling_sigmas`), clipped to [-1, 1]."""
