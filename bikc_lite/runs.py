@@ -71,10 +71,29 @@ def lesson_demos(task: str, preset: Preset, obs_mode: str = "state", *, order: s
     return folder
 
 
-def run_folder(task: str, kind: str, order: str | None = None) -> Path:
+def run_folder(task: str, kind: str, order: str | None = None, belt_speed: float | None = None) -> Path:
     """``data_root()/runs/<task>/<kind>``, where trained lesson policies live (``<task>_order_<order>``
-    for policies learned from one-arm-first Insertion demos)."""
-    return data_root() / "runs" / (task if order is None else f"{task}_order_{order}") / kind
+    for policies learned from one-arm-first Insertion demos, ``<task>_belt<mm/s>`` for demos with the
+    belt at other than the task's default speed)."""
+    name = task if order is None else f"{task}_order_{order}"
+    return data_root() / "runs" / (name + _belt_suffix(task, belt_speed)) / kind
+
+
+def _belt_suffix(task: str, belt_speed: float | None) -> str:
+    from .aloha import task_spec
+
+    default = task_spec(task).belt_speed
+    if belt_speed is None or not default or abs(float(belt_speed) - default) < 1e-12:
+        return ""
+    return f"_belt{round(1000 * float(belt_speed))}"
+
+
+def demos_belt_speed(task: str, demos) -> float | None:
+    """The belt speed the episodes in the folder ``demos`` were recorded at (None for a task without a belt)."""
+    from .aloha import task_spec
+    from .data import belt_speed_of, list_episodes
+
+    return belt_speed_of(list_episodes(Path(demos)), task) if task_spec(task).belt_speed else None
 
 
 def checkpoint_preset(folder) -> str | None:
@@ -145,7 +164,7 @@ def load_or_train(task: str, kind: str, demos, preset: Preset | None = None, *, 
     from .train import train_policy
 
     preset = preset or get_preset()
-    main = run_folder(task, kind, order)
+    main = run_folder(task, kind, order, demos_belt_speed(task, demos))  # a policy per belt speed of the demos
     alt = main.with_name(f"{kind}_{preset.name}")
     for folder in (main, alt):
         if _matches(folder, task, kind, obs_mode, preset):
@@ -213,6 +232,10 @@ def get_policy(task: str, kind: str, demos, preset: Preset | None = None, *, sou
                              device=device)
     if source == "pretrained":
         e = pretrained.entry(task, kind, order=order)
+        speed = demos_belt_speed(task, demos) if demos is not None and Path(demos).is_dir() else None
+        if _belt_suffix(task, speed):
+            raise ValueError(f"the shipped {task} policies were trained with the belt at the task's default speed, "
+                             f"these demos at {speed} m/s; use source='train' to train policies at that speed")
         if e["obs"] != obs_mode:
             raise ValueError(f"the shipped {task}/{kind} policy sees {e['obs']!r} observations, not {obs_mode!r}; "
                              f"use source='train' for {obs_mode!r}")

@@ -99,3 +99,19 @@ def test_a_speed_where_it_does_not_apply_is_refused(argv, needle, tmp_path, caps
     assert cli(argv + out) == 2
     assert needle in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
+
+
+def test_lessons_keep_a_policy_per_belt_speed_and_ship_none_at_another(fast, tmp_path, monkeypatch):
+    from bikc_lite import runs
+    from bikc_lite.config import get_preset
+
+    root, _ = fast
+    monkeypatch.setenv("BIKC_LITE_DATA", str(tmp_path))
+    assert runs.run_folder("conveyor", "cp").parent.name == "conveyor"
+    assert runs.run_folder("conveyor", "cp", belt_speed=0.074).parent.name == "conveyor"
+    assert runs.run_folder("conveyor", "cp", belt_speed=0.15).parent.name == "conveyor_belt150"
+    assert runs.demos_belt_speed("conveyor", root / "demos") == 0.15
+    pol, report, message = runs.load_or_train("conveyor", "cp", root / "demos", get_preset("smoke"))
+    assert "conveyor_belt150" in message and report["belt_speed"] == 0.15
+    with pytest.raises(ValueError, match=r"trained with the belt at the task's default speed, these demos at 0.15 m/s"):
+        runs.get_policy("conveyor", "cp", root / "demos", get_preset("lesson"), source="pretrained")
