@@ -53,10 +53,15 @@ def add_settings_arguments(p) -> None:
     p.add_argument("--sampling-steps", type=int, default=None, metavar="K",
                    help="network calls per chunk: K-step consistency sampling for BiKC and CP (default 1, the paper's), "
                         "K DDIM steps for DP (default diffusion.eval_steps); ACT has one")
+    p.add_argument("--keypose", default=None, choices=("predicted", "frozen", "oracle"),
+                   help="BiKC intervention: where the targets come from: the predictor (default), the first prediction "
+                        "never replaced (frozen), or the keyposes of a scripted demonstration from the same seed (oracle)")
+    p.add_argument("--keypose-noise", type=float, default=None, metavar="RAD",
+                   help="BiKC intervention: Gaussian noise (std, rad) added to the 12 arm joints of every target")
 
 
 def check_settings(*, epsilon=None, epsilon_first=None, action_smoothing=None, keypose_joints=None,
-                   no_ensemble: bool = False, sampling_steps=None) -> None:
+                   no_ensemble: bool = False, sampling_steps=None, keypose=None, keypose_noise=None) -> None:
     """The value checks of :func:`apply_settings`, for before a policy is loaded."""
     from .policies import check_smoothing
     from .policies.policy import check_sampling_steps
@@ -70,6 +75,21 @@ def check_settings(*, epsilon=None, epsilon_first=None, action_smoothing=None, k
         check_smoothing(action_smoothing)
     if sampling_steps is not None:
         check_sampling_steps(sampling_steps, "--sampling-steps")
+    if keypose is not None or keypose_noise is not None:
+        intervention(keypose, keypose_noise)
+
+
+def intervention(keypose=None, keypose_noise=None):
+    """The :class:`~bikc_lite.interventions.KeyposeIntervention` of ``--keypose`` / ``--keypose-noise``
+    (None when neither is given)."""
+    from .interventions import KeyposeIntervention
+
+    if keypose is None and keypose_noise is None:
+        return None
+    try:
+        return KeyposeIntervention(keypose or "predicted", 0.0 if keypose_noise is None else float(keypose_noise))
+    except ValueError as exc:
+        raise ValueError(f"--keypose / --keypose-noise: {exc}") from None
 
 
 def apply_settings(policy, **settings) -> None:
@@ -94,12 +114,19 @@ def apply_settings(policy, **settings) -> None:
         policy.temporal_ensemble = False
     if get("keypose_joints") is not None:
         policy.keypose_joints = get("keypose_joints")
+    iv = intervention(get("keypose"), get("keypose_noise"))
+    if iv is not None:
+        if getattr(policy, "predictor", None) is None:
+            raise ValueError(f"--keypose and --keypose-noise apply to BiKC (a policy with a keypose predictor), "
+                             f"not {policy.kind}")
+        policy.keypose_intervention = iv
+        policy.reset()
 
 
 def settings_of(args) -> dict:
     """The :func:`apply_settings` keywords of parsed ``eval`` / ``diagnose`` options."""
     return {k: getattr(args, k) for k in ("epsilon", "epsilon_first", "action_smoothing", "keypose_joints",
-                                          "no_ensemble", "sampling_steps")}
+                                          "no_ensemble", "sampling_steps", "keypose", "keypose_noise")}
 
 
 def add_arguments(p) -> None:

@@ -436,7 +436,9 @@ def json_report(report: dict, policy, checkpoint: str) -> dict:
             "first_keypose_threshold": policy.first_keypose_threshold,
             "action_smoothing": policy.action_smoothing,
             "temporal_ensemble": policy.ensembling, "keypose_joints": policy.keypose_joints,
-            "sampling_steps": getattr(policy, "sampling_steps", None)}
+            "sampling_steps": getattr(policy, "sampling_steps", None),
+            "keypose_intervention": (policy.keypose_intervention.describe()
+                                     if getattr(policy, "keypose_intervention", None) is not None else None)}
 
 
 def _stats(x: list[float]) -> dict:

@@ -75,6 +75,8 @@ class Policy:
     """For a generator with ``open_loop_steps`` (ACT): query every step and ensemble (True) or run each chunk open-loop; None: ``eval.temporal_ensemble``."""
     sampling_steps: int | None = None
     """Network calls per chunk (consistency: k-step sampling; DP: DDIM steps); None: the objective's default (1 for BiKC and CP)."""
+    keypose_intervention: object | None = None
+    """A :class:`bikc_lite.interventions.KeyposeIntervention` replacing or perturbing the predicted targets (None: the predictor's)."""
 
     def __post_init__(self):
         if self.keypose_threshold is None:
@@ -138,6 +140,8 @@ class Policy:
         self.keypose_calls: list[bool] = []
         """Per entry of ``latencies_ms``: whether that call also ran the keypose predictor."""
         self._rng = torch.Generator().manual_seed(self.seed if seed is None else seed)
+        iv = self.keypose_intervention
+        self._intervention = iv.start(self.task, self.seed if seed is None else seed) if iv is not None else None
 
     def obs_tensors(self, raw: dict) -> dict:
         """One raw observation -> normalized tensors without a batch axis (what the history holds)."""
@@ -216,7 +220,8 @@ class Policy:
                     # NOTE(bikc): eval.keypose_joints = 'arms' tests arrival on the 12 arm joints only (the paper: all 14, grippers included).
                     diff = diff[list(ARM_JOINTS)]
                 dev = float(np.linalg.norm(diff))
-                if dev < self.threshold_now():
+                frozen = self.keypose_intervention is not None and self.keypose_intervention.frozen
+                if dev < self.threshold_now() and not frozen:
                     self.last_keypose = self.target_keypose
                     self._predict_target(cur, dev)
             target = torch.as_tensor(self.normalizer.normalize("qpos", self.target_keypose),
@@ -237,6 +242,9 @@ class Policy:
                                dtype=torch.float32).unsqueeze(0).to(self.device)
         pred = self.predictor(obs, last)[0].cpu().double().numpy()
         self.target_keypose = self.normalizer.unnormalize("qpos", pred)
+        if self.keypose_intervention is not None:
+            self.target_keypose = self.keypose_intervention.target(self._intervention, len(self.keypose_events),
+                                                                   self.target_keypose)
         self.keypose_events.append(KeyposeEvent(self._step, self.target_keypose.copy(), deviation))
 
     def select_action(self, obs: dict) -> np.ndarray:

@@ -1,0 +1,83 @@
+"""Keypose interventions: what a BiKC policy does when it is given another target keypose.
+
+The paper's claim is that conditioning the generator on a predicted keypose makes each stage
+reliable. Whether the generator *follows* the keypose it is given is measured by replacing the
+predictor's output in closed loop (``eval --keypose MODE [--keypose-noise S]``):
+
+- ``predicted``: the policy's own predictor (what the paper runs), optionally with noise;
+- ``frozen``: the first predicted target is never replaced (the arrival test never passes);
+- ``oracle``: the targets are the keyposes the scripted demonstrator passes through from the
+  same initial state (the merged keyposes of a demonstration recorded for the episode's seed,
+  with the task's keypose settings), in order, one per switch; after the last, the last again.
+
+``noise`` S adds independent N(0, S^2) radians to the six arm joints of each arm of every target
+(the grippers are left alone), from a generator seeded by the episode's seed, so the generator's
+own noise stream is unchanged by it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .aloha import ARM_JOINTS
+
+KEYPOSE_MODES = ("predicted", "frozen", "oracle")
+"""Valid ``--keypose`` modes."""
+
+
+@dataclass(frozen=True)
+class KeyposeIntervention:
+    """Where BiKC's targets come from in closed loop (see the module doc)."""
+
+    mode: str = "predicted"
+    noise: float = 0.0
+    """Standard deviation (rad) added to the 12 arm joints of every target."""
+
+    def __post_init__(self):
+        if self.mode not in KEYPOSE_MODES:
+            raise ValueError(f"keypose mode must be one of {', '.join(KEYPOSE_MODES)}, got {self.mode!r}")
+        if not (np.isfinite(self.noise) and self.noise >= 0):
+            raise ValueError(f"keypose noise must be a number of radians >= 0, got {self.noise!r}")
+
+    @property
+    def frozen(self) -> bool:
+        return self.mode == "frozen"
+
+    def describe(self) -> dict:
+        return {"mode": self.mode, "noise_rad": float(self.noise)}
+
+    def start(self, task: str, seed: int) -> dict:
+        """The episode's state: the noise generator and, for 'oracle', the demonstrated keyposes ``(M, 14)``."""
+        state = {"rng": np.random.default_rng([int(seed), 7919])}
+        if self.mode == "oracle":
+            state["oracle"] = demonstrated_keyposes(task, seed)
+        return state
+
+    def target(self, state: dict, index: int, predicted: np.ndarray) -> np.ndarray:
+        """The ``index``-th target of the episode (0 = the first), raw ``(14,)``, from the predictor's ``predicted``."""
+        if self.mode == "oracle":
+            ks = state["oracle"]
+            base = np.array(ks[min(index, len(ks) - 1)], dtype=np.float64)
+        else:
+            base = np.array(predicted, dtype=np.float64)
+        if self.noise > 0:
+            arms = list(ARM_JOINTS)
+            base[arms] += state["rng"].normal(0.0, self.noise, len(arms))
+        return base
+
+
+def demonstrated_keyposes(task: str, seed: int) -> np.ndarray:
+    """The merged keyposes ``(M, 14)`` (joint positions at t_1 .. t_M) of a scripted demonstration from ``seed``."""
+    from .keypose_config import KeyposeConfig
+    from .keyposes_cli import episode_keyposes
+    from .sim.scripted import Demonstrator
+
+    demo = Demonstrator(task)
+    try:
+        ep = demo.record(int(seed))
+    finally:
+        demo.close()
+    merged = episode_keyposes(ep, KeyposeConfig.for_task(task)).merged
+    return np.asarray(ep.qpos, dtype=np.float64)[merged[1:]]
