@@ -17,6 +17,7 @@ own noise stream is unchanged by it.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -68,8 +69,10 @@ class KeyposeIntervention:
         return base
 
 
+@functools.lru_cache(maxsize=256)
 def demonstrated_keyposes(task: str, seed: int) -> np.ndarray:
-    """The merged keyposes ``(M, 14)`` (joint positions at t_1 .. t_M) of a scripted demonstration from ``seed``."""
+    """The merged keyposes ``(M, 14)`` (joint positions at t_1 .. t_M) of a scripted demonstration from ``seed``
+    (cached per process, read-only)."""
     from .keypose_config import KeyposeConfig
     from .keyposes_cli import episode_keyposes
     from .sim.scripted import Demonstrator
@@ -80,4 +83,6 @@ def demonstrated_keyposes(task: str, seed: int) -> np.ndarray:
     finally:
         demo.close()
     merged = episode_keyposes(ep, KeyposeConfig.for_task(task)).merged
-    return np.asarray(ep.qpos, dtype=np.float64)[merged[1:]]
+    out = np.asarray(ep.qpos, dtype=np.float64)[merged[1:]]
+    out.setflags(write=False)
+    return out
