@@ -12,7 +12,9 @@ predictor's output in closed loop (``eval --keypose MODE [--keypose-noise S]``):
 
 ``noise`` S adds independent N(0, S^2) radians to the six arm joints of each arm of every target
 (the grippers are left alone), from a generator seeded by the episode's seed, so the generator's
-own noise stream is unchanged by it.
+own noise stream is unchanged by it. With ``arrival='clean'`` the arrival test compares the joints
+with the target before the noise (the generator alone sees the noisy one); by default it compares
+them with the target the generator is given, as the policy would.
 """
 
 from __future__ import annotations
@@ -35,10 +37,15 @@ class KeyposeIntervention:
     mode: str = "predicted"
     noise: float = 0.0
     """Standard deviation (rad) added to the 12 arm joints of every target."""
+    arrival: str = "target"
+    """What the arrival test compares the joints with: 'target' (what the generator is given) or 'clean'
+    (the target before the noise)."""
 
     def __post_init__(self):
         if self.mode not in KEYPOSE_MODES:
             raise ValueError(f"keypose mode must be one of {', '.join(KEYPOSE_MODES)}, got {self.mode!r}")
+        if self.arrival not in ("target", "clean"):
+            raise ValueError(f"keypose arrival must be 'target' or 'clean', got {self.arrival!r}")
         if not (np.isfinite(self.noise) and self.noise >= 0):
             raise ValueError(f"keypose noise must be a number of radians >= 0, got {self.noise!r}")
 
@@ -47,7 +54,7 @@ class KeyposeIntervention:
         return self.mode == "frozen"
 
     def describe(self) -> dict:
-        return {"mode": self.mode, "noise_rad": float(self.noise)}
+        return {"mode": self.mode, "noise_rad": float(self.noise), "arrival": self.arrival}
 
     def start(self, task: str, seed: int) -> dict:
         """The episode's state: the noise generator and, for 'oracle', the demonstrated keyposes ``(M, 14)``."""
@@ -56,17 +63,19 @@ class KeyposeIntervention:
             state["oracle"] = demonstrated_keyposes(task, seed)
         return state
 
-    def target(self, state: dict, index: int, predicted: np.ndarray) -> np.ndarray:
-        """The ``index``-th target of the episode (0 = the first), raw ``(14,)``, from the predictor's ``predicted``."""
+    def target(self, state: dict, index: int, predicted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The ``index``-th target of the episode (0 = the first) from the predictor's ``predicted``, raw
+        ``(14,)``: (what the generator is given, what the arrival test compares the joints with)."""
         if self.mode == "oracle":
             ks = state["oracle"]
-            base = np.array(ks[min(index, len(ks) - 1)], dtype=np.float64)
+            clean = np.array(ks[min(index, len(ks) - 1)], dtype=np.float64)
         else:
-            base = np.array(predicted, dtype=np.float64)
+            clean = np.array(predicted, dtype=np.float64)
+        given = clean.copy()
         if self.noise > 0:
             arms = list(ARM_JOINTS)
-            base[arms] += state["rng"].normal(0.0, self.noise, len(arms))
-        return base
+            given[arms] += state["rng"].normal(0.0, self.noise, len(arms))
+        return given, (clean if self.arrival == "clean" else given)
 
 
 @functools.lru_cache(maxsize=256)

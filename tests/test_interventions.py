@@ -74,7 +74,8 @@ def test_eval_records_the_intervention_and_refuses_it_where_it_does_not_apply(bi
     out = tmp_path / "e.json"
     assert cli(["eval", "--task", "transfer_cube", "--checkpoint", str(bikc), "--episodes", "1", "--steps", "16",
                 "--json", str(out), "--keypose", "frozen", "--keypose-noise", "0.05", "--no-progress"]) == 0
-    assert json.loads(out.read_text())["keypose_intervention"] == {"mode": "frozen", "noise_rad": 0.05}
+    assert json.loads(out.read_text())["keypose_intervention"] == {"mode": "frozen", "noise_rad": 0.05,
+                                                                   "arrival": "target"}
     assert cli(["eval", "--task", "transfer_cube", "--checkpoint", str(bikc), "--episodes", "1", "--steps", "16",
                 "--json", str(tmp_path / "n.json"), "--keypose-noise", "-1", "--no-progress"]) == 2
     assert "keypose noise must be a number of radians >= 0" in capsys.readouterr().err
@@ -94,3 +95,21 @@ def test_batched_episodes_each_keep_their_own_intervention_state(bikc):
     for a, b in zip(alone, together):
         assert [s for s, _, _ in a.targets] == [s for s, _, _ in b.targets]
         np.testing.assert_allclose(np.stack([t for _, t, _ in a.targets]), np.stack([t for _, t, _ in b.targets]))
+
+
+@pytest.mark.parametrize("arrival, switches", [("clean", True), ("target", False)])
+def test_the_arrival_test_compares_with_the_clean_or_the_given_target(bikc, arrival, switches):
+    """At the demonstrated keypose exactly, a target given with 1 rad of noise is reached only when the
+    arrival test compares the joints with the target before the noise."""
+    from bikc_lite.policies import load_policy
+    from bikc_lite.sim import make_task
+
+    pol = load_policy(bikc)
+    pol.keypose_intervention = KeyposeIntervention("oracle", 1.0, arrival)
+    pol.reset(1000)
+    obs = make_task("transfer_cube").reset(1000)
+    pol.predict_action_chunk(obs)
+    first = demonstrated_keyposes("transfer_cube", 1000)[0]
+    assert np.linalg.norm(pol.target_keypose - first) > 1.0  # the generator is given the noisy one
+    pol.predict_action_chunk({**obs, "qpos": first.copy()})
+    assert (len(pol.keypose_events) == 2) == switches

@@ -215,14 +215,14 @@ class Policy:
                 self._predict_target(cur, np.inf)
             else:
                 # NOTE(bikc): epsilon 0.15 instead of the official 0.25..0.35: at 0.3 lesson policies switch before the grasp closes (sweep in docs/results.md).
-                diff = q - self.target_keypose
+                diff = q - self._arrival_keypose  # the target itself, unless an intervention tests another
                 if self.keypose_joints == "arms":
                     # NOTE(bikc): eval.keypose_joints = 'arms' tests arrival on the 12 arm joints only (the paper: all 14, grippers included).
                     diff = diff[list(ARM_JOINTS)]
                 dev = float(np.linalg.norm(diff))
                 frozen = self.keypose_intervention is not None and self.keypose_intervention.frozen
                 if dev < self.threshold_now() and not frozen:
-                    self.last_keypose = self.target_keypose
+                    self.last_keypose = self._arrival_keypose
                     self._predict_target(cur, dev)
             target = torch.as_tensor(self.normalizer.normalize("qpos", self.target_keypose),
                                      dtype=torch.float32).unsqueeze(0).to(self.device)
@@ -242,9 +242,10 @@ class Policy:
                                dtype=torch.float32).unsqueeze(0).to(self.device)
         pred = self.predictor(obs, last)[0].cpu().double().numpy()
         self.target_keypose = self.normalizer.unnormalize("qpos", pred)
+        self._arrival_keypose = self.target_keypose
         if self.keypose_intervention is not None:
-            self.target_keypose = self.keypose_intervention.target(self._intervention, len(self.keypose_events),
-                                                                   self.target_keypose)
+            self.target_keypose, self._arrival_keypose = self.keypose_intervention.target(
+                self._intervention, len(self.keypose_events), self.target_keypose)
         self.keypose_events.append(KeyposeEvent(self._step, self.target_keypose.copy(), deviation))
 
     def select_action(self, obs: dict) -> np.ndarray:
