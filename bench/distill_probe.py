@@ -24,7 +24,7 @@ from bikc_lite.config import get_preset
 from bikc_lite.datasets import fixed_batches, make_datasets
 from bikc_lite.metrics import action_error
 from bikc_lite.policies import build_policy, load_policy
-from bikc_lite.policies.objectives import DiffusionTeacher
+from bikc_lite.policies.teacher import DiffusionTeacher
 from bikc_lite.train import fit
 
 DEMOS = "data/demos/insertion"

@@ -318,20 +318,6 @@ def read_attrs(path) -> dict:
         return {k: _decode_attr(v) for k, v in f.attrs.items()}
 
 
-def belt_speed_of(paths, task: str) -> float | None:
-    """The belt speed (m/s) the episodes of a task with a belt were recorded at (files from before it was
-    recorded count as the task's default), None for a task without one; a ValueError when they differ."""
-    from .aloha import task_spec
-
-    default = task_spec(task).belt_speed
-    if not default:
-        return None
-    speeds = sorted({round(float(read_attrs(p).get("belt_speed", default)), 9) for p in paths})
-    if len(speeds) > 1:
-        raise ValueError(f"the demos mix belt speeds {speeds} m/s; train on demos recorded at one speed")
-    return speeds[0]
-
-
 def read_extra_attrs(path, name: str) -> dict:
     """Attributes of the group ``/extra/<name>``."""
     path = Path(path)

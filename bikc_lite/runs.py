@@ -91,7 +91,8 @@ def _belt_suffix(task: str, belt_speed: float | None) -> str:
 def demos_belt_speed(task: str, demos) -> float | None:
     """The belt speed the episodes in the folder ``demos`` were recorded at (None for a task without a belt)."""
     from .aloha import task_spec
-    from .data import belt_speed_of, list_episodes
+    from .data import list_episodes
+    from .sim.demos import belt_speed_of
 
     return belt_speed_of(list_episodes(Path(demos)), task) if task_spec(task).belt_speed else None
 

@@ -23,7 +23,6 @@ from torch.utils.data import default_collate
 from .aloha import check_choice, task_names, task_spec
 from .cli import override
 from .config import TRAINING_SECTIONS, Preset, get_preset, preset_name
-from .data import belt_speed_of
 from .datasets import fixed_batches
 from .metrics import action_error, generator_report, keypose_error
 from .policies import KINDS, OBS_MODES, Policy, build_policy, obs_spec
@@ -286,23 +285,11 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
     """
     from .datasets import make_datasets
     from .policies import default_device
+    from .policies.teacher import attach_teacher
+    from .sim.demos import belt_speed_of
 
-    preset = preset or get_preset()
-    check_choice("policy", kind, policy_kinds())
-    spec = obs_spec(task, obs_mode, preset.policy)  # checks the task and the observation mode
-    # the checkpoint's stored preset names the steps actually run, so a --steps run is never
-    # mistaken for one trained with the preset's own budget (runs.load_or_train compares presets)
-    ran = {k: v for k, v in (("generator_steps", steps), ("predictor_steps", predictor_steps)) if v is not None}
-    for k, v in ran.items():
-        if not isinstance(v, int) or v < 1:
-            raise ValueError(f"{k.replace('_', ' ')} must be a positive integer; got {v!r}")
-    if ran:
-        preset = preset.replace(train=dataclasses.replace(preset.train, **ran))
-    out = Path(out)
-    if (out / "policy.pt").exists() and not overwrite:
-        raise FileExistsError(f"{out} already holds a trained policy; pass --overwrite or another --out")
-    if out.exists() and not out.is_dir():
-        raise FileExistsError(f"--out {out} exists and is not a folder")
+    preset, spec, out = _checked_run(task, kind, obs_mode, preset or get_preset(), steps, predictor_steps, out,
+                                     overwrite)
     device = device or default_device()
     seed_everything(seed)
     pc, tc = preset.policy, preset.train
@@ -315,7 +302,7 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
                    "keyposes": data["keyposes"]["configs"]}
     policy = build_policy(kind, task, obs_mode, data["normalizer"], preset, device, seed)
     norm = data["normalizer"]
-    teacher = _attach_teacher(policy, preset, data["normalizer"], device)
+    teacher = attach_teacher(policy, preset, data["normalizer"], device)
     out.mkdir(parents=True, exist_ok=True)  # only now: a run refused above leaves no folder behind
     check_writable(out / "policy.pt", overwrite=True, protect=False, what="--out")  # before training, not at save
     if overwrite:  # --overwrite discards what an earlier run left, resume states included
@@ -363,34 +350,24 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
     return policy, report
 
 
-def _attach_teacher(policy: Policy, preset: Preset, normalizer, device) -> dict | None:
-    """With consistency.training='cd', load ``consistency.teacher`` and hand it to the generator's objective;
-    the teacher must be a diffusion policy of the same task, observations, horizon, keypose input and
-    normalizer (the same demos). Returns what the report records of it (folder, kind, weights sha256)."""
-    objective = getattr(policy.generator, "objective", None)  # ACT's model has none
-    if getattr(objective, "cfg", None) is None or getattr(objective.cfg, "training", None) != "cd":
-        return None
-    from .policies.objectives import DiffusionTeacher
-    from .policies.policy import load_policy
-
-    folder = Path(preset.consistency.teacher)
-    if not (folder / "policy.pt").exists():
-        raise FileNotFoundError(f"consistency.teacher {folder} holds no trained policy (policy.pt); train one with "
-                                f"`train --policy {'kdp' if policy.predictor is not None else 'dp'}` on the same demos")
-    teacher = load_policy(folder, task=policy.task, obs_mode=policy.obs_mode, device=device)
-    want = "kdp" if policy.generator.uses_keypose else "dp"
-    problems = []
-    if teacher.generator.uses_keypose != policy.generator.uses_keypose:
-        problems.append(f"its generator {'is' if teacher.generator.uses_keypose else 'is not'} keypose-conditioned "
-                        f"and the student's {'is' if policy.generator.uses_keypose else 'is not'} (use a {want} teacher)")
-    if teacher.generator.horizon != policy.generator.horizon:
-        problems.append(f"its chunks have {teacher.generator.horizon} actions, the student's {policy.generator.horizon}")
-    if not teacher.normalizer.same_as(normalizer):
-        problems.append("its normalizer differs from the one of these demos (train the teacher on the same demos)")
-    if problems:
-        raise ValueError(f"consistency.teacher {folder} cannot teach this {policy.kind} policy: " + "; ".join(problems))
-    objective.teacher = DiffusionTeacher(teacher.generator)
-    return {"folder": str(folder), "policy": teacher.kind, **file_digests([folder / "policy.pt"])}
+def _checked_run(task, kind, obs_mode, preset: Preset, steps, predictor_steps, out, overwrite):
+    """(preset with the steps actually run, observation spec, out folder) of a run, or a clear error."""
+    check_choice("policy", kind, policy_kinds())
+    spec = obs_spec(task, obs_mode, preset.policy)  # checks the task and the observation mode
+    # the checkpoint's stored preset names the steps actually run, so a --steps run is never
+    # mistaken for one trained with the preset's own budget (runs.load_or_train compares presets)
+    ran = {k: v for k, v in (("generator_steps", steps), ("predictor_steps", predictor_steps)) if v is not None}
+    for k, v in ran.items():
+        if not isinstance(v, int) or v < 1:
+            raise ValueError(f"{k.replace('_', ' ')} must be a positive integer; got {v!r}")
+    if ran:
+        preset = preset.replace(train=dataclasses.replace(preset.train, **ran))
+    out = Path(out)
+    if (out / "policy.pt").exists() and not overwrite:
+        raise FileExistsError(f"{out} already holds a trained policy; pass --overwrite or another --out")
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"--out {out} exists and is not a folder")
+    return preset, spec, out
 
 
 def _warn_keypose_settings(info: dict, task: str) -> None:

@@ -7,7 +7,8 @@ import json
 import pytest
 
 from bikc_lite.__main__ import main as cli
-from bikc_lite.data import belt_speed_of, read_attrs
+from bikc_lite.data import read_attrs
+from bikc_lite.sim.demos import belt_speed_of
 
 
 @pytest.fixture(scope="module")

@@ -58,7 +58,8 @@ def test_denoiser_steps_are_the_ddim_sampler_in_variance_exploding_form(clip):
 def test_distillation_uses_consistency_trainings_grid_above_the_teachers_lowest_level():
     """Only the target point differs from 'ct': the pairs are those of the N(k) Karras grid at each step,
     without the levels below the teacher's lowest (where it was never trained), sigma_min kept."""
-    from bikc_lite.policies.objectives import ConsistencyObjective, DiffusionObjective, DiffusionTeacher
+    from bikc_lite.policies.objectives import ConsistencyObjective, DiffusionObjective
+    from bikc_lite.policies.teacher import DiffusionTeacher
 
     class Gen(torch.nn.Module):  # just enough of a diffusion generator to be a teacher
         objective = DiffusionObjective(DiffusionConfig())
@@ -187,7 +188,7 @@ def test_a_teacher_that_does_not_fit_the_student_is_refused_before_training(teac
     with pytest.raises(FileNotFoundError, match=r"holds no trained policy \(policy.pt\); train one with `train --policy dp`"):
         train_policy("transfer_cube", "cp", demos, root / "wrong2", preset=_cd(root / "nothing"), progress=False)
     with pytest.raises(ValueError, match="must be a diffusion generator"):
-        from bikc_lite.policies.objectives import DiffusionTeacher
+        from bikc_lite.policies.teacher import DiffusionTeacher
         from bikc_lite.policies.policy import load_policy
 
         train_policy("transfer_cube", "cp", demos, root / "ct_cp", preset=get_preset("smoke"), progress=False)

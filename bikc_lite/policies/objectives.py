@@ -22,36 +22,6 @@ from ..config import ConsistencyConfig, DiffusionConfig
 from ..diffusion import DDPM
 
 
-class DiffusionTeacher:
-    """A trained diffusion generator (a :class:`~bikc_lite.policies.generator.TrajectoryGenerator` with a
-    :class:`DiffusionObjective`) frozen as the teacher of consistency distillation.
-
-    Copies of the student (its EMA) share it rather than copy it, and it is never saved with the
-    student: only the student's weights are the policy.
-    """
-
-    def __init__(self, generator):
-        if not isinstance(getattr(generator, "objective", None), DiffusionObjective):
-            raise ValueError("a consistency-distillation teacher must be a diffusion generator (policy dp or kdp), "
-                             f"got one trained with {getattr(generator.objective, 'name', generator.objective)!r}")
-        self.generator = generator.eval()
-        for p in generator.parameters():
-            p.requires_grad_(False)
-        self.ddpm = generator.objective.ddpm
-
-    def __deepcopy__(self, memo):
-        return self
-
-    @torch.no_grad()
-    def condition(self, obs: dict, target_keypose: torch.Tensor | None = None) -> torch.Tensor:
-        """The teacher's own global condition for a batch (its encoder [and keypose embedding])."""
-        return self.generator.condition(obs, target_keypose if self.generator.uses_keypose else None)
-
-    def denoiser(self, cond):
-        """D(x, sigma) of the teacher for this batch's condition (:meth:`bikc_lite.diffusion.DDPM.denoiser`)."""
-        return self.ddpm.denoiser(self.generator.unet, cond)
-
-
 class ConsistencyObjective:
     """Consistency training (:func:`bikc_lite.consistency.ct_loss`) and k-step consistency sampling."""
 
@@ -61,8 +31,9 @@ class ConsistencyObjective:
 
     def __init__(self, cfg: ConsistencyConfig):
         self.cfg = cfg
-        self.teacher: DiffusionTeacher | None = None
-        """training='cd' only: the frozen diffusion teacher (``train`` attaches it from ``consistency.teacher``)."""
+        self.teacher = None
+        """training='cd' only: the frozen :class:`~bikc_lite.policies.teacher.DiffusionTeacher` (``train``
+        attaches it from ``consistency.teacher``)."""
 
     def loss(self, net, x, cond, step: int, total_steps: int, rng: torch.Generator | None = None,
              teacher_cond=None):

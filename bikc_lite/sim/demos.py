@@ -156,6 +156,20 @@ def generate_demos(task: str, episodes: int, seed: int, out_dir, *, camera: str 
     return summary
 
 
+def belt_speed_of(paths, task: str) -> float | None:
+    """The belt speed (m/s) the episodes of a task with a belt were recorded at (files from before it was
+    recorded count as the task's default), None for a task without one; a ValueError when they differ."""
+    from ..data import read_attrs
+
+    default = task_spec(task).belt_speed
+    if not default:
+        return None
+    speeds = sorted({round(float(read_attrs(p).get("belt_speed", default)), 9) for p in paths})
+    if len(speeds) > 1:
+        raise ValueError(f"the demos mix belt speeds {speeds} m/s; train on demos recorded at one speed")
+    return speeds[0]
+
+
 def read_summary(out_dir) -> dict | None:
     """The folder's ``summary.json`` as a dict, or None when there is none."""
     p = Path(out_dir) / "summary.json"
