@@ -302,7 +302,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "B = right (peg) first, both = alternating A and B (default: both arms together, ACT's script)")
     parser.add_argument("--belt-speed", type=float, default=None, metavar="M/S",
                         help="tasks with a belt (conveyor): its speed, recorded in every episode (default: the "
-                             "task's, 0.074 m/s; up to 0.5)")
+                             "task's, 0.074 m/s; up to 0.5; the scripted demonstrator succeeds up to 0.30)")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace episode files and summary.json already in --out")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
