@@ -75,17 +75,10 @@ def run_folder(task: str, kind: str, order: str | None = None, belt_speed: float
     """``data_root()/runs/<task>/<kind>``, where trained lesson policies live (``<task>_order_<order>``
     for policies learned from one-arm-first Insertion demos, ``<task>_belt<mm/s>`` for demos with the
     belt at other than the task's default speed)."""
+    from .sim.demos import belt_suffix
+
     name = task if order is None else f"{task}_order_{order}"
-    return data_root() / "runs" / (name + _belt_suffix(task, belt_speed)) / kind
-
-
-def _belt_suffix(task: str, belt_speed: float | None) -> str:
-    from .aloha import task_spec
-
-    default = task_spec(task).belt_speed
-    if belt_speed is None or not default or abs(float(belt_speed) - default) < 1e-12:
-        return ""
-    return f"_belt{round(1000 * float(belt_speed))}"
+    return data_root() / "runs" / (name + belt_suffix(task, belt_speed)) / kind
 
 
 def demos_belt_speed(task: str, demos) -> float | None:
@@ -233,8 +226,10 @@ def get_policy(task: str, kind: str, demos, preset: Preset | None = None, *, sou
                              device=device)
     if source == "pretrained":
         e = pretrained.entry(task, kind, order=order)
+        from .sim.demos import belt_suffix
+
         speed = demos_belt_speed(task, demos) if demos is not None and Path(demos).is_dir() else None
-        if _belt_suffix(task, speed):
+        if belt_suffix(task, speed):
             raise ValueError(f"the shipped {task} policies were trained with the belt at the task's default speed, "
                              f"these demos at {speed} m/s; use source='train' to train policies at that speed")
         if e["obs"] != obs_mode:

@@ -247,10 +247,13 @@ def adapted_check(name: str, fn: Callable, reference: Callable, inputs: dict, *,
 
 
 def graded_check(name: str, fn: Callable, reference: Callable, run: Callable, labels: Sequence[str], *,
-                 atol: float = 1e-6, rtol: float = 1e-5, **kw) -> Callable:
+                 atol: float = 1e-6, rtol: float = 1e-5, expected=None, **kw) -> Callable:
     """:func:`run_check` on labelled cases where ``run(f)(label)`` gives what is compared; hands back
-    ``fn`` itself on a pass (else ``reference``), untouched, with ``.check`` set."""
-    res = run_check(name, run(fn), run(reference), [((label,), {}) for label in labels], atol=atol, rtol=rtol, **kw)
+    ``fn`` itself on a pass (else ``reference``), untouched, with ``.check`` set. ``expected``: what
+    ``run`` is given for the expected values instead of ``reference`` (e.g. a marker for the library's
+    own object, when the fallback is a separate implementation)."""
+    res = run_check(name, run(fn), run(reference if expected is None else expected),
+                    [((label,), {}) for label in labels], atol=atol, rtol=rtol, **kw)
     chosen = fn if res.check.passed else reference
 
     @functools.wraps(chosen)

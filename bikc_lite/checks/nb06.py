@@ -19,7 +19,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .core import run_check
+from .core import graded_check, run_check
 
 __all__ = ["check_ensemble_step", "check_online_step", "check_stage_rates", "check_switch_steps", "new_memory",
            "reference_ensemble_step", "reference_online_step", "reference_switch_steps", "run_online"]
@@ -232,26 +232,17 @@ def check_online_step(fn: Callable, policy=None, *, seeds: Sequence[int] = (1000
     task = make_task("transfer_cube", **({"cameras": (spec.camera,), "image_size": tuple(spec.image_size)}
                                          if pols[0].obs_mode == "image" else {}))
     cases = {f"seed {sd}, epsilon {p.keypose_threshold:g}": (p, sd) for p in pols for sd in seeds}
+    library = object()  # the expected values are the library policy's own actions, not the fallback's
 
     def run(f):
         def go(label):
             p, sd = cases[label]
-            out = run_online(f, p, task, sd, steps)
+            out = run_online(None if f is library else f, p, task, sd, steps)
             return {"actions": out["actions"], "switch steps": np.asarray(out["switches"], dtype=float)}
         return go
 
     hints = [(lambda a, k, e, got: isinstance(got, dict) and len(got["switch steps"]) != len(e["switch steps"]),
               "the switches differ: test arrival at every new chunk (when the queue is empty), with "
               "||q - target|| < epsilon on the current qpos, and predict from the current observation")]
-    res = run_check("online_step", run(fn), run(None), [((label,), {}) for label in cases], atol=1e-5,
-                    rtol=1e-5, hints=hints, **kw)
-    chosen = fn if res.check.passed else reference_online_step
-
-    import functools
-
-    @functools.wraps(chosen)
-    def wrapper(*a, **k):
-        return chosen(*a, **k)
-
-    wrapper.check = res.check
-    return wrapper
+    return graded_check("online_step", fn, reference_online_step, run, list(cases), atol=1e-5, rtol=1e-5,
+                        expected=library, hints=hints, **kw)

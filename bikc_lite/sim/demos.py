@@ -50,15 +50,20 @@ def episode_order(order: str | None, index: int) -> str | None:
     return order
 
 
+def belt_suffix(task: str, belt_speed: float | None) -> str:
+    """``_belt<mm/s>`` for a belt at other than the task's default speed (folder names), else ''."""
+    if belt_speed is None or abs(T.check_belt_speed(task, belt_speed) - task_spec(task).belt_speed) < 1e-12:
+        return ""
+    return f"_belt{round(1000 * float(belt_speed))}"
+
+
 def default_demo_dir(task: str, camera: str | None = None, image_size: tuple[int, int] | None = None,
                      order: str | None = None, belt_speed: float | None = None) -> Path:
     """``data/demos/<task>`` for state-only demos, ``data/demos/<task>_<camera>_<H>x<W>`` with images;
     ``_order_<order>`` is appended for one-arm-first Insertion demos (``order`` A, B or both), and
     ``_belt<mm/s>`` for a belt at other than the task's default speed."""
     T._check_task(task)
-    suffix = f"_order_{check_demo_order(task, order)}" if order else ""
-    if belt_speed is not None and abs(T.check_belt_speed(task, belt_speed) - task_spec(task).belt_speed) > 1e-12:
-        suffix += f"_belt{round(1000 * float(belt_speed))}"
+    suffix = (f"_order_{check_demo_order(task, order)}" if order else "") + belt_suffix(task, belt_speed)
     if camera is None:
         return data_root() / "demos" / f"{task}{suffix}"
     h, w = image_size or (240, 320)
