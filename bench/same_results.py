@@ -38,8 +38,12 @@ def main(argv=None) -> int:
             got = {}
             for label, cwd in (("baseline", base), ("this", ROOT)):
                 out = work / f"{folder}_{kind}_{label}.json"
+                # one episode at a time on both sides: the baseline has no lockstep batching, and a
+                # batched call may round differently in the last bits (docs/speed.md)
+                one_at_a_time = ["--batch", "1"] if label == "this" else []
                 run(["eval", "--task", task, "--checkpoint", str(shipped / folder / kind), "--episodes",
-                     str(args.episodes), "--seed", str(args.seed), "--json", str(out), "--no-progress"], cwd, args.threads)
+                     str(args.episodes), "--seed", str(args.seed), "--json", str(out), "--no-progress",
+                     *one_at_a_time], cwd, args.threads)
                 got[label] = json.loads(out.read_text())["max_reward_per_episode"]
             same = got["baseline"] == got["this"]
             differ += not same

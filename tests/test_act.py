@@ -170,8 +170,13 @@ def test_act_in_the_image_mode_trains_a_step_and_acts():
              "action": torch.rand(3, k, 14) * 2 - 1, "action_is_pad": torch.zeros(3, k, dtype=torch.bool)}
     loss, info = model.loss(batch)
     loss.backward()
-    assert torch.isfinite(loss) and info["kl"] >= 0
+    # the loss is the L1 term plus beta times the KL term it reports (not, e.g., the KL alone)
+    assert abs(loss.item() - (info["l1"] + preset.act.kl_weight * info["kl"])) < 1e-5 * max(1.0, loss.item())
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.trunk.parameters())
     out = model.eval().sample(batch["obs"])
-    assert out.shape == (3, k, 14) and out.abs().max() <= 1
+    # sampling is the decoder at z = 0 from the current (last) observation, clamped
+    cur = {key: v[:, -1] for key, v in batch["obs"].items()}
+    with torch.no_grad():
+        ref = model(cur, torch.zeros(3, preset.act.latent_dim)).clamp(-1, 1)
+    assert out.shape == (3, k, 14) and torch.allclose(out, ref)
     assert model.token_pos.shape[1] == 2

@@ -107,7 +107,7 @@ def test_eval_command_schema(smoke_checkpoint, tmp_path):
         assert key in r, key
     assert r["policy"] == "bikc" and r["episodes"] == 2 and len(r["max_reward_per_episode"]) == 2
     lat = r["latency_ms"]
-    assert set(lat) == {"n", "mean", "p50", "p95", "max"} and lat["mean"] > 0
+    assert set(lat) == {"n", "mean", "p50", "p95", "max"} and 0 < lat["mean"] <= lat["max"]
     assert lat["p50"] <= lat["p95"] <= lat["max"]
     # every call after the warm-up is counted once, either with or without a keypose prediction
     by = r["latency_ms_by_call"]

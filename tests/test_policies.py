@@ -37,7 +37,7 @@ def _normalizer(task):
 
 @pytest.mark.parametrize("mode", ["state", "image"])
 @pytest.mark.parametrize("kind", ["bikc", "cp", "dp"])
-def test_generator_shapes_and_range(kind, mode):
+def test_generator_loss_reaches_every_parameter_and_samples_chunks(kind, mode):
     g = build_networks(kind, "insertion", mode, P)[0]
     b = {"obs": _obs("insertion", mode, 3, size=(60, 80)), "action": torch.rand(3, H, 14) * 2 - 1,
          "target_keypose": torch.randn(3, 14)}

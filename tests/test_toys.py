@@ -73,8 +73,12 @@ def test_toy_command_writes_the_schema(tmp_path, capsys):
     assert r["dataset"] == "eight_gaussians" and r["preset"] == "smoke"
     assert set(r["train_seconds"]) == {"ct", "ddpm"}
     assert set(r["samplers"]) == {"ct_1", "ct_2", "ddim_10", "ddpm_100"}
+    n_modes = 8  # eight_gaussians
     for m in r["samplers"].values():
-        assert {"swd", "modes", "ms_per_batch"} <= set(m) and m["swd"] > 0 and m["ms_per_batch"] > 0
+        assert {"swd", "modes", "ms_per_batch"} <= set(m) and math.isfinite(m["swd"]) and m["ms_per_batch"] > 0
+        assert 0 <= m["modes"] <= n_modes
+    # the timing counts network calls: one-step CT is faster than 100 DDPM steps
+    assert r["samplers"]["ct_1"]["ms_per_batch"] < r["samplers"]["ddpm_100"]["ms_per_batch"]
     # an existing file is not overwritten without --overwrite
     before = out.read_text()
     assert cli(["toy", "--dataset", "eight_gaussians", "--preset", "smoke", "--json", str(out)]) == 2
