@@ -91,10 +91,11 @@ def two_proportion_test(k1: int, n1: int, k2: int, n2: int) -> tuple[float, floa
     return z, math.erfc(abs(z) / math.sqrt(2))
 
 
-def _successes(report: Mapping) -> tuple[int, int]:
-    """(successes, episodes) of an ``eval`` report."""
+def successes(report: Mapping) -> tuple[int, int]:
+    """(successes, episodes) of an ``eval`` report: episodes whose maximum reward reached the last stage."""
     r = list(report["max_reward_per_episode"])
     return sum(x >= report["stage_rewards"][-1] for x in r), len(r)
+
 
 
 def overall_with_interval(report: Mapping) -> tuple[float, float, float]:
@@ -296,7 +297,7 @@ def _best_sentence(title, by_kind, present, ours, theirs) -> str:
     s = (f"{title}: the best overall here is {_join([PAPER_NAMES[k] for k in best])} ({_pct(top)}%"
          + (", a tie" if len(best) > 1 else "") + f"), in the paper {PAPER_NAMES[best_paper]} "
          f"({_pct(theirs[best_paper])}%)")
-    tests = {k: two_proportion_test(*_successes(by_kind[best[0]]), *_successes(by_kind[k]))
+    tests = {k: two_proportion_test(*successes(by_kind[best[0]]), *successes(by_kind[k]))
              for k in present if k not in best}
     close = [k for k, (_, p) in tests.items() if p >= 0.05]
     apart = [k for k, (_, p) in tests.items() if p < 0.05]
@@ -336,7 +337,7 @@ def _keypose_sentence(title, by_kind, ours, theirs) -> str:
         tail = " — the paper's sign"
     else:
         tail = " — the opposite sign to the paper's"
-    z, p = two_proportion_test(*_successes(by_kind["bikc"]), *_successes(by_kind["cp"]))
+    z, p = two_proportion_test(*successes(by_kind["bikc"]), *successes(by_kind["cp"]))
     return (f"{title}: the keypose's contribution (BiKC minus CP, the same generator without keyposes) "
             f"is {d_ours:+.0f} points overall here and {d_paper:+.0f} in the paper{tail}; "
             f"two-proportion test here: z = {z:+.2f}, p = {p:.2g}"

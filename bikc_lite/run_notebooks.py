@@ -19,6 +19,7 @@ waits, then reuses them).
 from __future__ import annotations
 
 import os
+import re
 import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -30,6 +31,7 @@ from .utils import atomic_path, check_writable, data_root, versions, write_json
 from .viz import HEADLESS_ENV
 
 REPO = Path(__file__).resolve().parents[1]
+STRICT_ENV = "BIKC_LITE_STRICT_CHECKS"
 
 
 def notebook_paths(folder: Path | None = None) -> list[Path]:
@@ -39,6 +41,58 @@ def notebook_paths(folder: Path | None = None) -> list[Path]:
     if not paths:
         raise FileNotFoundError(f"no notebooks named NN_*.ipynb in {folder}")
     return paths
+
+
+SOLUTION = re.compile(r"<details>.*?```python\n(.*?)```.*?</details>", re.S)
+STUB_MARK = "raise NotImplementedError"
+
+
+def _function_block(lines: list[str], name: str) -> tuple[int, int] | None:
+    """Line range ``[start, end)`` of the top-level ``def name(`` block in ``lines``, or None."""
+    start = next((i for i, line in enumerate(lines) if line.startswith(f"def {name}(")), None)
+    if start is None:
+        return None
+    end = start + 1
+    while end < len(lines) and (not lines[end].strip() or lines[end][:1] in (" ", "\t")):
+        end += 1
+    while end > start + 1 and not lines[end - 1].strip():  # keep the blank lines that follow the block
+        end -= 1
+    return start, end
+
+
+def with_solutions(nb) -> list[str]:
+    """Fill every exercise of ``nb`` (an nbformat notebook, changed in place) with its solution.
+
+    A solution is the ``python`` block of a collapsible ``<details>`` cell; the exercise is the
+    top-level ``def`` of the same name in a code cell that still raises ``NotImplementedError``,
+    and the whole ``def`` block is replaced by the solution (as a student who solved it would
+    write). Returns the names filled in; raises ``ValueError`` for a solution without its
+    exercise, or an exercise left without a solution.
+    """
+    filled = []
+    for cell in nb.cells:
+        if cell.cell_type != "markdown":
+            continue
+        for match in SOLUTION.finditer(cell.source):
+            solution = match.group(1).rstrip("\n")
+            name = re.search(r"^def (\w+)", solution, re.M)
+            if name is None:
+                raise ValueError(f"a solution block defines no function: {solution[:80]!r}")
+            name = name.group(1)
+            for code in nb.cells:
+                lines = code.source.split("\n") if code.cell_type == "code" and STUB_MARK in code.source else []
+                block = _function_block(lines, name)
+                if block is not None:
+                    code.source = "\n".join(lines[:block[0]] + solution.split("\n") + lines[block[1]:])
+                    filled.append(name)
+                    break
+            else:
+                raise ValueError(f"the solution of {name!r} has no exercise cell (a code cell with 'def {name}(' "
+                                 f"that raises NotImplementedError)")
+    left = [c.source.split("\n")[0] for c in nb.cells if c.cell_type == "code" and STUB_MARK in c.source]
+    if left:
+        raise ValueError(f"exercises without a solution block: {left}")
+    return filled
 
 
 class NotebookFailed(RuntimeError):
@@ -55,11 +109,14 @@ class NotebookRun:
 
 
 def execute_notebook(path: Path, preset: str, *, out_dir: Path | None = None,
-                     timeout: int = 1800, html: bool = True):
+                     timeout: int = 1800, html: bool = True, solutions: bool = False):
     """Run ``path`` in a fresh kernel with ``$BIKC_LITE_PRESET=preset``; return the executed notebook.
 
     Raises :class:`NotebookFailed` naming the cell that failed. With ``out_dir``, the
-    executed copy (and HTML) are written there atomically.
+    executed copy (and HTML) are written there atomically. With ``solutions``, every exercise
+    is first filled in with its solution (:func:`with_solutions`) and the checkers run strict
+    (``BIKC_LITE_STRICT_CHECKS=1``): a check that fails raises instead of handing back the
+    library's reference, so the run proves the solutions drive everything that follows.
     """
     import nbformat
     from nbclient import NotebookClient
@@ -68,9 +125,13 @@ def execute_notebook(path: Path, preset: str, *, out_dir: Path | None = None,
     if out_dir is not None:
         check_out_dir(out_dir, [path])
     nb = nbformat.read(path, as_version=4)
+    if solutions:
+        with_solutions(nb)
     old = {k: os.environ.get(k) for k in (PRESET_ENV, "MUJOCO_GL", "PYDEVD_DISABLE_FILE_VALIDATION", HEADLESS_ENV,
-                                          "PYTHONPATH")}
+                                          "PYTHONPATH", STRICT_ENV)}
     os.environ[PRESET_ENV] = preset
+    if solutions:
+        os.environ[STRICT_ENV] = "1"
     # the kernel imports this checkout's package, whatever else is installed (e.g. another clone, editable)
     os.environ["PYTHONPATH"] = os.pathsep.join([str(REPO)] + ([old["PYTHONPATH"]] if old["PYTHONPATH"] else []))
     os.environ[HEADLESS_ENV] = "1"  # widgets draw once, without live output areas (see viz.interactive_plot)
@@ -147,7 +208,8 @@ def default_jobs() -> int:
     return 2 if (os.cpu_count() or 1) >= 2 else 1
 
 
-def _run_one(path: Path, preset: str, out_dir: Path, html: bool, timeout: int, threads: int | None) -> float:
+def _run_one(path: Path, preset: str, out_dir: Path, html: bool, timeout: int, threads: int | None,
+             solutions: bool = False) -> float:
     """Execute one notebook for :func:`run_all` (in this process or a worker); return its seconds.
 
     ``threads``: math threads of this notebook's kernel (set in this process's environment,
@@ -157,19 +219,21 @@ def _run_one(path: Path, preset: str, out_dir: Path, html: bool, timeout: int, t
         for k in THREAD_VARS:
             os.environ[k] = str(threads)
     t0 = time.perf_counter()
-    execute_notebook(path, preset, out_dir=out_dir, html=html, timeout=timeout)
+    execute_notebook(path, preset, out_dir=out_dir, html=html, timeout=timeout, solutions=solutions)
     return time.perf_counter() - t0
 
 
 def run_all(preset: str, *, only: list[str] | None = None, out_dir: Path | None = None,
-            html: bool = True, timeout: int = 1800, jobs: int | None = None) -> list[NotebookRun]:
+            html: bool = True, timeout: int = 1800, jobs: int | None = None,
+            solutions: bool = False) -> list[NotebookRun]:
     """Execute the notebooks (those whose name starts with an entry of ``only``), ``jobs`` at a time.
 
     ``jobs`` (default :func:`default_jobs`): how many notebooks run at once, each in its own
     process with ``cpu_count // jobs`` math threads; they start in lesson order. With one job
     (or one notebook) they run in this process, one after another. A failure stops the run:
     notebooks not yet started are skipped, those running are let finish, and the first
-    failure is raised.
+    failure is raised. With ``solutions``, every exercise is filled in with its solution and
+    checked strictly (:func:`execute_notebook`); the copies go to ``<preset>-solutions``.
     """
     paths = notebook_paths()
     if only is not None:
@@ -183,7 +247,8 @@ def run_all(preset: str, *, only: list[str] | None = None, out_dir: Path | None 
     jobs = default_jobs() if jobs is None else int(jobs)
     if jobs < 1:
         raise ValueError(f"--jobs must be at least 1, got {jobs}")
-    out_dir = Path(out_dir) if out_dir else data_root() / "build" / "notebooks" / preset
+    out_dir = Path(out_dir) if out_dir else data_root() / "build" / "notebooks" / (
+        preset + ("-solutions" if solutions else ""))
     check_out_dir(out_dir, notebook_paths())  # every source notebook, not only the chosen ones
     workers = min(jobs, len(paths))
     n = len(paths)
@@ -192,7 +257,8 @@ def run_all(preset: str, *, only: list[str] | None = None, out_dir: Path | None 
     if workers == 1:
         for i, path in enumerate(paths, 1):
             print(f"[{i}/{n}] {path.name} ({preset}) ...", flush=True)
-            runs[path] = NotebookRun(path, _run_one(path, preset, out_dir, html, timeout, None), out_dir / path.name)
+            runs[path] = NotebookRun(path, _run_one(path, preset, out_dir, html, timeout, None, solutions),
+                                     out_dir / path.name)
             print(f"[{i}/{n}] {path.name} done in {runs[path].seconds:.1f} s", flush=True)
     else:
         import multiprocessing
@@ -207,7 +273,7 @@ def run_all(preset: str, *, only: list[str] | None = None, out_dir: Path | None 
             def start_next():
                 i, path = queue.pop(0)
                 print(f"[{i}/{n}] {path.name} ({preset}) ...", flush=True)
-                running[pool.submit(_run_one, path, preset, out_dir, html, timeout, threads)] = (i, path)
+                running[pool.submit(_run_one, path, preset, out_dir, html, timeout, threads, solutions)] = (i, path)
 
             while queue and len(running) < workers:
                 start_next()
@@ -262,6 +328,9 @@ def add_arguments(p) -> None:
     p.add_argument("--out", default=None, help="folder for executed copies (default data/build/notebooks/<preset>)")
     p.add_argument("--no-html", action="store_true", help="skip the HTML export")
     p.add_argument("--timeout", type=int, default=1800, help="seconds allowed per cell")
+    p.add_argument("--solutions", action="store_true",
+                   help="fill every exercise in with its solution and run the checkers strictly (a teacher's "
+                        "answer key; copies under data/build/notebooks/<preset>-solutions)")
     p.add_argument("--jobs", type=int, default=None,
                    help="notebooks run at once, each with cpu_count/jobs math threads (default: 2 on 2+ cores, else 1)")
 
@@ -270,7 +339,7 @@ def main(args) -> int:
     preset = preset_name(args.preset)
     try:
         run_all(preset, only=args.only, out_dir=Path(args.out) if args.out else None,
-                html=not args.no_html, timeout=args.timeout, jobs=args.jobs)
+                html=not args.no_html, timeout=args.timeout, jobs=args.jobs, solutions=args.solutions)
     except NotebookFailed as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

@@ -5,7 +5,7 @@ import os
 
 import pytest
 
-from bikc_lite.run_notebooks import NotebookFailed, execute_notebook, notebook_paths
+from bikc_lite.run_notebooks import STRICT_ENV, STUB_MARK, NotebookFailed, execute_notebook, notebook_paths, with_solutions
 
 NOTEBOOKS = notebook_paths()
 
@@ -27,6 +27,45 @@ def test_runs_in_smoke_preset(path, tmp_path):
     assert not errors
     assert (tmp_path / path.name).exists()
     assert json.loads(path.read_text())["cells"][0]["cell_type"] == "markdown"  # source untouched
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+def test_runs_with_every_solution_filled_in_and_strict_checks(path, tmp_path):
+    # as a student who solved every exercise: each checker must pass on its own (strict: a failed
+    # check raises instead of handing back the library's reference), and what follows runs on the
+    # student's functions (06's capstone drives the robot and is compared action by action)
+    nb = execute_notebook(path, "smoke", out_dir=tmp_path, html=False, timeout=600, solutions=True)
+    code = "\n".join(c.source for c in nb.cells if c.cell_type == "code")
+    assert STUB_MARK not in code
+    import nbformat
+
+    exercises = with_solutions(nbformat.read(path, as_version=4))
+    outputs = "".join(o.get("text", "") for c in nb.cells for o in c.get("outputs", []))
+    passed = [name for name in exercises if f"PASS {name}" in outputs or f"PASS check_{name}" in outputs]
+    assert "REFERENCE" not in outputs and len(passed) == len(exercises), (exercises, passed)
+    assert os.environ.get(STRICT_ENV) is None  # the runner's own environment is restored
+
+
+def test_with_solutions_fills_each_exercise_and_refuses_strays():
+    import nbformat
+    from nbformat.v4 import new_code_cell, new_markdown_cell, new_notebook
+
+    stub = "import math\n\ndef area(r):\n    # YOUR CODE HERE\n    raise NotImplementedError\n\narea = check(area)\nprint(area(1))"
+    sol = "<details><summary>Solution</summary>\n\n```python\ndef area(r):\n    return math.pi * r ** 2\n```\n</details>"
+    nb = new_notebook(cells=[new_markdown_cell(sol), new_code_cell(stub), new_code_cell("def other():\n    pass")])
+    assert with_solutions(nb) == ["area"]
+    assert nb.cells[1].source == ("import math\n\ndef area(r):\n    return math.pi * r ** 2\n\n"
+                                  "area = check(area)\nprint(area(1))")
+    assert nb.cells[2].source == "def other():\n    pass"  # not an exercise: untouched
+    # a solution whose exercise is missing, and an exercise left without its solution
+    with pytest.raises(ValueError, match="'area' has no exercise cell"):
+        with_solutions(new_notebook(cells=[new_markdown_cell(sol)]))
+    with pytest.raises(ValueError, match="exercises without a solution block"):
+        with_solutions(new_notebook(cells=[new_code_cell(stub)]))
+    # the lessons: every exercise has its solution (22 at the time of writing)
+    filled = [name for p in NOTEBOOKS for name in with_solutions(nbformat.read(p, as_version=4))]
+    assert len(filled) >= 22 and len(set(filled)) == len(filled)
 
 
 def test_a_failing_cell_is_named(tmp_path):

@@ -11,7 +11,8 @@ from .core import adapted_check, graded_check, run_check
 
 __all__ = ["check_karras_sigmas", "check_scalings", "check_curriculum_n", "check_ct_loss",
            "reference_ct_loss_from_outputs", "check_consistency_fn", "check_ct_pair_loss",
-           "reference_consistency_fn", "reference_ct_pair_loss"]
+           "reference_consistency_fn", "reference_ct_pair_loss", "check_consistency_sample",
+           "reference_consistency_sample"]
 
 def _sig(*vals):
     return torch.tensor(vals, dtype=torch.float64)
@@ -161,3 +162,43 @@ def check_ct_pair_loss(fn: Callable, **kw) -> Callable:
 
     return graded_check("ct_pair_loss", fn, reference_ct_pair_loss, run, list(cases), atol=1e-9, rtol=1e-6, **kw)
 
+
+
+def reference_consistency_sample(net, n: int, sigmas, cfg, rng: torch.Generator) -> torch.Tensor:
+    """Multistep consistency sampling of ``n`` 2-D points from the descending levels ``sigmas``
+    (:func:`bikc_lite.consistency.sample_multistep`, Song et al. 2023, Algorithm 1)."""
+    from ..consistency import sample_multistep
+
+    return sample_multistep(net, (n, 2), sigmas, None, cfg, rng=rng)
+
+
+def check_consistency_sample(fn: Callable, **kw) -> Callable:
+    """Exercise: ``consistency_sample(net, n, sigmas, cfg, rng) -> (n, 2)``, one or more network calls.
+
+    Each case gives the learner's function and the reference a fresh generator with the same
+    seed, so the same draws must come out in the same order (noise of shape ``(n, 2)``, first
+    ``sigma_0 z``, then one ``z`` per later level).
+    """
+    from ..config import ConsistencyConfig
+    from ..consistency import sampling_sigmas
+
+    cfg = ConsistencyConfig()
+    net = _tiny_net(4).float()
+    cases = {"one step from sigma_max (80)": ([cfg.sigma_max], 64),
+             "two steps: 80, then 0.8": ([cfg.sigma_max, 0.8], 64),
+             "four steps on a Karras grid, sigma_data 1.0": (sampling_sigmas(4, cfg), 16)}
+    cfgs = {label: (ConsistencyConfig(sigma_data=1.0) if "sigma_data" in label else cfg) for label in cases}
+
+    def run(f):
+        def at(label):
+            sigmas, n = cases[label]
+            with torch.no_grad():
+                return f(net, n, sigmas, cfgs[label], torch.Generator().manual_seed(5))
+        return at
+
+    hints = [(lambda a, k, e, got: not isinstance(got, BaseException) and tuple(getattr(got, "shape", ())) != tuple(e.shape),
+              "return the final denoised point x0, shape (n, 2)"),
+             (lambda a, k, e, got: isinstance(got, BaseException) and "generator" in str(got).lower(),
+              "draw the noise with torch.randn((n, 2), generator=rng)")]
+    return graded_check("consistency_sample", fn, reference_consistency_sample, run, list(cases),
+                        atol=1e-5, rtol=1e-5, hints=hints, **kw)
