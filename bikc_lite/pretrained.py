@@ -268,6 +268,7 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
     n_demos = int(summary.get("episodes", rep["train_episodes"] + rep["val_episodes"]))
     demo_seed = int(summary.get("seed", 0))
     order = summary.get("order")
+    belt = rep.get("belt_speed") if spec.belt_speed else None  # evaluated where it was trained
     final = policy_dir(task, kind, root, order)
     if final.is_dir():
         for p in final.iterdir():  # the folder holds exactly the new files afterwards
@@ -285,14 +286,15 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
         steps = rollout_steps(task, policy.preset.eval)
         results = {}
         for s in [seed] + ([second_seed] if second_seed is not None else []):
-            r, _ = evaluate_policy(policy, task, episodes, s, steps=steps, progress=progress)
+            r, _ = evaluate_policy(policy, task, episodes, s, steps=steps, progress=progress, belt_speed=belt)
             results[s] = json_report(r, policy, f"data/pretrained/{folder_name(task, order)}/{kind}")
         write_json(folder / "eval.json", results[seed])
         e = {
             "task": task, "policy": kind, **({"order": order} if order else {}),
             "obs": meta["obs"], "seed": rep["seed"], "preset": rep["preset"],
             "command": "python -m bikc_lite " + shlex.join(train_command(rep, steps_flag)),
-            "demos": _demos_entry(task, demos, n_demos, demo_seed, order),
+            "demos": _demos_entry(task, demos, n_demos, demo_seed, order, belt),
+            **({"belt_speed": belt} if belt is not None else {}),
             "commit": commit or rep.get("commit"),
             **({"note": note} if note else {}),
             "steps": {"generator": rep["generator"]["steps"],
@@ -313,10 +315,14 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
     return e
 
 
-def _demos_entry(task: str, demos: Path, n: int, seed: int, order: str | None) -> dict:
-    """The manifest's ``demos``: the command that regenerates them, their seeds and every file's sha256."""
+def _demos_entry(task: str, demos: Path, n: int, seed: int, order: str | None, belt_speed: float | None = None) -> dict:
+    """The manifest's ``demos``: the command that regenerates them, their seeds and every file's sha256
+    (``--belt-speed`` in the command when the belt ran at other than the task's default speed)."""
+    from .sim.demos import belt_suffix
+
+    belt = f"--belt-speed {belt_speed:g} " if belt_suffix(task, belt_speed) else ""
     return {"command": f"python -m bikc_lite demos --task {task} --episodes {n} --seed {seed} "
-                       + (f"--order {order} " if order else "") + "--out {demos} --no-progress",
+                       + (f"--order {order} " if order else "") + belt + "--out {demos} --no-progress",
             "seeds": [seed, seed + n - 1],
             "sha256": file_digests(sorted(demos.glob("*.hdf5"))) if demos.is_dir() else None}
 

@@ -226,12 +226,17 @@ def get_policy(task: str, kind: str, demos, preset: Preset | None = None, *, sou
                              device=device)
     if source == "pretrained":
         e = pretrained.entry(task, kind, order=order)
+        from .aloha import task_spec
         from .sim.demos import belt_suffix
 
         speed = demos_belt_speed(task, demos) if demos is not None and Path(demos).is_dir() else None
-        if belt_suffix(task, speed):
-            raise ValueError(f"the shipped {task} policies were trained with the belt at the task's default speed, "
-                             f"these demos at {speed} m/s; use source='train' to train policies at that speed")
+        shipped = e.get("belt_speed", task_spec(task).belt_speed)  # entries without one: the task's default
+        if speed is not None and shipped is not None and abs(float(speed) - float(shipped)) > 1e-9:
+            suffix = belt_suffix(task, shipped)
+            raise ValueError(f"the shipped {task}/{kind} policy was trained with the belt at {float(shipped):.3f} m/s, "
+                             f"these demos at {float(speed):.3f} m/s; use demos recorded at its speed (`demos --task "
+                             f"{task}" + (f" --belt-speed {float(shipped):g}" if suffix else "") + "`) or "
+                             f"source='train' to train policies at {float(speed):.3f} m/s")
         if e["obs"] != obs_mode:
             raise ValueError(f"the shipped {task}/{kind} policy sees {e['obs']!r} observations, not {obs_mode!r}; "
                              f"use source='train' for {obs_mode!r}")

@@ -114,5 +114,30 @@ def test_lessons_keep_a_policy_per_belt_speed_and_ship_none_at_another(fast, tmp
     assert runs.demos_belt_speed("conveyor", root / "demos") == 0.15
     pol, report, message = runs.load_or_train("conveyor", "cp", root / "demos", get_preset("smoke"))
     assert "conveyor_belt150" in message and report["belt_speed"] == 0.15
-    with pytest.raises(ValueError, match=r"trained with the belt at the task's default speed, these demos at 0.15 m/s"):
+    with pytest.raises(ValueError, match=r"trained with the belt at 0\.\d{3} m/s, these demos at 0\.150 m/s"):
         runs.get_policy("conveyor", "cp", root / "demos", get_preset("lesson"), source="pretrained")
+
+
+def test_a_policy_shipped_from_a_faster_belt_records_its_speed_and_is_evaluated_there(fast, tmp_path, monkeypatch):
+    """`pretrained add` of a run trained at 0.15 m/s: the manifest's demos command regenerates them at that
+    speed, the entry names it, the shipped copy was evaluated with the belt at it, and the lessons load
+    it only for demos of that speed."""
+    import shlex
+
+    from bikc_lite import pretrained, runs
+    from bikc_lite.config import get_preset
+
+    root, _ = fast
+    shipped = tmp_path / "shipped"
+    e = pretrained.add(root / "cp", machine="test", root=shipped, episodes=1, second_seed=None)
+    assert e["belt_speed"] == 0.15
+    argv = shlex.split(e["demos"]["command"])
+    assert argv[argv.index("--belt-speed") + 1] == "0.15"
+    assert json.loads((shipped / "conveyor" / "cp" / "eval.json").read_text())["belt_speed"] == 0.15
+    default = tmp_path / "default"
+    from bikc_lite.sim.demos import ensure_demos
+
+    ensure_demos("conveyor", 1, 0, default, progress=False)
+    with pytest.raises(ValueError, match=r"trained with the belt at 0\.150 m/s, these demos at 0\.074 m/s.*--belt-speed 0\.15"):
+        monkeypatch.setattr(pretrained, "ROOT", shipped)
+        runs.get_policy("conveyor", "cp", default, get_preset("lesson"), source="pretrained")

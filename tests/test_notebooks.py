@@ -233,3 +233,41 @@ def test_ctrl_c_with_two_jobs_ends_the_workers_and_their_kernels(tmp_path):
     while time.time() < deadline and kernels() - before:
         time.sleep(0.5)
     assert not (kernels() - before), "kernels outlived the interrupted run"
+
+
+def _stubs(path):
+    """The exercise stubs of a notebook: each top-level function of a code cell whose body raises NotImplementedError."""
+    import ast
+
+    names = []
+    for cell in json.loads(path.read_text())["cells"]:
+        src = "".join(cell["source"])
+        if cell["cell_type"] != "code" or STUB_MARK not in src:
+            continue
+        tree = ast.parse("\n".join(line for line in src.split("\n") if not line.lstrip().startswith(("%", "!"))))
+        names += [f.name for f in tree.body if isinstance(f, ast.FunctionDef)
+                  and any(isinstance(n, ast.Raise) and "NotImplementedError" in ast.unparse(n) for n in ast.walk(f))]
+    return names
+
+
+def test_readme_counts_each_notebooks_exercises_and_the_load_bearing_ones():
+    import re
+
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    words = {w: i for i, w in enumerate("zero one two three four five six seven eight nine ten eleven twelve "
+                                        "thirteen fourteen fifteen sixteen".split())}
+    total, bearing = 0, 0
+    for path in NOTEBOOKS:
+        row = next(line for line in readme.splitlines() if line.startswith(f"| `{path.stem}`"))
+        m = re.search(r"(\d+) (?:optional )?(?:exercises?|warm-ups?)(?:, (all |\d+ )?load-bearing)?", row)
+        assert m, f"the README's row for {path.stem} does not say how many exercises it has"
+        n = len(_stubs(path))
+        assert int(m.group(1)) == n, f"README: {path.stem} has {m.group(1)} exercises; the notebook has {n} stubs"
+        lb = 0 if "load-bearing" not in m.group(0) else (n if (m.group(2) or "").strip() in ("", "all") else int(m.group(2)))
+        assert lb == row.count("**") // 2, f"README: {path.stem}'s load-bearing count and its bold exercises differ"
+        total, bearing = total + n, bearing + lb
+    m = re.search(r"(\w+) of the (\d+) exercises are \*\*load-bearing\*\*", readme)
+    assert m and int(m.group(2)) == total and words[m.group(1).lower()] == bearing, (m and m.group(0), bearing, total)
+    assert bearing >= 10
