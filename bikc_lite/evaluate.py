@@ -103,7 +103,7 @@ def rollout(policy, task, seed: int, steps: int, *, record: bool = False, camera
     0, s, 2s, ...: a video shown at 1/s of the control rate then plays in real time, and each
     skipped frame saves its renders); with a ``ghost`` task (a second
     instance of the same task), BiKC's current target keypose is drawn over each frame as
-    a translucent ghost of the arms, tinted green (left) and orange (right) (:func:`bikc_lite.viz.tint_ghost`).
+    the outline of a ghost of the arms, green (left) and orange (right) (:func:`bikc_lite.viz.tint_ghost`).
     A blocking policy (:class:`bikc_lite.realtime.BlockingPolicy`) runs until it has executed
     ``steps`` actions, so its episode has ``steps`` + its idle steps world steps (at most 4 x steps).
     """
@@ -133,7 +133,7 @@ def rollout(policy, task, seed: int, steps: int, *, record: bool = False, camera
             if ghost is not None and target is not None:
                 ghost.set_kinematic_state(target, task.object_poses)
                 frame = tint_ghost(frame, ghost.render(camera, *size), ghost.render_segmentation(camera, *size),
-                                   ghost_arms)
+                                   ghost_arms, style="outline")
             frames.append(frame)
     duration = time.perf_counter() - t0
     events = [(e.step, e.target, e.deviation) for e in getattr(policy, "keypose_events", [])]
@@ -224,7 +224,7 @@ def rollout_batch(policy, tasks: Sequence, seeds: Sequence[int], steps: int, *, 
                 if ghost is not None and target is not None:
                     ghost.set_kinematic_state(target, tasks[i].object_poses)
                     frame = tint_ghost(frame, ghost.render(camera, *size), ghost.render_segmentation(camera, *size),
-                                       ghost_arms)
+                                       ghost_arms, style="outline")
                 frames[i].append(frame)
     duration = (time.perf_counter() - t0) / n
     result = []

@@ -168,7 +168,7 @@ def plot_chunks(batch: dict, chunks: dict, normalizer, item: int = 0, joints: Se
 
     chunks: ``{label: (S, B, H, 14)}`` normalized samples; keyposes: ``{label: (14,)}`` raw
     target keyposes drawn as dotted levels (the stage may end after the chunk does); a target
-    outside the chunks' range sits on the axis edge with its value written. Returns the figure.
+    outside the chunks' range is an arrow at the axis edge with its value. Returns the figure.
     """
     import matplotlib.pyplot as plt
 
@@ -178,7 +178,7 @@ def plot_chunks(batch: dict, chunks: dict, normalizer, item: int = 0, joints: Se
     fig, axes = plt.subplots(1, len(joints), figsize=(3.3 * len(joints), 3.6), squeeze=False)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for ax, j in zip(axes[0], joints):
-        ax.plot(np.arange(H), demo[:, j], "k-", lw=2, label="demonstrated a_t..a_{t+H-1}")
+        ax.plot(np.arange(H), demo[:, j], "k-", lw=2, label="demonstrated $a_t \\ldots a_{t+H-1}$")
         if pad.any():
             ax.plot(np.arange(H)[pad], demo[pad, j], "kx", ms=5, label="padded (stage end)")
         for ci, (label, s) in enumerate(chunks.items()):
@@ -187,19 +187,28 @@ def plot_chunks(batch: dict, chunks: dict, normalizer, item: int = 0, joints: Se
                 ax.plot(np.arange(H), raw[k, :, j], color=colors[(ci + 1) % len(colors)], lw=1, alpha=0.7,
                         label=label if k == 0 else None)
         lo, hi = ax.get_ylim()  # the chunks' range: the target keypose must not squash it
+        names = list(chunks)
         for ci, (label, kp) in enumerate((keyposes or {}).items()):
-            # the target is where the stage ends, which may be many steps past this chunk: a level, not a point
-            color = colors[(ci + 1) % len(colors)]
+            # the target is where the stage ends, which may be many steps past this chunk: a level, not a point.
+            # A target named like a chunk is that chunk's condition: its colour, and one legend entry for all such
+            paired = label in chunks
+            color = colors[((names.index(label) if paired else len(chunks) + ci) + 1) % len(colors)]
+            label = None if paired else label
             if lo <= kp[j] <= hi:
                 ax.axhline(kp[j], color=color, ls=":", lw=1.5, label=label)
-            else:
-                edge = hi if kp[j] > hi else lo
-                ax.axhline(edge, color=color, ls=":", lw=1.5, label=label)
-                ax.annotate(f"{kp[j]:.2f} {'above' if kp[j] > hi else 'below'}", (0.02 + 0.32 * ci, edge), color=color,
-                            xycoords=("axes fraction", "data"), va="top" if kp[j] > hi else "bottom", fontsize=7)
+            else:  # off the chunks' range: an arrow at the edge pointing to it, with its value
+                up = kp[j] > hi
+                edge = hi if up else lo
+                ax.annotate(f"{kp[j]:.2f}", xy=(1.0 - 0.1 * ci, edge), xycoords=("axes fraction", "data"),
+                            xytext=(0, -22 if up else 22), textcoords="offset points", ha="center",
+                            va="top" if up else "bottom", color=color, fontsize=8,
+                            arrowprops=dict(arrowstyle="->", color=color, lw=1.2))
+                ax.plot([], [], color=color, ls=":", lw=1.5, label=label)
         ax.set_ylim(lo, hi)
         ax.set_title(JOINT_LABELS_14[j], fontsize=9)
         ax.set_xlabel("chunk step")
+    if any(k in chunks for k in keyposes or {}):
+        axes[0][0].plot([], [], color="0.4", ls=":", lw=1.5, label="dotted, same colour: the chunk's target keypose")
     handles, labels = axes[0][0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=min(4, len(labels)), fontsize=8, frameon=False)
     if title:

@@ -137,54 +137,89 @@ def plot_receding_horizon(rollout, action_horizon: int, horizon: int, delta: flo
     return fig
 
 
-def plot_table1(reports: Mapping[str, Mapping[str, Mapping]], kinds: Sequence[str] = ("dp", "cp", "bikc"),
+KIND_COLORS = {"act": "0.55", "dp": "tab:blue", "cp": "tab:purple", "bikc": "tab:red"}
+"""One colour per policy in the evaluation figures, apart from the arms' green (left) and orange (right)."""
+TABLE_KINDS = ("act", "dp", "cp", "bikc")
+"""The policies the evaluation figures draw, in the paper's column order, when present."""
+
+
+def _at_ceiling(by_kind: Mapping[str, Mapping], kinds: Sequence[str]) -> bool:
+    """Whether every policy's every episode reached the last stage (a panel with nothing to compare)."""
+    present = [by_kind[k] for k in kinds if k in by_kind]
+    return bool(present) and all(min(r["max_reward_per_episode"]) >= r["stage_rewards"][-1] for r in present)
+
+
+def _panels(reports: Mapping[str, Mapping[str, Mapping]], kinds: Sequence[str]):
+    """The tasks to draw (those not at the ceiling, or all when every one is) and a note naming the others."""
+    shown = {t: r for t, r in reports.items() if not _at_ceiling(r, kinds)} or dict(reports)
+    left = [TASK_TITLES.get(t, t) for t in reports if t not in shown]
+    note = (f"not drawn: {', '.join(left)} (every policy succeeded in every episode)" if left else "")
+    return shown, note
+
+
+def plot_table1(reports: Mapping[str, Mapping[str, Mapping]], kinds: Sequence[str] = TABLE_KINDS,
                 paper: Mapping = PAPER_TABLE1):
-    """Bars of our conditional per-stage success and overall success (with the 95% Wilson
-    interval) per task and policy, the paper's values as black diamonds; returns the figure."""
+    """Bars of our conditional per-stage success and overall success (with the 95% Wilson interval)
+    per task and policy (those of ``kinds`` present), a white dot at each cumulative rate, and the
+    paper's values as black diamonds (its overall under both readings: filled, the product of its
+    stage rates; hollow, its last stage's rate). A task where every policy succeeded in every episode
+    is left out and named in the figure. Returns the figure."""
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(reports), figsize=(6.2 * len(reports), 3.4), squeeze=False)
-    width = 0.8 / len(kinds)
-    for ax, (task, by_kind) in zip(axes[0], reports.items()):
+    shown, note = _panels(reports, kinds)
+    fig, axes = plt.subplots(1, len(shown), figsize=(6.6 * len(shown), 3.6), squeeze=False)
+    for ax, (task, by_kind) in zip(axes[0], shown.items()):
+        present = [k for k in kinds if k in by_kind]
+        width = 0.8 / max(1, len(present))
         names = list(next(iter(by_kind.values()))["stage_names"])
         x = np.arange(len(names) + 1)
-        for i, k in enumerate(kinds):
-            if k not in by_kind:
-                continue
-            r = by_kind[k]
+        for i, k in enumerate(present):
+            r, color = by_kind[k], KIND_COLORS.get(k)
             cond = [np.nan if r["stage_success"][n] is None else 100 * r["stage_success"][n] for n in names]
+            cum = [100 * r["stage_success_cumulative"][n] for n in names]
             rate, lo, hi = overall_with_interval(r)
-            xs = x + (i - (len(kinds) - 1) / 2) * width
-            ax.bar(xs, cond + [100 * rate], width, label=f"{PAPER_NAMES.get(k, k)} (ours)", alpha=0.85)
+            xs = x + (i - (len(present) - 1) / 2) * width
+            ax.bar(xs, cond + [100 * rate], width, color=color, label=f"{PAPER_NAMES.get(k, k)} (ours)", alpha=0.9)
+            ax.plot(xs[:-1], cum, "o", mfc="white", mec="k", ms=4, mew=0.8,
+                    label="cumulative (ours)" if i == 0 else None)
             ax.errorbar(xs[-1], 100 * rate, yerr=[[100 * max(0.0, rate - lo)], [100 * max(0.0, hi - rate)]],
                         color="k", capsize=3, lw=1)
             m = PAPER_NAMES.get(k, k)
             if m in paper.get(task, {}):
                 ax.plot(xs, list(paper[task][m]) + [100 * paper_overall(task, m, paper)], "D", color="k", ms=4,
-                        label="paper" if i == 0 else None)
+                        label="paper (overall: product)" if i == 0 else None)
+                ax.plot(xs[-1], paper[task][m][-1], "D", mfc="white", mec="k", ms=4,
+                        label="paper overall: last stage" if i == 0 else None)
         ax.set_xticks(x, names + ["overall"])
         ax.set(ylim=(0, 105), ylabel="success (%)",
                title=f"{TASK_TITLES.get(task, task)}: conditional per stage, overall with 95% interval")
+        ax.title.set_fontsize(10)
         ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))  # beside the bars, never on them
-    fig.tight_layout()
+    if note:
+        fig.text(0.01, 0.01, note, fontsize=8, color="0.35")
+    fig.tight_layout(rect=(0, 0.04 if note else 0, 1, 1))
     return fig
 
 
-def plot_max_rewards(reports: Mapping[str, Mapping[str, Mapping]], kinds: Sequence[str] = ("dp", "cp", "bikc")):
-    """Per task, the episodes of each policy at each maximum reward 0..4 (grouped bars); returns the figure."""
+def plot_max_rewards(reports: Mapping[str, Mapping[str, Mapping]], kinds: Sequence[str] = TABLE_KINDS):
+    """Per task, the episodes of each policy at each maximum reward 0..4 (grouped bars); a task where
+    every episode reached the last stage is left out and named. Returns the figure."""
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(reports), figsize=(6.2 * len(reports), 3.0), squeeze=False)
-    width = 0.8 / len(kinds)
-    for ax, (task, by_kind) in zip(axes[0], reports.items()):
+    shown, note = _panels(reports, kinds)
+    fig, axes = plt.subplots(1, len(shown), figsize=(6.2 * len(shown), 3.0), squeeze=False)
+    for ax, (task, by_kind) in zip(axes[0], shown.items()):
+        present = [k for k in kinds if k in by_kind]
+        width = 0.8 / max(1, len(present))
         x = np.arange(5)
-        for i, k in enumerate(kinds):
-            if k in by_kind:
-                ax.bar(x + (i - (len(kinds) - 1) / 2) * width, max_reward_histogram(by_kind[k]), width,
-                       label=PAPER_NAMES.get(k, k))
+        for i, k in enumerate(present):
+            ax.bar(x + (i - (len(present) - 1) / 2) * width, max_reward_histogram(by_kind[k]), width,
+                   color=KIND_COLORS.get(k), label=PAPER_NAMES.get(k, k))
         ax.set_xticks(x, [str(v) for v in x])
         ax.set(xlabel="maximum staged reward of the episode", ylabel="episodes",
                title=f"{TASK_TITLES.get(task, task)}: where episodes end")
         ax.legend(fontsize=8)
-    fig.tight_layout()
+    if note:
+        fig.text(0.01, 0.01, note, fontsize=8, color="0.35")
+    fig.tight_layout(rect=(0, 0.05 if note else 0, 1, 1))
     return fig

@@ -170,15 +170,15 @@ def save_video(path, frames, *, fps: float = DEFAULT_FPS, overwrite: bool = Fals
 # ----------------------------------------------------------------------------- sim pictures
 def render_episode(task: str, qpos: np.ndarray, object_poses: np.ndarray | None = None, *,
                    camera: str = "top", size: tuple[int, int] = (240, 320), stride: int = 1,
-                   sim=None, ghost_qpos: np.ndarray | None = None) -> np.ndarray:
+                   sim=None, ghost_qpos: np.ndarray | None = None, ghost_style: str = "outline") -> np.ndarray:
     """Render a recorded episode by posing the simulator at each step (no physics).
 
     qpos: ``(T, 14)``; object_poses: ``(T, D)`` or None (objects stay at their initial
     poses). Returns ``(ceil(T / stride), H, W, 3)`` uint8 frames from ``camera``.
     ``sim`` reuses an existing joint-space task of the same name. ``ghost_qpos`` ``(T, 14)``
-    (NaN rows: none) draws a second pose of the arms over each frame, tinted green (left)
-    and orange (right) by :func:`tint_ghost`, e.g. BiKC's target keypose
-    (:func:`bikc_lite.report.targets_over_time`).
+    (NaN rows: none) draws a second pose of the arms over each frame, green (left) and orange
+    (right), by :func:`tint_ghost` in ``ghost_style`` (default an outline, which never hides the
+    real arm), e.g. BiKC's target keypose (:func:`bikc_lite.report.targets_over_time`).
     """
     from .sim import make_task
 
@@ -205,7 +205,8 @@ def render_episode(task: str, qpos: np.ndarray, object_poses: np.ndarray | None 
             frame = sim.render(camera, *size)
             if g is not None and np.all(np.isfinite(g[t])):
                 sim.set_kinematic_state(g[t], poses)
-                frame = tint_ghost(frame, sim.render(camera, *size), sim.render_segmentation(camera, *size), arms)
+                frame = tint_ghost(frame, sim.render(camera, *size), sim.render_segmentation(camera, *size), arms,
+                                   style=ghost_style)
             frames.append(frame)
         return np.stack(frames)
     finally:
@@ -217,21 +218,38 @@ GHOST_COLORS = {"left": (44, 160, 44), "right": (255, 127, 14)}
 """RGB tint of each arm's ghost: matplotlib's tab:green and tab:orange, the arm colours of every figure."""
 
 
+GHOST_STYLES = ("outline", "fill")
+
+
+def _edge(mask: np.ndarray) -> np.ndarray:
+    """The pixels of ``mask`` with a 4-neighbour outside it (or on the picture's border)."""
+    p = np.pad(mask, 1, constant_values=False)
+    inner = p[:-2, 1:-1] & p[2:, 1:-1] & p[1:-1, :-2] & p[1:-1, 2:]
+    return mask & ~inner
+
+
 def tint_ghost(frame: np.ndarray, ghost: np.ndarray, seg: np.ndarray, arm_geoms: Mapping[str, np.ndarray],
-               alpha: float = 0.5) -> np.ndarray:
+               alpha: float = 0.5, style: str = "fill") -> np.ndarray:
     """Draw the arms of a ghost picture over ``frame``, tinted per arm.
 
     frame, ghost: ``(H, W, 3)`` uint8 pictures of the actual state and of the ghost's state (same
     camera); seg: ``(H, W)`` geom ids of the ghost picture (:meth:`AlohaTask.render_segmentation`);
-    arm_geoms: ``{'left': ids, 'right': ids}``. Where the ghost shows an arm of side s, the result
-    is ``(1 - alpha) * frame + alpha * (ghost + colour_s) / 2``; elsewhere it is ``frame``.
+    arm_geoms: ``{'left': ids, 'right': ids}``. ``style='fill'``: where the ghost shows an arm of
+    side s, the result is ``(1 - alpha) * frame + alpha * (ghost + colour_s) / 2``; ``'outline'``:
+    only the edge of each ghost arm, in colour_s, so the real arm stays visible inside it.
+    Elsewhere the result is ``frame``.
     """
     frame, ghost = np.asarray(frame), np.asarray(ghost)
     if frame.shape != ghost.shape or frame.shape[:2] != np.shape(seg):
         raise ValueError(f"frame {frame.shape}, ghost {ghost.shape} and seg {np.shape(seg)} must share (H, W)")
+    if style not in GHOST_STYLES:
+        raise ValueError(f"ghost style must be one of {', '.join(GHOST_STYLES)}; got {style!r}")
     out = frame.astype(np.float64)
     for side, color in GHOST_COLORS.items():
         m = np.isin(seg, arm_geoms[side])
+        if style == "outline":
+            out[_edge(m)] = color
+            continue
         shade = (ghost[m].astype(np.float64) + np.asarray(color, dtype=np.float64)) / 2
         out[m] = (1 - alpha) * out[m] + alpha * shade
     return np.clip(np.round(out), 0, 255).astype(np.uint8)
@@ -274,7 +292,7 @@ def plot_rewards(rewards: Mapping[str, np.ndarray], *, dt: float = DT, ax=None):
     import matplotlib.pyplot as plt
 
     if ax is None:
-        _, axes = plt.subplots(1, len(rewards), figsize=(6 * len(rewards), 3), squeeze=False)
+        _, axes = plt.subplots(1, len(rewards), figsize=(7 * len(rewards), 3.4), squeeze=False)
         axes = axes.ravel()
     else:
         axes = [ax] * len(rewards)
@@ -286,13 +304,13 @@ def plot_rewards(rewards: Mapping[str, np.ndarray], *, dt: float = DT, ax=None):
         a.step(t, r, where="post", lw=2)
         a.set_yticks(range(5))
         spec = task_spec(task)
-        a.set_yticklabels([f"{i}: {s}" for i, s in enumerate(spec.reward_labels)], fontsize=7)
+        a.set_yticklabels([f"{i}: {s}" for i, s in enumerate(spec.reward_labels)], fontsize=9)
         for k, (name, thr) in enumerate(zip(spec.stage_names, spec.stage_rewards)):
             hit = np.flatnonzero(r >= thr)
             if hit.size:
                 a.axvline(t[hit[0]], ls="--", lw=1, color="gray")
                 # horizontal, one row per stage (stages can be reached a few steps apart), on a white box
-                a.text(t[hit[0]] + 0.01 * len(r), 0.15 + 0.6 * k, name, fontsize=7, va="bottom", color="dimgray",
+                a.text(t[hit[0]] + 0.01 * len(r), 0.15 + 0.6 * k, name, fontsize=8, va="bottom", color="dimgray",
                        bbox=dict(facecolor="white", edgecolor="none", alpha=0.85, pad=1))
         a.set_ylim(-0.3, 4.3)
         a.set_xlabel(step_label(dt))

@@ -202,15 +202,42 @@ def test_receding_horizon_timeline_by_hand():
     assert len(errs) == 3
     for e in errs:
         assert sorted(float(ln.get_ydata()[0]) for ln in e.lines[1]) == pytest.approx([100 * lo, 100 * hi])
-    diamonds = [ln for ln in ax.lines if ln.get_marker() == "D"]
+    diamonds = [ln for ln in ax.lines if ln.get_marker() == "D" and ln.get_markerfacecolor() != "white"]
     want = [list(report.PAPER_TABLE1["transfer_cube"][m]) + [100 * report.paper_overall("transfer_cube", m)]
             for m in ("DP", "CP", "BiKC")]
     assert [list(ln.get_ydata()) for ln in diamonds] == [pytest.approx(w) for w in want]
+    hollow = [ln for ln in ax.lines if ln.get_marker() == "D" and ln.get_markerfacecolor() == "white"]
+    assert [float(ln.get_ydata()[0]) for ln in hollow] == [report.PAPER_TABLE1["transfer_cube"][m][-1]
+                                                            for m in ("DP", "CP", "BiKC")]
+    dots = [ln for ln in ax.lines if ln.get_marker() == "o"]   # cumulative: 2/3, 1/3, 1/3 of the episodes
+    assert all(list(ln.get_ydata()) == pytest.approx([200 / 3, 100 / 3, 100 / 3]) for ln in dots) and len(dots) == 3
     assert sorted(t.get_text() for t in ax.get_legend().get_texts()) == sorted(
-        ["paper", "DP (ours)", "CP (ours)", "BiKC (ours)"])
+        ["paper (overall: product)", "paper overall: last stage", "cumulative (ours)", "DP (ours)", "CP (ours)",
+         "BiKC (ours)"])
     assert [t.get_text() for t in ax.get_xticklabels()] == ["To grasp", "Lifting", "Transferring", "overall"]
     assert ax.get_title().startswith("Transfer: ") and ax.get_ylabel() == "success (%)"
     import matplotlib.pyplot as plt
+    plt.close("all")
+
+
+def test_table1_figure_draws_act_and_leaves_out_a_task_where_every_episode_succeeded():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    done = {k: _report("transfer_cube", [4, 4, 4]) for k in ("act", "dp", "cp", "bikc")}
+    mixed = {k: _report("insertion", [0, 4, 2]) for k in ("act", "dp", "cp", "bikc")}
+    for draw in (report.plot_table1, report.plot_max_rewards):
+        fig = draw({"transfer_cube": done, "insertion": mixed})
+        assert len(fig.axes) == 1 and fig.axes[0].get_title().startswith("Insertion")
+        assert any("Transfer" in t.get_text() and "every policy" in t.get_text() for t in fig.texts)
+        bars = [c for c in fig.axes[0].containers if isinstance(c, matplotlib.container.BarContainer)]
+        assert [b.get_label().split(" ")[0] for b in bars] == ["ACT", "DP", "CP", "BiKC"]
+        assert len({tuple(b.patches[0].get_facecolor()) for b in bars}) == 4   # four colours
+        plt.close(fig)
+    fig = report.plot_table1({"transfer_cube": done})   # all at the ceiling: drawn anyway, nothing named
+    assert len(fig.axes) == 1 and not fig.texts
     plt.close("all")
 
 

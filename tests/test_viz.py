@@ -183,10 +183,38 @@ def test_chunk_figure_keeps_the_chunks_scale_when_the_target_keypose_is_far():
     ax = fig.axes[0]
     lo, hi = ax.get_ylim()
     assert lo > -0.5 and hi < 1.6                       # the far target (40 rad) did not stretch the axis
-    levels = [ln.get_ydata()[0] for ln in ax.get_lines() if ln.get_label() in ("near", "far")]
-    assert levels[0] == 0.5 and levels[1] == hi        # near at its value, far pinned to the top edge
-    assert any("40.00 above" in t.get_text() for t in ax.texts)
+    near_line = [ln for ln in ax.get_lines() if ln.get_label() == "near"]
+    assert len(near_line) == 1 and near_line[0].get_ydata()[0] == 0.5    # near at its value
+    arrows = [t for t in ax.texts if t.get_text() == "40.00"]             # far: an arrow at the top edge, with its value
+    assert len(arrows) == 1 and arrows[0].xy[1] == hi and arrows[0].arrow_patch is not None
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert labels.count("far") == 1 and labels.count("near") == 1       # one legend entry each, none for the arrow
+    colours = {ln.get_label(): ln.get_color() for ln in fig.axes[0].get_lines() if not ln.get_label().startswith("_")}
+    assert len(set(colours.values())) == len(colours)                    # no two entries share a colour
     plt.close(fig)
+    # a target named like a chunk is that chunk's condition: its colour, and one shared legend entry
+    fig = plot_chunks(batch, {"near": demo[None] + 0.05}, Identity(), joints=(0,), keyposes={"near": near})
+    sample = next(ln for ln in fig.axes[0].get_lines() if ln.get_label() == "near")
+    level = [ln for ln in fig.axes[0].get_lines() if ln.get_linestyle() == ":" and len(ln.get_ydata())]
+    assert level and level[0].get_color() == sample.get_color()
+    assert any("target keypose" in t.get_text() for t in fig.legends[0].get_texts())
+    plt.close(fig)
+
+
+def test_an_outline_ghost_changes_only_the_edge_of_each_ghost_arm():
+    frame = np.full((5, 5, 3), 100, np.uint8)
+    ghost = np.full((5, 5, 3), 200, np.uint8)
+    seg = np.full((5, 5), -1)
+    seg[1:4, 1:4] = 5                                    # a 3x3 left arm: 8 edge pixels around one interior pixel
+    out = viz.tint_ghost(frame, ghost, seg, {"left": np.array([5]), "right": np.array([7])}, style="outline")
+    changed = (out != frame).any(axis=2)
+    edge = np.zeros((5, 5), bool)
+    edge[1:4, 1:4] = True
+    edge[2, 2] = False
+    np.testing.assert_array_equal(changed, edge)
+    np.testing.assert_array_equal(out[1, 1], viz.GHOST_COLORS["left"])  # drawn in the arm's colour
+    with pytest.raises(ValueError, match="style"):
+        viz.tint_ghost(frame, ghost, seg, {"left": [], "right": []}, style="dots")
 
 
 def test_tint_ghost_blends_only_the_ghost_arms_by_hand():
