@@ -3,7 +3,8 @@
 
     python bench/conveyor_frontier.py --out data/runs/frontier \
         --policy bikc=data/pretrained/conveyor/bikc --policy dp=data/pretrained/conveyor/dp \
-        [--speeds 0.074 0.25] [--episodes 50] [--seed 1000] [--jobs 2] [--summary docs/conveyor_frontier.json]
+        [--speeds 0.074 0.25] [--executions paused async_paper ...] [--episodes 50] [--seed 1000] [--jobs 2] \
+        [--summary docs/conveyor_frontier.json]
 
 Every cell is one ``python -m bikc_lite eval`` command (printed as it starts), written to
 ``OUT/<policy>_<speed>_<execution>.json`` and skipped when that file exists, so an interrupted run
@@ -11,12 +12,15 @@ resumes and any cell can be rerun by hand. The executions of each policy at each
 
 - ``paused``: the simulation waits for every inference (the paper's simulated setting);
 - ``async_paper`` / ``blocking_paper``: real time at the paper's Table 2 latency of the kind;
+- ``async_measured`` / ``blocking_measured``: real time at each call's wall time on this machine;
 - ``async_dN``: asynchronous with an injected delay of N control steps (latency 20 N ms);
 - ``blocking_dN``: the blocking loop with N steps per inference.
 
+``--executions`` runs only the named ones (default: all).
+
 A policy given as ``NAME@SPEED=DIR`` is evaluated only at that belt speed (e.g. the policies
 trained at 74 mm/s at 0.074 only); ``NAME=DIR`` at every ``--speeds``. ``--summary`` writes one
-JSON with every cell's success and Wilson interval (what the docs table and notebook 07 read).
+JSON with the success and Wilson interval of every cell in OUT (what the docs table and notebook 07 read).
 """
 
 from __future__ import annotations
@@ -31,14 +35,16 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-ASYNC_DELAYS = (2, 4, 6, 8, 10)
-BLOCKING_DELAYS = (1, 2, 5)
+ASYNC_DELAYS = (4, 8, 12)
+BLOCKING_DELAYS = (2, 5)
 
 
 def executions() -> list[tuple[str, list[str]]]:
     """(label, eval flags) of every execution of one cell row."""
     rows = [("paused", []), ("async_paper", ["--realtime", "--latency", "paper"]),
-            ("blocking_paper", ["--realtime", "--blocking", "--latency", "paper"])]
+            ("blocking_paper", ["--realtime", "--blocking", "--latency", "paper"]),
+            ("async_measured", ["--realtime", "--latency", "measured"]),
+            ("blocking_measured", ["--realtime", "--blocking", "--latency", "measured"])]
     rows += [(f"async_d{d}", ["--realtime", "--latency", str(20 * d)]) for d in ASYNC_DELAYS]
     rows += [(f"blocking_d{d}", ["--realtime", "--blocking", "--latency", str(20 * d)]) for d in BLOCKING_DELAYS]
     return rows
@@ -55,12 +61,13 @@ def parse_policy(text: str) -> tuple[str, float | None, str]:
     return name, (float(speed) if speed else None), folder
 
 
-def cells(policies, speeds, episodes, seed, out: Path) -> list[tuple[Path, list[str]]]:
-    """(result file, eval argv) of every cell, in the order they run."""
+def cells(policies, speeds, episodes, seed, out: Path, chosen=None) -> list[tuple[Path, list[str]]]:
+    """(result file, eval argv) of every cell, in the order they run (the executions in ``chosen``, default all)."""
     todo = []
+    rows = [(label, flags) for label, flags in executions() if chosen is None or label in chosen]
     for name, only, folder in policies:
         for speed in ([only] if only is not None else speeds):
-            for label, flags in executions():
+            for label, flags in rows:
                 path = out / f"{name}_{speed:.3f}_{label}.json"
                 argv = ["eval", "--task", "conveyor", "--checkpoint", folder, "--episodes", str(episodes),
                         "--seed", str(seed), "--belt-speed", str(speed), "--json", str(path), "--no-progress", *flags]
@@ -86,14 +93,12 @@ def _relative(path: str) -> str:
         return path
 
 
-def summary(out: Path, todo) -> dict:
-    """{policy: {speed: {execution: {"success", "low", "high", "episodes", "stages"}}}} of the cells done."""
+def summary(out: Path) -> dict:
+    """{policy: {speed: {execution: {"success", "low", "high", "episodes", "stages"}}}} of every cell in ``out``."""
     from bikc_lite.report import successes, wilson_interval
 
     table: dict = {}
-    for path, argv in todo:
-        if not path.exists():
-            continue
+    for path in sorted(out.glob("*_*_*.json")):
         r = json.loads(path.read_text())
         name, speed, label = path.stem.split("_", 2)
         k, n = successes(r)
@@ -102,6 +107,7 @@ def summary(out: Path, todo) -> dict:
         table.setdefault(name, {}).setdefault(speed, {})[label] = {
             "success": k / n, "low": lo, "high": hi, "episodes": n, "seed": r["seed"],
             "stages": r["stage_success"], "delay_mean": (rt.get("delay_steps") or {}).get("mean"),
+            "latency_ms": {q: (r.get("latency_ms") or {}).get(q) for q in ("p50", "p95", "max")},
             "checkpoint": _relative(r["checkpoint"])}
     return table
 
@@ -111,18 +117,19 @@ def main() -> int:
     p.add_argument("--out", required=True, type=Path)
     p.add_argument("--policy", action="append", required=True, metavar="NAME[@SPEED]=DIR")
     p.add_argument("--speeds", type=float, nargs="+", default=[0.25])
+    p.add_argument("--executions", nargs="+", default=None, choices=[label for label, _ in executions()])
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--jobs", type=int, default=1, help="cells run at once, one thread each")
     p.add_argument("--summary", type=Path, default=None)
     a = p.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)
-    todo = cells([parse_policy(t) for t in a.policy], a.speeds, a.episodes, a.seed, a.out)
+    todo = cells([parse_policy(t) for t in a.policy], a.speeds, a.episodes, a.seed, a.out, a.executions)
     left = [(path, argv) for path, argv in todo if not path.exists()]
     print(f"{len(todo)} cells, {len(todo) - len(left)} done before, {len(left)} to run", flush=True)
     with ThreadPoolExecutor(max_workers=max(1, a.jobs)) as pool:
         list(pool.map(lambda c: run_cell(*c), left))
-    table = summary(a.out, todo)
+    table = summary(a.out)
     for name, by_speed in table.items():
         for speed, row in by_speed.items():
             print(f"{name:6s} {speed} m/s  " + "  ".join(f"{label} {100 * v['success']:.0f}%" for label, v in row.items()))

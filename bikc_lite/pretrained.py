@@ -20,8 +20,6 @@ import dataclasses
 import json
 import shlex
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 from .aloha import check_choice, task_spec
@@ -99,6 +97,20 @@ def entry(task: str, kind: str, root: Path | None = None, order: str | None = No
 def available(root: Path | None = None, order: str | None = None) -> list[tuple[str, str]]:
     """``[(task, policy), ...]`` of the manifest's entries trained on demos of ``order`` (None: ACT's script)."""
     return [(e["task"], e["policy"]) for e in read_manifest(root)["policies"] if e.get("order") == order]
+
+
+def shipped_belt_speed(task: str, root: Path | None = None) -> float | None:
+    """The belt speed (m/s) the shipped policies of ``task`` were trained at: the entries' ``belt_speed``
+    (the task's default for entries that record none). None for a task without a belt or with nothing
+    shipped; a ValueError when the shipped policies of the task disagree."""
+    default = task_spec(task).belt_speed
+    if not default:
+        return None
+    speeds = {float(e.get("belt_speed", default)) for e in read_manifest(root)["policies"]
+              if e["task"] == task and not e.get("order")}
+    if len(speeds) > 1:
+        raise ValueError(f"the shipped {task} policies were trained at different belt speeds {sorted(speeds)}")
+    return speeds.pop() if speeds else None
 
 
 def load(task: str, kind: str, *, root: Path | None = None, device: str | None = None, check: bool = True,
@@ -389,68 +401,6 @@ def _swap_in(staged: Path, final: Path, manifest: dict, root: Path) -> None:
 
 # --------------------------------------------------------------------------- reproduce
 
-def reproduce(task: str, kind: str, out: Path, *, root: Path | None = None, demos: Path | None = None,
-              order: str | None = None) -> int:
-    """Run the manifest's command for one shipped policy into ``out``, generating its demos first.
 
-    The demos are regenerated with the entry's ``demos`` command (into ``out/demos`` unless
-    ``demos`` is given) and compared with the recorded sha256; the policy is trained into
-    ``out/policy``. Returns the train command's exit status. ``order`` picks a policy trained on
-    one-arm-first demos (:func:`folder_name`).
-    """
-    e = entry(task, kind, root, order)
-    refused = entry_problems(e, root)
-    if not refused:
-        rep_path = policy_dir(task, kind, root, order) / "train.json"
-        if rep_path.is_file():
-            rep = json.loads(rep_path.read_text())
-            if not _command_matches(e, rep):
-                refused = [f"the manifest's command for {task}/{kind} is not the train command its train.json "
-                           f"records (edited?): {e['command']!r}"]
-    if refused:
-        raise ValueError("; ".join(refused) + "; run `pretrained verify`")
-    out = Path(out)
-    if (out / "policy" / "policy.pt").exists():
-        raise FileExistsError(f"{out} already holds a trained policy ({out / 'policy'}); choose another --out")
-    given = demos is not None
-    demos = Path(demos) if given else out / "demos"
-    want = e["demos"].get("sha256")
-    state = demo_folder_state(demos, e)
-    if state == "partial" and given:
-        raise ValueError(f"--demos {demos} holds an incomplete demo set (no summary.json, or fewer episodes than "
-                         f"the manifest's {len(want or {}) or 'recorded'}): regenerate it, or leave --demos out")
-    if state != "complete":
-        cmd = _argv(e["demos"]["command"], demos=demos) + (["--overwrite"] if state == "partial" else [])
-        if state == "partial":  # an interrupted reproduce left it: this command's own folder, regenerated
-            print(f"{demos} holds an incomplete demo set (an interrupted run?); regenerating it", flush=True)
-        print("$", shlex.join(cmd), flush=True)
-        rc = subprocess.call([sys.executable, "-m", "bikc_lite", *cmd[3:]])
-        if rc:
-            return rc
-    if want:
-        got = file_digests(sorted(demos.glob("*.hdf5")))
-        if got != want:
-            diff = sorted(k for k in set(got) | set(want) if got.get(k) != want.get(k))
-            print(f"warning: {len(diff)} demo files differ from the ones the shipped policy learned from "
-                  f"(first: {diff[:3]}); the retrained weights will differ too", flush=True)
-    cmd = _argv(e["command"], demos=demos, out=out / "policy")
-    print("$", shlex.join(cmd), flush=True)
-    return subprocess.call([sys.executable, "-m", "bikc_lite", *cmd[3:]])
-
-
-def _argv(template: str, **paths) -> list[str]:
-    """A manifest command as an argument list: split first, then each ``{name}`` filled in, so a path
-    with spaces or quotes stays one argument."""
-    return [tok.format(**{k: str(v) for k, v in paths.items()}) for tok in shlex.split(template)]
-
-
-def demo_folder_state(folder: Path, e: dict) -> str:
-    """'missing' (no episodes), 'complete' (a summary.json and as many episodes as the manifest's
-    seeds say) or 'partial' (anything else: an interrupted recording)."""
-    eps = list(Path(folder).glob("episode_*.hdf5"))
-    if not eps:
-        return "missing"
-    first, last = e["demos"].get("seeds", [0, -1])
-    if not (Path(folder) / "summary.json").is_file() or len(eps) != last - first + 1:
-        return "partial"
-    return "complete"
+# reproduce lives in its own module; imported last, as it reads this module's names
+from .pretrained_reproduce import demo_folder_state, reproduce  # noqa: E402,F401

@@ -15,13 +15,19 @@ from . import pretrained as P
 from .aloha import check_choice, task_spec
 
 
+def _task_cell(e: dict) -> str:
+    """The entry's folder name, with the belt speed for a policy trained on a belt."""
+    belt = f" (belt {1000 * e['belt_speed']:.0f} mm/s)" if e.get("belt_speed") is not None else ""
+    return P.folder_name(e["task"], e.get("order")) + belt
+
+
 def table_rows(root: Path | None = None) -> list[str]:
     """The manifest as aligned text lines."""
     rows = [("task", "policy", "preset", "steps", "train", "success 1000-1049", "per stage", "2nd block")]
     for e in P.read_manifest(root)["policies"]:
         r = e["results"]
         second = r.get("second_block")
-        rows.append((P.folder_name(e["task"], e.get("order")), e["policy"], e["preset"], str(e["steps"]["generator"]),
+        rows.append((_task_cell(e), e["policy"], e["preset"], str(e["steps"]["generator"]),
                      f"{e['train_seconds'] / 60:.0f} min", f"{100 * r['overall_success']:.0f}%",
                      " / ".join("-" if x is None else f"{100 * x:.0f}" for x in r["stage_success"].values()),
                      f"{100 * second['overall_success']:.0f}% (from {second['seed']})" if second else "-"))
@@ -44,7 +50,7 @@ def markdown_table(root: Path | None = None) -> str:
         cmd = e["command"]
         recipe = e["preset"] + "".join(f", `{t}`" for t in shlex.split(cmd) if t.startswith(("consistency.", "train.")))
         lines.append("| " + " | ".join([
-            P.folder_name(e["task"], e.get("order")), e["policy"], recipe, str(e["steps"]["generator"]),
+            _task_cell(e), e["policy"], recipe, str(e["steps"]["generator"]),
             e["weights"].split(" ")[0], f"{e['train_seconds'] / 60:.0f} min",
             " / ".join("-" if x is None else f"{100 * x:.0f}" for x in r["stage_success"].values()),
             f"{100 * r['overall_success']:.0f}%", f"{100 * second['overall_success']:.0f}%" if second else "-"]) + " |")
