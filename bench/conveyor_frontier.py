@@ -137,6 +137,9 @@ def main() -> int:
         a.summary.write_text(json.dumps({"episodes": a.episodes, "seed": a.seed, "async_delays": ASYNC_DELAYS,
                                          "blocking_delays": BLOCKING_DELAYS, "policies": table}, indent=1) + "\n")
         print(f"wrote {a.summary}")
+        from bikc_lite import frontier
+
+        print("\nthe table of docs/results.md (The conveyor frontier):\n" + frontier.markdown_table(frontier.load(a.summary)))
     return 0
 
 

@@ -199,8 +199,9 @@ def plot_chunks(batch: dict, chunks: dict, normalizer, item: int = 0, joints: Se
             else:  # off the chunks' range: an arrow at the edge pointing to it, with its value
                 up = kp[j] > hi
                 edge = hi if up else lo
-                ax.annotate(f"{kp[j]:.2f}", xy=(1.0 - 0.1 * ci, edge), xycoords=("axes fraction", "data"),
-                            xytext=(0, -22 if up else 22), textcoords="offset points", ha="center",
+                drop = 18 + 11 * ci  # each target's label at its own height, so that neighbours never overlap
+                ax.annotate(f"{kp[j]:.2f}", xy=(0.97 - 0.12 * ci, edge), xycoords=("axes fraction", "data"),
+                            xytext=(0, -drop if up else drop), textcoords="offset points", ha="center",
                             va="top" if up else "bottom", color=color, fontsize=8,
                             arrowprops=dict(arrowstyle="->", color=color, lw=1.2))
                 ax.plot([], [], color=color, ls=":", lw=1.5, label=label)

@@ -63,3 +63,13 @@ def test_a_file_that_is_not_a_summary_is_named(tmp_path):
     p.write_text(json.dumps({"policies": {}}))
     with pytest.raises(ValueError, match="not a conveyor frontier summary"):
         frontier.load(p)
+
+
+def test_the_results_doc_holds_the_shipped_frontier_table():
+    """docs/results.md quotes the table of docs/conveyor_frontier.json; rerun bench/conveyor_frontier.py
+    --summary and paste its table when the measurements change."""
+    from pathlib import Path
+
+    table = frontier.markdown_table(frontier.load(frontier.SUMMARY))
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "results.md").read_text()
+    assert table in doc, "docs/results.md's conveyor frontier table differs from docs/conveyor_frontier.json"
