@@ -111,7 +111,10 @@ def plot_frontier(summary: dict):
                 title=f"belt at {1000 * fastest:.0f} mm/s: against the delay (d = 0: paused)")
     for ax in (a_speed, a_delay):
         ax.title.set_fontsize(10)
-    a_delay.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    if a_delay.get_legend_handles_labels()[0]:
+        a_delay.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    else:
+        a_delay.text(0.5, 0.5, "no injected delays measured", ha="center", transform=a_delay.transAxes, color="0.4")
     a_speed.legend(fontsize=7, loc="lower left", ncol=2)
     fig.suptitle(f"the conveyor frontier: {summary['episodes']} episodes per point, seeds {summary['seed']}"
                  f"..{summary['seed'] + summary['episodes'] - 1}", fontsize=11)
