@@ -82,40 +82,42 @@ def _line(ax, xs, cells, kind, style, label):
 
 
 def plot_frontier(summary: dict):
-    """Left: success against belt speed at the paper's latencies (asynchronous solid, blocking
-    dashed, paused dotted). Right: success against the injected delay at the fastest belt
-    (d = 0 is the paused run). Bars: 95% Wilson intervals. Returns the figure."""
+    """Success against belt speed at the paper's latencies, asynchronous (left) and blocking
+    (middle), each beside the paused run (dotted); right: success against the injected delay at the
+    fastest belt, asynchronous (solid) and blocking (dashed), d = 0 being the paused run. Bars: 95%
+    Wilson intervals; the policies' points are spread a little along x so that their bars stay
+    apart. Returns the figure."""
     import matplotlib.pyplot as plt
 
-    fig, (a_speed, a_delay) = plt.subplots(1, 2, figsize=(13, 4.2))
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.2))
     fastest = max(float(s) for by_speed in summary["policies"].values() for s in by_speed)
-    for kind in kinds_of(summary):
+    kinds = kinds_of(summary)
+    for i, kind in enumerate(kinds):
         by_speed = summary["policies"][kind]
         speeds = sorted(by_speed, key=float)
+        shift = 3.0 * (i - (len(kinds) - 1) / 2)  # mm/s on the speed axes, 0.15 steps on the delay axis
         name = PAPER_NAMES.get(kind, kind)
-        for label, style, tag in (("async_paper", "o-", "async"), ("blocking_paper", "s--", "blocking"),
-                                  ("paused", "^:", "paused")):
-            have = [s for s in speeds if label in by_speed[s]]
-            if have:
-                _line(a_speed, [1000 * float(s) for s in have], [by_speed[s][label] for s in have], kind, style,
-                      f"{name}, {tag}")
+        for ax, label in zip(axes[:2], ("async_paper", "blocking_paper")):
+            for lab, style, tag in ((label, "o-", name), ("paused", "^:", None)):
+                have = [s for s in speeds if lab in by_speed[s]]
+                if have:
+                    _line(ax, [1000 * float(s) + shift for s in have], [by_speed[s][lab] for s in have], kind, style, tag)
         row = next((by_speed[s] for s in speeds if abs(float(s) - fastest) < 1e-9), {})
         for mode, style in (("async", "o-"), ("blocking", "s--")):
             ds = sorted(_delay(lab) for lab in row if lab.startswith(mode + "_d"))
             if ds and "paused" in row:
-                _line(a_delay, [0] + ds, [row["paused"]] + [row[f"{mode}_d{d}"] for d in ds], kind, style,
-                      f"{name}, {mode}")
-    a_speed.set(xlabel="belt speed (mm/s)", ylabel="success (%)", ylim=(-5, 105),
-                title="at the paper's latencies (Table 2)")
-    a_delay.set(xlabel="injected delay d (control steps of 20 ms)", ylabel="success (%)", ylim=(-5, 105),
-                title=f"belt at {1000 * fastest:.0f} mm/s: against the delay (d = 0: paused)")
-    for ax in (a_speed, a_delay):
-        ax.title.set_fontsize(10)
-    if a_delay.get_legend_handles_labels()[0]:
-        a_delay.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    else:
-        a_delay.text(0.5, 0.5, "no injected delays measured", ha="center", transform=a_delay.transAxes, color="0.4")
-    a_speed.legend(fontsize=7, loc="lower left", ncol=2)
+                _line(axes[2], [shift / 20 + d for d in [0] + ds], [row["paused"]] + [row[f"{mode}_d{d}"] for d in ds],
+                      kind, style, f"{name}, {mode}")
+    for ax, title in zip(axes[:2], ("asynchronous", "blocking")):
+        ax.set(xlabel="belt speed (mm/s)", ylabel="success (%)", ylim=(-5, 105),
+               title=f"{title}, at the paper's latencies (dotted: paused)")
+    axes[2].set(xlabel="injected delay d (control steps of 20 ms)", ylabel="success (%)", ylim=(-5, 105),
+                title=f"belt at {1000 * fastest:.0f} mm/s: async (solid), blocking (dashed); d = 0 is paused")
+    for ax in axes:
+        ax.title.set_fontsize(9)
+    axes[0].legend(fontsize=8, loc="lower left")
+    if not axes[2].get_legend_handles_labels()[0]:
+        axes[2].text(0.5, 0.5, "no injected delays measured", ha="center", transform=axes[2].transAxes, color="0.4")
     fig.suptitle(f"the conveyor frontier: {summary['episodes']} episodes per point, seeds {summary['seed']}"
                  f"..{summary['seed'] + summary['episodes'] - 1}", fontsize=11)
     fig.tight_layout()

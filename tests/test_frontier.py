@@ -49,12 +49,16 @@ def test_figure_draws_speed_and_delay_curves_with_the_paused_run_at_zero_delay()
     import matplotlib.pyplot as plt
 
     fig = frontier.plot_frontier(_summary())
-    speed_ax, delay_ax = fig.axes[:2]
-    labels = [t.get_text() for t in delay_ax.get_legend().get_texts()]
+    async_ax, blocking_ax, delay_ax = fig.axes[:3]
+    labels = [c.get_label() for c in delay_ax.containers]
     assert labels == ["DP, async", "DP, blocking", "BiKC, async", "BiKC, blocking"]
     dp_async = delay_ax.containers[0].lines[0]
-    assert list(dp_async.get_xdata()) == [0, 4, 8] and list(dp_async.get_ydata()) == pytest.approx([80, 60, 20])
-    assert list(speed_ax.containers[0].lines[0].get_xdata()) == pytest.approx([74, 250])
+    assert list(dp_async.get_xdata()) == pytest.approx([-0.075, 3.925, 7.925])   # DP's points shifted left of BiKC's
+    assert list(dp_async.get_ydata()) == pytest.approx([80, 60, 20])              # paused, then d = 4 and 8
+    assert list(async_ax.containers[0].lines[0].get_xdata()) == pytest.approx([72.5, 248.5])
+    assert list(async_ax.containers[0].lines[0].get_ydata()) == pytest.approx([88, 40])   # DP async at the paper's latency
+    assert list(blocking_ax.containers[0].lines[0].get_ydata()) == pytest.approx([80, 10])
+    assert [t.get_text() for t in async_ax.get_legend().get_texts()] == ["DP", "BiKC"]
     plt.close(fig)
 
 
