@@ -55,6 +55,26 @@ def test_belt_carries_the_box_at_the_set_speed(speed):
     assert r == 3  # on the belt, released: the 'put' level
 
 
+def test_a_box_put_after_the_belt_has_travelled_far_still_lands_on_it():
+    """The belt is a slab that moves along: after 4 m of travel (16 s at 0.25 m/s, as long as a slow
+    blocking loop can take to reach the put) its first slab has left the table, and the second one,
+    upstream, must be under the put point. Without it the box falls to the table."""
+    task = sim.make_task("conveyor", belt_speed=0.25)
+    try:
+        obs = task.reset(0)
+        q = task.data.qpos.copy()
+        q[task.joint_qpos("belt_joint")] = 4.0
+        q[16:19] = [-0.2, C.BELT_Y, C.BELT_TOP + 0.04]
+        q[19:23] = [1, 0, 0, 0]
+        task.set_state({"qpos": q})
+        for _ in range(60):
+            obs, _ = task.step(obs["qpos"])
+        assert obs["object_poses"][2] == pytest.approx(C.BELT_TOP + 0.02, abs=2e-3)   # resting on the belt's top
+        assert obs["object_poses"][0] > -0.2 + 0.25 * 30 * T.DT   # carried along +x
+    finally:
+        task.close()
+
+
 def test_belt_speed_zero_keeps_the_box_still():
     task = sim.make_task("conveyor", belt_speed=0.0)
     obs = task.reset(0)

@@ -19,7 +19,12 @@ BELT_HALF_WIDTH = 0.04
 BELT_TOP = 0.02
 """World z of the belt's top surface (m): a 2 cm slab lying on the table."""
 BELT_HALF_LENGTH = 1.5
-"""Half the belt's length (m): long enough to cover the table for a whole episode while it moves."""
+"""Half the length (m) of the belt's first slab, centred under the table at the reset."""
+BELT_UPSTREAM_LENGTH = 6.0
+"""Length (m) of the belt's second slab, which follows the first one upstream (-x): with it the belt
+covers the put point for 6 m of travel after the reset (20 s at the demonstrator's fastest 0.30 m/s),
+so a slow blocking loop still finds belt under the left arm. A separate geom, on a body of fixed mass
+and inertia, colliding with nothing before it arrives, so the first slab's episodes are unchanged."""
 BELT_STRIPE_SPACING = 0.1
 """Spacing (m) of the painted stripes that make the belt's motion visible in pictures."""
 BELT_DAMPING = 1000.0
@@ -60,9 +65,14 @@ class Conveyor(TaskSpec):
         belt.add_joint(name="belt_joint", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[1, 0, 0], damping=BELT_DAMPING)
         belt.add_geom(name="belt", type=mujoco.mjtGeom.mjGEOM_BOX, size=[BELT_HALF_LENGTH, BELT_HALF_WIDTH, 0.01],
                       rgba=[0.12, 0.12, 0.14, 1], contype=2, conaffinity=2, friction=[1.0, 0.005, 0.0001])
-        n = int(BELT_HALF_LENGTH / BELT_STRIPE_SPACING)
-        for i in range(-n, n + 1):
-            belt.add_geom(name=f"belt_stripe_{i + n}", type=mujoco.mjtGeom.mjGEOM_BOX,
+        # NOTE(bikc): the belt is a slab that moves along, not a loop: a second slab upstream keeps it under the put point for 6 m of travel.
+        belt.add_geom(name="belt_upstream", type=mujoco.mjtGeom.mjGEOM_BOX,
+                      pos=[-BELT_HALF_LENGTH - BELT_UPSTREAM_LENGTH / 2, 0, 0],
+                      size=[BELT_UPSTREAM_LENGTH / 2, BELT_HALF_WIDTH, 0.01],
+                      rgba=[0.12, 0.12, 0.14, 1], contype=2, conaffinity=2, friction=[1.0, 0.005, 0.0001])
+        n, up = int(BELT_HALF_LENGTH / BELT_STRIPE_SPACING), int(BELT_UPSTREAM_LENGTH / BELT_STRIPE_SPACING)
+        for i in range(-n - up, n + 1):
+            belt.add_geom(name=f"belt_stripe_{i + n + up}", type=mujoco.mjtGeom.mjGEOM_BOX,
                           pos=[i * BELT_STRIPE_SPACING, 0, 0.0101], size=[0.006, BELT_HALF_WIDTH, 0.0001],
                           rgba=[0.75, 0.75, 0.7, 1], contype=0, conaffinity=0)
         spec.add_actuator(name="belt_drive", target="belt_joint", trntype=mujoco.mjtTrn.mjTRN_JOINT,
