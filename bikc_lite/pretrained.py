@@ -399,6 +399,23 @@ def _swap_in(staged: Path, final: Path, manifest: dict, root: Path) -> None:
         shutil.rmtree(old)
 
 
+def remove(task: str, kind: str, *, root: Path | None = None, order: str | None = None) -> dict:
+    """Stop shipping one policy: its manifest entry goes first (written atomically), then its folder
+    (holding only the shipped files; anything else is refused). Returns the removed entry."""
+    root = Path(root or ROOT)
+    e = entry(task, kind, root, order)
+    folder = policy_dir(task, kind, root, order)
+    stray = [p.name for p in folder.iterdir() if p.name not in FILES] if folder.is_dir() else []
+    if stray:
+        raise FileExistsError(f"{folder} holds files that are not a shipped policy's ({', '.join(stray)}); move them away first")
+    m = read_manifest(root)
+    m["policies"] = [x for x in m["policies"] if _key(x) != _key(e)]
+    write_json(manifest_path(root), m)
+    if folder.is_dir():
+        shutil.rmtree(folder)
+    return e
+
+
 # --------------------------------------------------------------------------- reproduce
 
 

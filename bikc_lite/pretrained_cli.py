@@ -71,6 +71,10 @@ def add_arguments(p) -> None:
     r.add_argument("--demos", default=None, help="use these demos instead of regenerating them")
     r.add_argument("--order", default=None, choices=("A", "B", "both"),
                    help="the policy trained on one-arm-first Insertion demos of this order (data/pretrained/insertion_order_<order>)")
+    rm = sub.add_parser("remove", help="stop shipping one policy (its manifest entry and its folder)")
+    rm.add_argument("--task", required=True)
+    rm.add_argument("--policy", required=True)
+    rm.add_argument("--order", default=None, choices=("A", "B", "both"))
     a = sub.add_parser("add", help="ship a trained run folder (replaces the shipped policy of its task and kind)")
     a.add_argument("--run", required=True, help="a folder written by the train command")
     a.add_argument("--machine", required=True, help="what it was trained on, e.g. '2-core CPU, 1 thread, beside one other job'")
@@ -100,6 +104,10 @@ def main(args) -> int:
         check_choice("policy", args.policy, policy_kinds())
         task_spec(args.task)
         return P.reproduce(args.task, args.policy, Path(args.out), demos=args.demos, order=args.order)
+    if args.action == "remove":
+        e = P.remove(args.task, args.policy, order=args.order)
+        print(f"removed {P._name(P._key(e))} from the shipped policies")
+        return 0
     e = P.add(Path(args.run), machine=args.machine, commit=args.commit, note=args.note, half=args.half,
             storage=args.storage, progress=not args.no_progress)
     print(f"shipped {P._name(P._key(e))}: overall {100 * e['results']['overall_success']:.0f}% on seeds "

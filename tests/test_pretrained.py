@@ -289,3 +289,19 @@ def test_docs_shipped_table_is_the_manifest():
     assert block == pretrained_cli.markdown_table(), (
         "docs/shipped.md is out of date: paste the output of `python -m bikc_lite pretrained list --markdown` "
         "between its generated markers")
+
+
+def test_remove_drops_the_entry_and_the_folder_and_refuses_a_folder_with_other_files(smoke_run, tmp_path):
+    root = tmp_path / "shipped"
+    pretrained.add(smoke_run / "run", machine="test", root=root, episodes=1, second_seed=None)
+    folder = pretrained.policy_dir("transfer_cube", "cp", root)
+    (folder / "notes.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match="notes.txt"):
+        pretrained.remove("transfer_cube", "cp", root=root)
+    assert pretrained.available(root) == [("transfer_cube", "cp")] and (folder / "notes.txt").exists()
+    (folder / "notes.txt").unlink()
+    e = pretrained.remove("transfer_cube", "cp", root=root)
+    assert e["policy"] == "cp" and pretrained.available(root) == [] and not folder.exists()
+    assert pretrained.verify(root) == []
+    with pytest.raises(ValueError, match="no shipped policy"):
+        pretrained.remove("transfer_cube", "cp", root=root)
