@@ -218,7 +218,8 @@ def entry_problems(e: dict, root: Path | None = None) -> list[str]:
     except (KeyError, TypeError, ValueError):
         return out + [f"{what}: no readable demos command"]
     if demos[:4] != ["python", "-m", "bikc_lite", "demos"] or "{demos}" not in demos \
-            or any(t.startswith("--") and t not in ("--task", "--episodes", "--seed", "--order", "--out", "--no-progress")
+            or any(t.startswith("--") and t not in ("--task", "--episodes", "--seed", "--order", "--belt-speed", "--out",
+                                                    "--no-progress")
                    for t in demos):
         out.append(f"{what}: its demos command is not this project's demos command (edited?): {e['demos']['command']!r}")
     command = e.get("command", "")

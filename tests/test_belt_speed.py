@@ -115,7 +115,7 @@ def test_lessons_keep_a_policy_per_belt_speed_and_ship_none_at_another(fast, tmp
     pol, report, message = runs.load_or_train("conveyor", "cp", root / "demos", get_preset("smoke"))
     assert "conveyor_belt150" in message and report["belt_speed"] == 0.15
     with pytest.raises(ValueError, match=r"trained with the belt at 0\.\d{3} m/s, these demos at 0\.150 m/s"):
-        runs.get_policy("conveyor", "cp", root / "demos", get_preset("lesson"), source="pretrained")
+        runs.get_policy("conveyor", "bikc", root / "demos", get_preset("lesson"), source="pretrained")
 
 
 def test_a_policy_shipped_from_a_faster_belt_records_its_speed_and_is_evaluated_there(fast, tmp_path, monkeypatch):

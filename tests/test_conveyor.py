@@ -75,6 +75,22 @@ def test_a_box_put_after_the_belt_has_travelled_far_still_lands_on_it():
         task.close()
 
 
+def test_the_long_belt_keeps_the_pictures_of_the_short_one():
+    """The cameras' near plane scales with the scene's size: the conveyor keeps the size of its scene
+    without the upstream slab, so its pictures show the table (a 9 m scene made every camera black)."""
+    task = sim.make_task("conveyor")
+    ref = sim.make_task("transfer_cube")
+    try:
+        task.reset(0)
+        ref.reset(0)
+        assert task.model.stat.extent < 2 * C.BELT_HALF_LENGTH + 0.5   # the short slab sets the size, not the long one
+        for cam in ("top", "angle"):
+            assert task.render(cam, 60, 80).mean() > 0.5 * ref.render(cam, 60, 80).mean()
+    finally:
+        task.close()
+        ref.close()
+
+
 def test_belt_speed_zero_keeps_the_box_still():
     task = sim.make_task("conveyor", belt_speed=0.0)
     obs = task.reset(0)

@@ -21,18 +21,9 @@ def _demo_sets():
     return sorted(seen.items())
 
 
-# The conveyor demos the four shipped conveyor policies learned from were recorded from a working
-# tree that no commit holds: episode 0 regenerated at 0117a36 (the conveyor's first commit), at every
-# commit the conveyor entries name and at main gives one sha256 (ac3798c0...), never the manifest's.
-# The conveyor policies are to be retrained on demos that regenerate; until then this is a known miss.
-_NOT_REPRODUCIBLE = {"conveyor"}
-
-
 @pytest.mark.parametrize("command,task_sha", _demo_sets(), ids=lambda v: v if isinstance(v, str) else v[0])
-def test_first_episode_of_each_shipped_demo_set_regenerates_byte_for_byte(command, task_sha, tmp_path, request):
+def test_first_episode_of_each_shipped_demo_set_regenerates_byte_for_byte(command, task_sha, tmp_path):
     task, want = task_sha
-    if task in _NOT_REPRODUCIBLE:
-        request.applymarker(pytest.mark.xfail(strict=True, reason="recorded from an uncommitted tree (see above)"))
     parser = argparse.ArgumentParser()
     demos_mod.add_arguments(parser)
     argv = shlex.split(command.format(demos=tmp_path / "d"))[4:]  # drop 'python -m bikc_lite demos'

@@ -65,6 +65,10 @@ class Conveyor(TaskSpec):
         belt.add_joint(name="belt_joint", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[1, 0, 0], damping=BELT_DAMPING)
         belt.add_geom(name="belt", type=mujoco.mjtGeom.mjGEOM_BOX, size=[BELT_HALF_LENGTH, BELT_HALF_WIDTH, 0.01],
                       rgba=[0.12, 0.12, 0.14, 1], contype=2, conaffinity=2, friction=[1.0, 0.005, 0.0001])
+        # the cameras' near plane scales with the scene's size (MuJoCo's extent): keep the size without the
+        # second slab, or its 6 m would push the near plane past the cameras and every picture is black
+        size = spec.compile().stat
+        extent, center = float(size.extent), [float(c) for c in size.center]
         # NOTE(bikc): the belt is a slab that moves along, not a loop: a second slab upstream keeps it under the put point for 6 m of travel.
         belt.add_geom(name="belt_upstream", type=mujoco.mjtGeom.mjGEOM_BOX,
                       pos=[-BELT_HALF_LENGTH - BELT_UPSTREAM_LENGTH / 2, 0, 0],
@@ -77,6 +81,7 @@ class Conveyor(TaskSpec):
                           rgba=[0.75, 0.75, 0.7, 1], contype=0, conaffinity=0)
         spec.add_actuator(name="belt_drive", target="belt_joint", trntype=mujoco.mjtTrn.mjTRN_JOINT,
                           gainprm=[1.0] + [0.0] * 9, ctrllimited=False)
+        spec.stat.extent, spec.stat.center = extent, center
 
     def on_reset(self, sim) -> None:
         """The belt runs at its speed from the first step."""
