@@ -275,6 +275,7 @@ def test_train_resumes_only_its_own_run(pristine, tmp_path, capsys, monkeypatch)
     assert rc == 0 and "not resuming generator" in printed and "policy" in printed
 
 
+@pytest.mark.slow
 def test_an_interrupted_run_resumed_equals_an_uninterrupted_one(pristine, tmp_path, capsys, monkeypatch):
     """T42: a resumed run differed (1.4e-4) from an uninterrupted one and retrained the predictor."""
     from bikc_lite import train
@@ -298,6 +299,7 @@ def test_an_interrupted_run_resumed_equals_an_uninterrupted_one(pristine, tmp_pa
     assert _same(_weights(tmp_path / "ck"), _weights(tmp_path / "ref"))
 
 
+@pytest.mark.slow
 def test_train_refuses_exploded_episodes_and_records_the_keypose_settings(pristine, tmp_path, capsys):
     """T58 (an exploded episode trained silently) and T54 (keyposes of other settings, no provenance)."""
     from bikc_lite.data import read_episode, write_episode

@@ -161,6 +161,7 @@ def _cd(teacher):
     return override(get_preset("smoke"), ["consistency.training=cd", f"consistency.teacher={teacher}"])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("student, teacher", [("cp", "dp"), ("bikc", "kdp")])
 def test_a_student_trains_from_its_teacher_and_records_it(teachers, student, teacher):
     from bikc_lite.policies.policy import load_policy

@@ -34,6 +34,7 @@ def held(demos):
     return data, runs.heldout_sets(TASK, demos, obs_keys_for("state"), data["normalizer"], P, 0)
 
 
+@pytest.mark.slow
 def test_load_or_train_trains_then_loads_and_never_overwrites_another_preset(demos, tmp_path, monkeypatch):
     monkeypatch.setenv("BIKC_LITE_DATA", str(tmp_path))
     policy, report, msg = runs.load_or_train(TASK, "cp", demos, P)
@@ -228,6 +229,7 @@ def test_same_normalizer(held):
     assert not n.same_as(other)
 
 
+@pytest.mark.slow
 def test_a_run_with_other_step_counts_is_not_taken_for_the_presets_own(demos, tmp_path, monkeypatch):
     from bikc_lite.train import train_policy
 
@@ -245,6 +247,7 @@ def test_a_run_with_other_step_counts_is_not_taken_for_the_presets_own(demos, tm
             train_policy(TASK, "cp", demos, tmp_path / "bad", preset=P, steps=bad, progress=False, device="cpu")
 
 
+@pytest.mark.slow
 def test_a_checkpoint_is_reused_under_other_evaluation_settings(demos, tmp_path, monkeypatch):
     import dataclasses
 

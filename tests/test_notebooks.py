@@ -130,6 +130,7 @@ def _wait_for(marker):
             f"    time.sleep(0.1)\n")
 
 
+@pytest.mark.slow
 def test_two_jobs_run_two_notebooks_at_once(tmp_path, monkeypatch):
     """With --jobs 2 the two notebooks run at the same time: each waits for the other's marker,
     which run one after the other could never satisfy (the first would time out). Each kernel

@@ -57,6 +57,7 @@ def toy_task():
         unregister_task(spec.name)
 
 
+@pytest.mark.slow
 def test_a_toy_task_registered_in_a_test_runs_through_demos_train_and_eval(toy_task, tmp_path):
     assert "lift_cube" in aloha.task_names() and task_spec("lift_cube") is toy_task
     sim = make_task("lift_cube")

@@ -59,6 +59,7 @@ def test_train_refuses_bad_names(tmp_path, capsys):
     assert "no field 'sigmamax'" in capsys.readouterr().err and not (tmp_path / "o").exists()
 
 
+@pytest.mark.slow
 def test_set_changes_the_run_and_is_stored_with_it(image_demos, tmp_path, capsys):
     out = tmp_path / "ck"
     rc = cli(["train", "--task", "transfer_cube", "--policy", "cp", "--obs", "image", "--demos", str(image_demos),
