@@ -86,20 +86,22 @@ class _Epochs:
 
 
 def _read_resume(path: Path | None, steps: int, fingerprint: dict | None, name: str, device) -> dict | None:
-    """A resume state written by :func:`fit` for this very run, or None (absent, unreadable or another run's).
+    """A resume state written by :func:`fit` for this very run, or None when there is none.
 
-    A state left by another run (other steps, or another fingerprint: preset, seed, policy,
-    task, observation mode, demos, keypose settings) is never used: the reason is printed
-    and the stale file removed, and training starts from step 0.
+    A state that cannot be read, or that another run left (other steps, or another fingerprint:
+    preset, seed, policy, task, observation mode, demos, keypose settings), is never used and
+    never removed: hours of someone's training may be in it. It raises FileExistsError naming
+    the file, the step it reached and what differs; ``train --overwrite`` discards it.
     """
     if path is None or not path.is_file():
         return None
+    way_out = ("rerun with that run's settings to resume it, pass --overwrite to discard it, "
+               "or choose another output folder")
     try:
         state = torch.load(path, map_location=device, weights_only=True)  # plain types and tensors only: a crafted file cannot run code
     except Exception as exc:  # a truncated or foreign file: never trust it
-        print(f"not resuming {name}: {path} cannot be read ({exc}); starting from step 0")
-        path.unlink()
-        return None
+        raise FileExistsError(f"{path} cannot be read as the {name}'s resume state ({exc}); it is kept: "
+                              f"{way_out}") from None
     why = []
     if state.get("steps") != steps:
         why.append(f"it was for {state.get('steps')} steps, this run has {steps}")
@@ -108,9 +110,9 @@ def _read_resume(path: Path | None, steps: int, fingerprint: dict | None, name: 
         keys = sorted(k for k in set(fingerprint) | set(theirs) if theirs.get(k) != fingerprint.get(k))
         why.append(f"it differs in {', '.join(keys)}")
     if why:
-        print(f"not resuming {name}: {path} was left by another run ({'; '.join(why)}); starting from step 0")
-        path.unlink()
-        return None
+        reached = "finished" if state.get("done") else f"at step {state.get('step')} of {state.get('steps')}"
+        raise FileExistsError(f"{path} is the {name}'s resume state of another run ({reached}; {'; '.join(why)}); "
+                              f"it is kept: {way_out}")
     return state
 
 
@@ -308,6 +310,9 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
     if overwrite:  # --overwrite discards what an earlier run left, resume states included
         for p in out.glob("resume_*.pt"):
             p.unlink()
+    else:  # another run's resume state is refused now, before any training, and kept
+        for name, steps in (("predictor", tc.predictor_steps), ("generator", tc.generator_steps)):
+            _read_resume(out / f"resume_{name}.pt", steps, fingerprint, name, "cpu")
     t_all = time.perf_counter()
     report = {"task": task, "policy": kind, "obs": obs_mode, "preset": preset.name, "overrides": list(overrides),
               "seed": seed, "device": device,

@@ -230,7 +230,9 @@ def _same(a: dict, b: dict) -> bool:
 @pytest.mark.slow
 def test_train_resumes_only_its_own_run(pristine, tmp_path, capsys, monkeypatch):
     """T43-T47: a resume file of another run (other seed, --set, demos, policy; even with --overwrite)
-    was picked up silently. Now it is named, discarded, and the result equals a clean run."""
+    was picked up silently; later it was discarded, losing the other run's training. Now train refuses
+    before training, names the file and what differs, and keeps it byte for byte; --overwrite discards
+    it and the result equals a clean run; the run that left it still resumes from it."""
     from bikc_lite import train
 
     demos = copy_of(pristine, "transfer_cube", tmp_path / "demos")
@@ -251,28 +253,24 @@ def test_train_resumes_only_its_own_run(pristine, tmp_path, capsys, monkeypatch)
     monkeypatch.setattr(train.EMA, "update", real_update)
     assert rc == 130 and (out / "resume_generator.pt").is_file() and not (out / "policy.pt").exists()
     stale = {p.name: p.read_bytes() for p in out.glob("resume_*.pt")}
-    for extra, why in ((("--seed", 1), "seed"), (("--seed", 1, "--overwrite"), None),
-                       (("--seed", 1, "--set", "train.lr=0.01"), "preset")):
-        shutil.rmtree(out)
-        out.mkdir()
-        for name, data in stale.items():
-            (out / name).write_bytes(data)
-        rc, printed, _ = _train(demos, out, capsys, "--policy", "bikc", *extra)
-        assert rc == 0
-        if why is not None:
-            assert "not resuming" in printed and why in printed
-        else:  # --overwrite removed the stale state before training
-            assert "resuming" not in printed and "not resuming" not in printed
-        assert not list(out.glob("resume_*.pt"))
-        if "train.lr=0.01" not in extra:
-            assert _same(_weights(out), clean)  # exactly the clean seed-1 model
-    # another policy kind on a BiKC state: said and trained fresh, not a size-mismatch traceback
-    shutil.rmtree(out)
-    out.mkdir()
+    for extra, why in ((("--policy", "bikc", "--seed", 1), "seed"),
+                       (("--policy", "bikc", "--seed", 1, "--set", "train.lr=0.01"), "preset"),
+                       (("--policy", "cp"), "policy")):  # another kind on a BiKC state: not a size-mismatch traceback
+        rc, _, err = _train(demos, out, capsys, *extra)
+        assert rc == 2 and "resume state of another run" in err and why in err and "--overwrite" in err
+        assert "step 5 of" in err or "finished" in err
+        assert {p.name: p.read_bytes() for p in out.glob("resume_*.pt")} == stale  # kept, byte for byte
+        assert not (out / "policy.pt").exists()
+    rc, _, _ = _train(demos, out, capsys, "--policy", "bikc", "--seed", 1, "--overwrite")
+    assert rc == 0 and not list(out.glob("resume_*.pt"))
+    assert _same(_weights(out), clean)  # exactly the clean seed-1 model
+    # the run that left the state resumes from it after the refusals
+    resumed = tmp_path / "ck_again"
+    resumed.mkdir()
     for name, data in stale.items():
-        (out / name).write_bytes(data)
-    rc, printed, _ = _train(demos, out, capsys, "--policy", "cp")
-    assert rc == 0 and "not resuming generator" in printed and "policy" in printed
+        (resumed / name).write_bytes(data)
+    rc, printed, _ = _train(demos, resumed, capsys, "--policy", "bikc", "--seed", 0)
+    assert rc == 0 and "resuming generator from step 5" in printed
 
 
 @pytest.mark.slow
@@ -341,15 +339,17 @@ class _Payload:
 def test_a_crafted_resume_state_never_runs_code(pristine, tmp_path, capsys):
     """Reliability review (bde19e7), high: a resume_*.pt in a shared or downloaded --out folder ran
     code when train loaded it (weights_only=False). Now it is read as data only, refused by name and
-    training starts from step 0."""
+    kept; --overwrite discards it."""
     demos = copy_of(pristine, "transfer_cube", tmp_path / "demos")
     out, flag = tmp_path / "ck", tmp_path / "code_ran"
     out.mkdir()
     torch.save({"steps": 20, "fingerprint": None, "model": _Payload(flag)}, out / "resume_generator.pt")
-    rc, printed, _ = _train(demos, out, capsys, "--policy", "cp")
+    rc, _, err = _train(demos, out, capsys, "--policy", "cp")
     assert not flag.exists(), "unpickling the crafted resume state executed code"
-    assert rc == 0 and "not resuming generator" in printed and "cannot be read" in printed
-    assert (out / "policy.pt").is_file()
+    assert rc == 2 and "cannot be read" in err and "resume_generator.pt" in err and "--overwrite" in err
+    assert (out / "resume_generator.pt").is_file() and not (out / "policy.pt").exists()  # refused and kept
+    rc, _, _ = _train(demos, out, capsys, "--policy", "cp", "--overwrite")
+    assert not flag.exists() and rc == 0 and (out / "policy.pt").is_file()
 
 
 def test_train_into_an_unwritable_out_fails_before_training(pristine, tmp_path, capsys, monkeypatch):

@@ -151,11 +151,13 @@ def test_fit_resumes_exactly_where_an_interrupted_run_stopped(tmp_path, capsys):
     fit(reused, loss_fn, data, [], steps=20, preset=preset, device="cpu", seed=0, name="m", out=tmp_path,
         progress=False, fingerprint={"seed": 0})
     assert seen == [] and torch.equal(reused.weight, ref.weight)
-    # another run's state (other fingerprint) is never used: said, removed, trained from step 0
-    other = fresh()
-    fit(other, loss_fn, data, [], steps=20, preset=preset, device="cpu", seed=0, name="m", out=tmp_path,
-        progress=False, fingerprint={"seed": 1})
-    assert "not resuming m" in capsys.readouterr().out and len(seen) == 20
+    # another run's state (other fingerprint, other steps) is never used nor removed: refused, naming why
+    kept = (tmp_path / "resume_m.pt").read_bytes()
+    for steps, fp, why in ((20, {"seed": 1}, "differs in seed"), (30, {"seed": 0}, "it was for 20 steps")):
+        with pytest.raises(FileExistsError, match=why):
+            fit(fresh(), loss_fn, data, [], steps=steps, preset=preset, device="cpu", seed=0, name="m", out=tmp_path,
+                progress=False, fingerprint=fp)
+        assert seen == [] and (tmp_path / "resume_m.pt").read_bytes() == kept
 
 
 def test_adamw_first_step_matches_the_closed_form():
