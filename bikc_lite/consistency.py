@@ -129,6 +129,15 @@ def _bcast(v: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     return v.reshape(-1, *([1] * (like.dim() - 1)))
 
 
+def boundary_scalings(sigma: torch.Tensor, cfg: ConsistencyConfig = ConsistencyConfig()):
+    """(c_skip, c_out, c_in) at ``sigma`` of the scalings ``cfg`` selects: :func:`scalings`, or
+    :func:`skip_scalings` when ``cfg.sigma_skip`` is set."""
+    if cfg.sigma_skip is None:
+        return scalings(sigma, cfg.sigma_data, cfg.sigma_min)
+    # NOTE(bikc): consistency.sigma_skip (off in the paper's recipe) lets the skip term fade faster than sigma_data's scalings.
+    return skip_scalings(sigma, cfg.sigma_data, cfg.sigma_skip, cfg.sigma_min)
+
+
 def denoise(net: Network, x: torch.Tensor, sigma: torch.Tensor, cond=None,
             cfg: ConsistencyConfig = ConsistencyConfig()) -> torch.Tensor:
     """The consistency function f_theta(x, sigma) = c_skip x + c_out F(c_in x, c_noise, cond).
@@ -138,11 +147,7 @@ def denoise(net: Network, x: torch.Tensor, sigma: torch.Tensor, cond=None,
     sigma = torch.as_tensor(sigma, dtype=x.dtype, device=x.device)
     if sigma.dim() == 0:
         sigma = sigma.expand(x.shape[0])
-    if cfg.sigma_skip is None:
-        c_skip, c_out, c_in = scalings(sigma, cfg.sigma_data, cfg.sigma_min)
-    else:
-        # NOTE(bikc): consistency.sigma_skip (off in the paper's recipe) lets the skip term fade faster than sigma_data's scalings.
-        c_skip, c_out, c_in = skip_scalings(sigma, cfg.sigma_data, cfg.sigma_skip, cfg.sigma_min)
+    c_skip, c_out, c_in = boundary_scalings(sigma, cfg)
     # NOTE(bikc): the paper does not say how sigma enters the network; 250 ln(sigma) as in iCT and the official code.
     noise = cfg.noise_input_scale * torch.log(sigma)
     out = net(_bcast(c_in, x) * x, noise, cond)
@@ -235,10 +240,8 @@ def ct_pair_loss(net: Network, x: torch.Tensor, z: torch.Tensor, idx: torch.Tens
 
 
 def output_scale(sigma: torch.Tensor, cfg: ConsistencyConfig = ConsistencyConfig()) -> torch.Tensor:
-    """c_out(sigma) of the boundary scalings ``cfg`` selects (:func:`scalings` or :func:`skip_scalings`)."""
-    if cfg.sigma_skip is None:
-        return scalings(sigma, cfg.sigma_data, cfg.sigma_min)[1]
-    return skip_scalings(sigma, cfg.sigma_data, cfg.sigma_skip, cfg.sigma_min)[1]
+    """c_out(sigma) of the boundary scalings ``cfg`` selects (:func:`boundary_scalings`)."""
+    return boundary_scalings(sigma, cfg)[1]
 
 
 def ect_stage(k: int, total_steps: int, stages: int, warmup_fraction: float | None = None) -> int:
