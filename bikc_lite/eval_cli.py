@@ -151,13 +151,15 @@ def add_arguments(p) -> None:
                    help="with --realtime: a synchronous loop, the arm holds still during each inference and then "
                         "executes the chunk from its start (default: it goes on executing while the next chunk is computed)")
     p.add_argument("--batch", type=int, default=None, metavar="N",
-                   help="step N episodes in lockstep with one batched generator call (paused evaluation only; "
-                        "the same episodes, each with its own noise; latencies become those of batched calls). "
+                   help="step N episodes in lockstep with one batched generator call (paused, or --realtime "
+                        "with a fixed --latency; the same episodes, each with its own noise and delays; latencies "
+                        "become those of batched calls). "
                         f"Default: the whole block, at most {E.AUTO_BATCH['state']} episodes at once "
-                        f"({E.AUTO_BATCH['image']} with image observations); 1 with --realtime; "
+                        f"({E.AUTO_BATCH['image']} with image observations); 1 with --realtime --latency measured; "
                         "--batch 1 measures one episode's latency per call")
     p.add_argument("--workers", type=int, default=1, metavar="N",
-                   help="evaluate the seeds in N parallel processes of one math thread each (paused evaluation only)")
+                   help="evaluate the seeds in N parallel processes of one math thread each (not with "
+                        "--realtime --latency measured)")
     p.add_argument("--belt-speed", type=float, default=None, metavar="M/S",
                    help="tasks with a belt (conveyor): its speed; default: the speed of the demos the policy was "
                         "trained on (the task's 0.074 for policies that do not record one)")

@@ -182,41 +182,48 @@ def rollout_batch(policy, tasks: Sequence, seeds: Sequence[int], steps: int, *, 
     generator, seeded as :meth:`Policy.reset` seeds it alone, so every episode draws the noise
     it would draw alone. The first ``videos`` episodes keep frames (with the ghost, as
     :func:`rollout`). Latencies are the wall times of the batched calls an episode took part
-    in (not one robot's latency). Real-time wrappers are refused: their timing is one robot's.
+    in (not one robot's latency). A real-time wrapper with a fixed latency runs the same way
+    (each episode keeps its own delays and queue; a blocking episode drops out once it has
+    executed ``steps`` actions); one timed by each call's measured latency is refused.
     """
     import copy
 
     from .viz import label_frames, tint_ghost
 
-    if is_realtime(policy) or not hasattr(policy, "chunk_inputs"):
-        raise ValueError("batched rollouts need a paused Policy; real-time execution runs one episode at a time "
-                         "(a batched call's time is not one robot's latency): use batch 1")
+    check_batch(len(seeds), policy)
+    inner = policy.policy if is_realtime(policy) else policy
+    if not hasattr(inner, "chunk_inputs"):
+        raise ValueError(f"batched rollouts need a bikc_lite Policy, got {type(inner).__name__}: use batch 1")
     if len(tasks) != len(seeds):
         raise ValueError(f"{len(tasks)} tasks for {len(seeds)} seeds")
     needs_images = getattr(policy, "obs_mode", "state") == "image"
+    blocking = bool(getattr(policy, "blocking", False))
     ghost_arms = ghost.arm_geoms() if ghost is not None else None
-    pols = []
+    agents = []
     for seed in seeds:
-        p = copy.copy(policy)  # shares the networks and settings; reset gives it its own episode state
-        p.reset(seed)
-        pols.append(p)
+        a = copy.copy(policy)  # shares the networks and settings; reset gives it its own episode state
+        if a is not inner and is_realtime(policy):
+            a.policy = copy.copy(inner)  # a wrapper's copy gets its own copy of the policy inside
+        a.reset(seed)
+        agents.append(a)
+    pols = [a.policy if is_realtime(policy) else a for a in agents]
     obs = [t.reset(s) for t, s in zip(tasks, seeds)]
     n = len(seeds)
     rewards, qpos, poses, frames = ([[] for _ in range(n)] for _ in range(4))
     t0 = time.perf_counter()
-    for step in range(steps):
-        chunks: dict[int, np.ndarray] = {}
+    for step in range(4 * steps if blocking else steps):
+        live = [i for i in range(n) if not (blocking and agents[i].executed >= steps)]
+        if not live:
+            break
         due = []
-        for i in range(n):
+        for i in live:
             qpos[i].append(np.asarray(obs[i]["qpos"]).copy())
             poses[i].append(np.asarray(obs[i]["object_poses"]).copy())
-            pols[i].observe(obs[i])
-            if pols[i].needs_chunk:
+            if agents[i].begin_step(obs[i]):
                 due.append(i)
-        if due:
-            chunks = _batched_chunks(policy, [pols[i] for i in due], due)
-        for i in range(n):
-            action = pols[i].next_action(chunks.get(i))
+        chunks = _batched_chunks(inner, [pols[i] for i in due], due) if due else {}
+        for i in live:
+            action = agents[i].end_step(obs[i], chunks.get(i))
             obs[i], reward = tasks[i].step(action, images=needs_images)
             rewards[i].append(int(reward))
             if i < videos and step % frame_stride == 0:
@@ -237,8 +244,9 @@ def rollout_batch(policy, tasks: Sequence, seeds: Sequence[int], steps: int, *, 
             fr = list(label_frames(np.stack(fr), f"seed {seed}: {mark} (max reward {best})"
                                    + ("  ghost = target keypose" if ghost is not None else "")))
         events = [(e.step, e.target, e.deviation) for e in pols[i].keypose_events]
+        stats = agents[i].episode_stats() if hasattr(agents[i], "episode_stats") else None
         result.append(Rollout(seed, rewards[i], list(pols[i].latencies_ms), duration, np.asarray(qpos[i]), events,
-                              fr, np.asarray(poses[i]), list(pols[i].keypose_calls), None))
+                              fr, np.asarray(poses[i]), list(pols[i].keypose_calls), stats))
     return result
 
 

@@ -56,6 +56,15 @@ def delay_steps(latency_ms: float, dt: float = DT) -> int:
     return int(latency_ms // (dt * 1000.0))
 
 
+def _passed_through(wrapper, name: str):
+    """``wrapper.policy``'s attribute ``name`` (the wrappers' interface passes through), never for
+    ``policy`` itself or dunder names, so that a wrapper being copied or unpickled (no ``policy``
+    yet) raises AttributeError instead of recursing."""
+    if name == "policy" or name.startswith("__"):
+        raise AttributeError(name)
+    return getattr(wrapper.policy, name)
+
+
 class RealTimePolicy:
     """A policy executed in real time (see the module doc); the rest of its interface passes through.
 
@@ -79,7 +88,7 @@ class RealTimePolicy:
         self.reset()
 
     def __getattr__(self, name):  # obs_mode, latencies_ms, keypose_events, target_keypose, ...
-        return getattr(self.policy, name)
+        return _passed_through(self, name)
 
     def reset(self, seed: int | None = None) -> None:
         self.policy.reset(seed)
@@ -94,9 +103,17 @@ class RealTimePolicy:
         self.delays: list[int] = []
         self.idle_steps = 0
         self.dropped = 0
+        self._requested = False
 
     def select_action(self, obs: dict) -> np.ndarray:
         """The action for this control step (see the module doc)."""
+        self.begin_step(obs)
+        return self.end_step(obs)
+
+    def begin_step(self, obs: dict) -> bool:
+        """The first half of :meth:`select_action`: the observation enters the history and a chunk
+        whose delay has passed is installed. Returns whether a chunk is requested at this step (a
+        batched rollout then computes it for several episodes at once and hands it to :meth:`end_step`)."""
         t = self._step
         self.policy.observe(obs)
         if self._pending is not None and t >= self._pending[0]:
@@ -104,8 +121,15 @@ class RealTimePolicy:
             if self.ensembling:
                 self._ensemble.add(self._t_chunk, self._chunk)
             self._pending = None
-        if self._pending is None and t >= self._next_request:
-            chunk = self.policy.predict_action_chunk()
+        self._requested = self._pending is None and t >= self._next_request
+        return self._requested
+
+    def end_step(self, obs: dict, chunk: np.ndarray | None = None) -> np.ndarray:
+        """The second half: the requested ``chunk`` (computed here when None) is queued with its
+        delay, and the action of this step returned."""
+        t = self._step
+        if self._requested:
+            chunk = self.policy.predict_action_chunk() if chunk is None else chunk
             ms = self.policy.latencies_ms[-1] if self.latency_ms is None else self.latency_ms
             d = delay_steps(ms, self.dt)
             self.delays.append(d)
@@ -117,6 +141,7 @@ class RealTimePolicy:
                     self._ensemble.add(t, chunk)
             else:
                 self._pending = (t + d, t, chunk)
+            self._requested = False
         if self.ensembling:
             action = self._ensemble.action(t)
             if action is None:
@@ -210,7 +235,7 @@ class BlockingPolicy:
         self.reset()
 
     def __getattr__(self, name):
-        return getattr(self.policy, name)
+        return _passed_through(self, name)
 
     def reset(self, seed: int | None = None) -> None:
         self.policy.reset(seed)
@@ -220,17 +245,35 @@ class BlockingPolicy:
         self.delays: list[int] = []
         self.idle_steps = 0
         self.executed = 0
+        self._phase, self._calls = "act", 0
 
     def select_action(self, obs: dict) -> np.ndarray:
         """The action for this control step: a held one while an inference runs, else the policy's next."""
-        if self._pending is not None:
-            if self._hold > 0:
-                return self._idle(obs)
+        self.begin_step(obs)
+        return self.end_step(obs)
+
+    def begin_step(self, obs: dict) -> bool:
+        """The first half of :meth:`select_action`: whether the policy's network runs at this step
+        (a batched rollout then computes the chunk and hands it to :meth:`end_step`). While an
+        inference is being waited for, the policy sees no observation."""
+        self._phase = "hold" if self._pending is not None and self._hold > 0 else (
+            "release" if self._pending is not None else "act")
+        if self._phase != "act":
+            return False
+        self._calls = len(self.policy.latencies_ms)  # before a batched rollout's call for this step
+        self.policy.observe(obs)
+        return self.policy.needs_chunk
+
+    def end_step(self, obs: dict, chunk: np.ndarray | None = None) -> np.ndarray:
+        """The second half: a held action, the action whose inference has just ended, or the
+        policy's next one (from ``chunk`` when given, else computed here)."""
+        if self._phase == "hold":
+            return self._idle(obs)
+        if self._phase == "release":
             action, self._pending = self._pending, None
         else:
-            calls = len(self.policy.latencies_ms)
-            action = np.asarray(self.policy.select_action(obs), dtype=np.float64)
-            if len(self.policy.latencies_ms) > calls:  # the network ran for this action
+            action = np.asarray(self.policy.next_action(chunk), dtype=np.float64)
+            if len(self.policy.latencies_ms) > self._calls:  # the network ran for this action
                 ms = self.policy.latencies_ms[-1] if self.latency_ms is None else self.latency_ms
                 d = delay_steps(ms, self.dt)
                 self.delays.append(d)

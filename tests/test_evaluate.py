@@ -175,7 +175,8 @@ def test_batched_eval_refuses_realtime(smoke_checkpoint, tmp_path, capsys):
     rc = cli(["eval", "--task", "transfer_cube", "--checkpoint", str(smoke_checkpoint), "--episodes", "2",
               "--steps", "16", "--json", str(out), "--realtime", "--batch", "2", "--no-progress"])
     err = capsys.readouterr().err
-    assert rc == 2 and "--batch applies to paused evaluation only" in err and not out.exists()
+    assert rc == 2 and "--batch applies to paused evaluation and to a fixed --latency only" in err
+    assert not out.exists()
     rc = cli(["eval", "--task", "transfer_cube", "--checkpoint", str(smoke_checkpoint), "--episodes", "2",
               "--steps", "16", "--json", str(out), "--batch", "0", "--no-progress"])
     assert rc == 2 and "--batch must be a whole number of episodes >= 1" in capsys.readouterr().err
@@ -197,7 +198,9 @@ def test_eval_batches_the_whole_block_by_default_and_one_episode_in_real_time(sm
     assert batch == 3 and "latency per batched call (3 episodes in lockstep" in printed
     assert run("--batch", "1")[0] == 1 and "latency per chunk:" in run("--batch", "1")[1]
     assert run("--batch", "2")[0] == 2
-    assert run("--realtime", "--latency", "10")[0] == 1
+    assert run("--realtime")[0] == 1  # each call's measured latency: one robot at a time
+    assert run("--realtime", "--latency", "10")[0] == 3  # a fixed latency does not depend on the CPU
+    assert run("--realtime", "--blocking", "--latency", "paper", "--batch", "2")[0] == 2
     assert AUTO_BATCH["state"] >= 50  # a 50-seed block in one batch
 
 

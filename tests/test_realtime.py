@@ -250,3 +250,60 @@ def test_a_blocking_rollout_executes_the_task_steps_and_lasts_longer():
     assert len(r.rewards) == 30 and bp.executed == 24 and r.realtime["idle_steps"] == 6
     r0 = rollout(BlockingPolicy(_policy(), latency_ms=0.0), make_task("transfer_cube"), 5, 24)
     assert len(r0.rewards) == 24
+
+
+class _Noisy(torch.nn.Module):
+    """A stand-in generator whose chunks are each episode's own noise (row i from generator i)."""
+
+    uses_keypose = False
+
+    def __init__(self, spec, horizon):
+        super().__init__()
+        self.spec, self.horizon = spec, horizon
+        self.w = torch.nn.Parameter(torch.zeros(1))
+
+    def sample(self, obs, target_keypose=None, *, rng=None, steps=None):
+        from bikc_lite.utils import randn
+
+        rows = next(iter(obs.values())).shape[0]
+        return 0.05 * randn((rows, self.horizon, 14), rng)
+
+
+def _noisy_policy(ensembling=False):
+    pol = _policy()
+    pol.generator = _Noisy(pol.generator.spec, pol.preset.policy.horizon)
+    if ensembling:
+        pol.generator.open_loop_steps = pol.preset.policy.horizon
+        pol.temporal_ensemble = True
+    return pol
+
+
+@pytest.mark.parametrize("wrap", ["async", "blocking"])
+@pytest.mark.parametrize("ensembling", [False, True])
+def test_fixed_latency_real_time_in_lockstep_is_each_episode_alone(wrap, ensembling):
+    """A batched rollout of a real-time wrapper at a fixed latency runs every episode exactly as it
+    runs alone: the same actions (so the same joints), delays, holds, dropped actions and length
+    (a blocking episode ends once it has executed its steps)."""
+    from bikc_lite.evaluate import rollout, rollout_batch
+    from bikc_lite.realtime import BlockingPolicy
+
+    def make():
+        kind = RealTimePolicy if wrap == "async" else BlockingPolicy
+        return kind(_noisy_policy(ensembling), latency_ms=50.0)  # d = 3
+
+    seeds, steps = [5, 6, 7], 24
+    alone = [rollout(make(), make_task("transfer_cube"), s, steps) for s in seeds]
+    together = rollout_batch(make(), [make_task("transfer_cube") for _ in seeds], seeds, steps)
+    for a, b in zip(alone, together):
+        assert a.seed == b.seed and a.rewards == b.rewards and np.array_equal(a.qpos, b.qpos)
+        assert a.realtime == b.realtime and len(a.latencies_ms) == len(b.latencies_ms)
+        assert a.realtime["idle_steps"] > 0
+    assert len(together[0].rewards) == (steps + together[0].realtime["idle_steps"] if wrap == "blocking" else steps)
+    assert not np.array_equal(alone[0].qpos, alone[1].qpos)  # the seeds' episodes differ
+
+
+def test_measured_real_time_is_never_batched(tmp_path):
+    from bikc_lite.evaluate import rollout_batch
+
+    with pytest.raises(ValueError, match="fixed --latency only"):
+        rollout_batch(RealTimePolicy(_noisy_policy()), [make_task("transfer_cube")] * 2, [5, 6], 8)

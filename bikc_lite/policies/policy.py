@@ -256,6 +256,16 @@ class Policy:
         self.observe(obs)
         return self.next_action()
 
+    def begin_step(self, obs: dict) -> bool:
+        """The first half of :meth:`select_action` (the lockstep interface the real-time wrappers
+        share): the observation enters the history; returns whether this step needs a chunk."""
+        self.observe(obs)
+        return self.needs_chunk
+
+    def end_step(self, obs: dict, chunk: np.ndarray | None = None) -> np.ndarray:
+        """The second half: the step's action, from ``chunk`` (raw) when this step needs one and it is given."""
+        return self.next_action(chunk)
+
     @property
     def needs_chunk(self) -> bool:
         """Whether the next :meth:`next_action` generates a chunk (every step with ensembling)."""
