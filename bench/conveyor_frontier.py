@@ -4,7 +4,7 @@
     python bench/conveyor_frontier.py --out data/runs/frontier \
         --policy bikc=data/pretrained/conveyor/bikc --policy dp=data/pretrained/conveyor/dp \
         [--speeds 0.074 0.25] [--executions paused async_paper ...] [--episodes 50] [--seed 1000] [--jobs 2] \
-        [--summary docs/conveyor_frontier.json]
+        [--summary docs/conveyor_frontier.json [--figure docs/conveyor_frontier.png]]
 
 Every cell is one ``python -m bikc_lite eval`` command (printed as it starts), written to
 ``OUT/<policy>_<speed>_<execution>.json`` and skipped when that file exists, so an interrupted run
@@ -122,6 +122,7 @@ def main() -> int:
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--jobs", type=int, default=1, help="cells run at once, one thread each")
     p.add_argument("--summary", type=Path, default=None)
+    p.add_argument("--figure", type=Path, default=None, help="also draw the summary's figure to this PNG")
     a = p.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)
     todo = cells([parse_policy(t) for t in a.policy], a.speeds, a.episodes, a.seed, a.out, a.executions)
@@ -140,6 +141,10 @@ def main() -> int:
         from bikc_lite import frontier
 
         print("\nthe table of docs/results.md (The conveyor frontier):\n" + frontier.markdown_table(frontier.load(a.summary)))
+        if a.figure is not None:
+            fig = frontier.plot_frontier(frontier.load(a.summary))
+            fig.savefig(a.figure, dpi=110, bbox_inches="tight")
+            print(f"wrote {a.figure}")
     return 0
 
 

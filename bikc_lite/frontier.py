@@ -84,7 +84,8 @@ def _line(ax, xs, cells, kind, style, label):
 def plot_frontier(summary: dict):
     """Success against belt speed at the paper's latencies, asynchronous (left) and blocking
     (middle), each beside the paused run (dotted); right: success against the injected delay at the
-    fastest belt, asynchronous (solid) and blocking (dashed), d = 0 being the paused run. Bars: 95%
+    fastest belt, asynchronous (solid) and blocking (dashed), d = 0 being the paused run and the
+    paper's latency of the kind counted at its delay (d = 1, or 5 for DP-10). Bars: 95%
     Wilson intervals; the policies' points are spread a little along x so that their bars stay
     apart. Returns the figure."""
     import matplotlib.pyplot as plt
@@ -104,9 +105,13 @@ def plot_frontier(summary: dict):
                     _line(ax, [1000 * float(s) + shift for s in have], [by_speed[s][lab] for s in have], kind, style, tag)
         row = next((by_speed[s] for s in speeds if abs(float(s) - fastest) < 1e-9), {})
         for mode, style in (("async", "o-"), ("blocking", "s--")):
-            ds = sorted(_delay(lab) for lab in row if lab.startswith(mode + "_d"))
-            if ds and "paused" in row:
-                _line(axes[2], [shift / 20 + d for d in [0] + ds], [row["paused"]] + [row[f"{mode}_d{d}"] for d in ds],
+            at = {_delay(lab): cell for lab, cell in row.items() if lab.startswith(mode + "_d")}
+            paper = row.get(f"{mode}_paper")
+            if paper is not None and paper.get("delay_mean") is not None:
+                at.setdefault(round(paper["delay_mean"]), paper)  # the paper's latency is a delay too (d = 1 or 5)
+            if at and "paused" in row:
+                ds = sorted(at)
+                _line(axes[2], [shift / 20 + d for d in [0] + ds], [row["paused"]] + [at[d] for d in ds],
                       kind, style, f"{name}, {mode}")
     for ax, title in zip(axes[:2], ("asynchronous", "blocking")):
         ax.set(xlabel="belt speed (mm/s)", ylabel="success (%)", ylim=(-5, 105),
