@@ -199,14 +199,14 @@ def rollout_batch(policy, tasks: Sequence, seeds: Sequence[int], steps: int, *, 
     needs_images = getattr(policy, "obs_mode", "state") == "image"
     blocking = bool(getattr(policy, "blocking", False))
     ghost_arms = ghost.arm_geoms() if ghost is not None else None
-    agents = []
+    agents, pols = [], []  # per episode: what steps it (the policy, or its wrapper) and the Policy inside
     for seed in seeds:
         a = copy.copy(policy)  # shares the networks and settings; reset gives it its own episode state
-        if a is not inner and is_realtime(policy):
-            a.policy = copy.copy(inner)  # a wrapper's copy gets its own copy of the policy inside
+        if policy is not inner:  # a wrapper's copy gets its own copy of the policy inside
+            a.policy = copy.copy(inner)
         a.reset(seed)
         agents.append(a)
-    pols = [a.policy if is_realtime(policy) else a for a in agents]
+        pols.append(a if policy is inner else a.policy)
     obs = [t.reset(s) for t, s in zip(tasks, seeds)]
     n = len(seeds)
     rewards, qpos, poses, frames = ([[] for _ in range(n)] for _ in range(4))
