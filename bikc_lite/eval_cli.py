@@ -58,10 +58,14 @@ def add_settings_arguments(p) -> None:
                         "never replaced (frozen), or the keyposes of a scripted demonstration from the same seed (oracle)")
     p.add_argument("--keypose-noise", type=float, default=None, metavar="RAD",
                    help="BiKC intervention: Gaussian noise (std, rad) added to the 12 arm joints of every target")
+    p.add_argument("--keypose-order", default=None, choices=("A", "B"),
+                   help="with --keypose oracle on Insertion: the keyposes of a demonstration recorded in this order "
+                        "(A = left arm first, B = right arm first; default: both arms together)")
 
 
 def check_settings(*, epsilon=None, epsilon_first=None, action_smoothing=None, keypose_joints=None,
-                   no_ensemble: bool = False, sampling_steps=None, keypose=None, keypose_noise=None) -> None:
+                   no_ensemble: bool = False, sampling_steps=None, keypose=None, keypose_noise=None,
+                   keypose_order=None) -> None:
     """The value checks of :func:`apply_settings`, for before a policy is loaded."""
     from .policies import check_smoothing
     from .policies.policy import check_sampling_steps
@@ -75,21 +79,22 @@ def check_settings(*, epsilon=None, epsilon_first=None, action_smoothing=None, k
         check_smoothing(action_smoothing)
     if sampling_steps is not None:
         check_sampling_steps(sampling_steps, "--sampling-steps")
-    if keypose is not None or keypose_noise is not None:
-        intervention(keypose, keypose_noise)
+    if keypose is not None or keypose_noise is not None or keypose_order is not None:
+        intervention(keypose, keypose_noise, keypose_order)
 
 
-def intervention(keypose=None, keypose_noise=None):
-    """The :class:`~bikc_lite.interventions.KeyposeIntervention` of ``--keypose`` / ``--keypose-noise``
-    (None when neither is given)."""
+def intervention(keypose=None, keypose_noise=None, keypose_order=None):
+    """The :class:`~bikc_lite.interventions.KeyposeIntervention` of ``--keypose`` / ``--keypose-noise`` /
+    ``--keypose-order`` (None when none is given)."""
     from .interventions import KeyposeIntervention
 
-    if keypose is None and keypose_noise is None:
+    if keypose is None and keypose_noise is None and keypose_order is None:
         return None
     try:
-        return KeyposeIntervention(keypose or "predicted", 0.0 if keypose_noise is None else float(keypose_noise))
+        return KeyposeIntervention(keypose or "predicted", 0.0 if keypose_noise is None else float(keypose_noise),
+                                   order=keypose_order)
     except ValueError as exc:
-        raise ValueError(f"--keypose / --keypose-noise: {exc}") from None
+        raise ValueError(f"--keypose / --keypose-noise / --keypose-order: {exc}") from None
 
 
 def apply_settings(policy, **settings) -> None:
@@ -114,11 +119,18 @@ def apply_settings(policy, **settings) -> None:
         policy.temporal_ensemble = False
     if get("keypose_joints") is not None:
         policy.keypose_joints = get("keypose_joints")
-    iv = intervention(get("keypose"), get("keypose_noise"))
+    iv = intervention(get("keypose"), get("keypose_noise"), get("keypose_order"))
     if iv is not None:
         if getattr(policy, "predictor", None) is None:
-            raise ValueError(f"--keypose and --keypose-noise apply to BiKC (a policy with a keypose predictor), "
-                             f"not {policy.kind}")
+            raise ValueError(f"--keypose, --keypose-noise and --keypose-order apply to BiKC (a policy with a keypose "
+                             f"predictor), not {policy.kind}")
+        if iv.order is not None:
+            from .sim.scripted import check_order
+
+            try:
+                check_order(policy.task, iv.order)
+            except ValueError as exc:
+                raise ValueError(f"--keypose-order: {exc}") from None
         policy.keypose_intervention = iv
         policy.reset()
 
@@ -126,7 +138,7 @@ def apply_settings(policy, **settings) -> None:
 def settings_of(args) -> dict:
     """The :func:`apply_settings` keywords of parsed ``eval`` / ``diagnose`` options."""
     return {k: getattr(args, k) for k in ("epsilon", "epsilon_first", "action_smoothing", "keypose_joints",
-                                          "no_ensemble", "sampling_steps", "keypose", "keypose_noise")}
+                                          "no_ensemble", "sampling_steps", "keypose", "keypose_noise", "keypose_order")}
 
 
 def add_arguments(p) -> None:

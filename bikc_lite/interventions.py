@@ -9,6 +9,9 @@ predictor's output in closed loop (``eval --keypose MODE [--keypose-noise S]``):
 - ``oracle``: the targets are the keyposes the scripted demonstrator passes through from the
   same initial state (the merged keyposes of a demonstration recorded for the episode's seed,
   with the task's keypose settings), in order, one per switch; after the last, the last again.
+  With ``order`` ('A' or 'B', Insertion) the demonstration is recorded one arm first in that order
+  (``demos --order``): the keyposes of one order given to a policy trained on both tells whether the
+  generator executes the order its keyposes describe.
 
 ``noise`` S adds independent N(0, S^2) radians to the six arm joints of each arm of every target
 (the grippers are left alone), from a generator seeded by the episode's seed, so the generator's
@@ -40,6 +43,8 @@ class KeyposeIntervention:
     arrival: str = "target"
     """What the arrival test compares the joints with: 'target' (what the generator is given) or 'clean'
     (the target before the noise)."""
+    order: str | None = None
+    """'oracle' only: the demonstrated order whose keyposes are given ('A', 'B'; None: the task's default schedule)."""
 
     def __post_init__(self):
         if self.mode not in KEYPOSE_MODES:
@@ -48,19 +53,28 @@ class KeyposeIntervention:
             raise ValueError(f"keypose arrival must be 'target' or 'clean', got {self.arrival!r}")
         if not (np.isfinite(self.noise) and self.noise >= 0):
             raise ValueError(f"keypose noise must be a number of radians >= 0, got {self.noise!r}")
+        if self.order is not None:
+            if self.order not in ("A", "B"):
+                raise ValueError(f"keypose order must be 'A' or 'B' (one arm first, as in demos --order), "
+                                 f"got {self.order!r}")
+            if self.mode != "oracle":
+                raise ValueError(f"a keypose order applies to the oracle's targets only, not to mode {self.mode!r}")
 
     @property
     def frozen(self) -> bool:
         return self.mode == "frozen"
 
     def describe(self) -> dict:
-        return {"mode": self.mode, "noise_rad": float(self.noise), "arrival": self.arrival}
+        out = {"mode": self.mode, "noise_rad": float(self.noise), "arrival": self.arrival}
+        if self.order is not None:
+            out["order"] = self.order
+        return out
 
     def start(self, task: str, seed: int) -> dict:
         """The episode's state: the noise generator and, for 'oracle', the demonstrated keyposes ``(M, 14)``."""
         state = {"rng": np.random.default_rng([int(seed), 7919])}
         if self.mode == "oracle":
-            state["oracle"] = demonstrated_keyposes(task, seed)
+            state["oracle"] = demonstrated_keyposes(task, seed, self.order)
         return state
 
     def target(self, state: dict, index: int, predicted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -79,14 +93,14 @@ class KeyposeIntervention:
 
 
 @functools.lru_cache(maxsize=256)
-def demonstrated_keyposes(task: str, seed: int) -> np.ndarray:
+def demonstrated_keyposes(task: str, seed: int, order: str | None = None) -> np.ndarray:
     """The merged keyposes ``(M, 14)`` (joint positions at t_1 .. t_M) of a scripted demonstration from ``seed``
-    (cached per process, read-only)."""
+    in ``order`` (None: the task's default schedule; see ``demos --order``), cached per process, read-only."""
     from .keypose_config import KeyposeConfig
     from .keyposes_cli import episode_keyposes
     from .sim.scripted import Demonstrator
 
-    demo = Demonstrator(task)
+    demo = Demonstrator(task, order=order)
     try:
         ep = demo.record(int(seed))
     finally:

@@ -113,3 +113,39 @@ def test_the_arrival_test_compares_with_the_clean_or_the_given_target(bikc, arri
     assert np.linalg.norm(pol.target_keypose - first) > 1.0  # the generator is given the noisy one
     pol.predict_action_chunk({**obs, "qpos": first.copy()})
     assert (len(pol.keypose_events) == 2) == switches
+
+
+@pytest.mark.parametrize("order", ["A", "B"])
+def test_an_oracle_order_gives_the_keyposes_of_a_demonstration_in_that_order(order):
+    from bikc_lite.keypose_config import KeyposeConfig
+    from bikc_lite.keyposes_cli import episode_keyposes
+    from bikc_lite.modes import classify_mode
+    from bikc_lite.sim.scripted import Demonstrator
+
+    demo = Demonstrator("insertion", order=order)
+    try:
+        ep = demo.record(1000)
+    finally:
+        demo.close()
+    # the recorded episode is in the asked order, judged by which object left the table first
+    assert classify_mode(ep.qpos, ep.object_poses, "insertion").mode == order
+    merged = episode_keyposes(ep, KeyposeConfig.for_task("insertion")).merged
+    state = KeyposeIntervention("oracle", order=order).start("insertion", 1000)
+    np.testing.assert_allclose(state["oracle"], np.asarray(ep.qpos)[merged[1:]])
+    # and it is not the default schedule's (both arms together)
+    default = KeyposeIntervention("oracle").start("insertion", 1000)["oracle"]
+    assert default.shape != state["oracle"].shape or not np.allclose(default, state["oracle"])
+
+
+def test_a_keypose_order_is_refused_off_the_oracle_and_off_insertion(bikc, tmp_path, capsys):
+    with pytest.raises(ValueError, match="applies to the oracle's targets only"):
+        KeyposeIntervention("frozen", order="A")
+    with pytest.raises(ValueError, match="keypose order must be 'A' or 'B'"):
+        KeyposeIntervention("oracle", order="C")
+    assert KeyposeIntervention("oracle", order="B").describe()["order"] == "B"
+    assert cli(["eval", "--task", "transfer_cube", "--checkpoint", str(bikc), "--episodes", "1", "--steps", "16",
+                "--json", str(tmp_path / "o.json"), "--keypose", "oracle", "--keypose-order", "A",
+                "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "--keypose-order" in err and "not 'transfer_cube'" in err
+    assert not (tmp_path / "o.json").exists()
