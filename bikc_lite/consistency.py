@@ -21,7 +21,7 @@ Everything is generic over a network ``F(x_in, noise, cond) -> tensor like x_in`
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import torch
@@ -192,6 +192,7 @@ def ct_loss(net: Network, x: torch.Tensor, cond, k: int, total_steps: int,
     the two points x + sigma_{n+1} z (student, with gradients) and x + sigma_n z (target,
     no gradients). The target network theta^- = stopgrad(theta) (mu = 0): by default the
     same ``net`` evaluated under ``torch.no_grad``; pass ``target_net`` for an EMA copy.
+    With ``cfg.denoise_decay`` the pair loss sees the step's weight (:func:`denoise_weight_at`).
     This function draws the pair indices n and z; :func:`ct_pair_loss` (or ``pair_loss``, a
     function with its signature, e.g. a notebook's own) computes the loss from them.
     Returns the batch mean of lambda(sigma_n) d(., .) and a :class:`CTLossInfo`.
@@ -199,6 +200,7 @@ def ct_loss(net: Network, x: torch.Tensor, cond, k: int, total_steps: int,
     n_points = curriculum_n(k, total_steps, cfg.s0, cfg.s1)
     sigmas = karras_sigmas(n_points, cfg.sigma_min, cfg.sigma_max, cfg.rho)
     probs = index_probabilities(sigmas, cfg)
+    cfg = denoise_weight_at(cfg, k, total_steps)
     b = x.shape[0]
     idx = torch.multinomial(probs, b, replacement=True, generator=rng)
     z = torch.randn(x.shape, generator=rng, dtype=x.dtype).to(x.device)
@@ -207,6 +209,18 @@ def ct_loss(net: Network, x: torch.Tensor, cond, k: int, total_steps: int,
     weight = 1.0 / (sigmas[idx + 1] - sigmas[idx])
     info = CTLossInfo(n_points, float(weight.mean()), per.detach())
     return per.mean(), info
+
+
+def denoise_weight_at(cfg: ConsistencyConfig, k: int, total_steps: int) -> ConsistencyConfig:
+    """``cfg`` with the denoising term's weight of step ``k`` of ``total_steps`` (``cfg.denoise_decay``:
+    linear to 0 at that fraction of the run; unchanged without it). At weight 0 the term is off."""
+    if not cfg.denoise_weight or cfg.denoise_decay is None:
+        return cfg
+    # NOTE(bikc): consistency.denoise_decay fades the denoising term linearly to 0 at a fraction of the run (the run ends on the paper's loss alone).
+    left = max(0.0, 1.0 - k / (cfg.denoise_decay * total_steps))
+    if left == 0.0:
+        return replace(cfg, denoise_weight=0.0, denoise_max_sigma=None, denoise_decay=None)
+    return replace(cfg, denoise_weight=cfg.denoise_weight * left)
 
 
 def ct_pair_loss(net: Network, x: torch.Tensor, z: torch.Tensor, idx: torch.Tensor, sigmas: torch.Tensor,

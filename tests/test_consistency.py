@@ -318,3 +318,25 @@ def test_denoise_weight_adds_the_student_points_distance_to_the_clean_chunk():
         ConsistencyConfig(training="ect", denoise_weight=1.0)
     with pytest.raises(ValueError, match="denoise_weight"):
         ConsistencyConfig(denoise_weight=-1.0)
+
+
+@pytest.mark.parametrize("k, left", [(0, 1.0), (25, 0.5), (40, 0.2), (50, 0.0), (99, 0.0)])
+def test_a_faded_denoising_term_weighs_what_is_left_of_its_fraction_of_the_run(k, left):
+    # decay 0.5 of a 100-step run: full weight at step 0, half at 25, none from 50 on
+    torch.manual_seed(0)
+    net, x = _Tiny(), torch.randn(16, 2) * 0.5
+    base = ConsistencyConfig(sigma_max=10.0, s0=10, s1=10)
+    lam = 0.8
+
+    def loss(cfg):
+        return cm.ct_loss(net, x, None, k, 100, cfg, rng=torch.Generator().manual_seed(3))[1].per_sample
+
+    plain = loss(base)
+    full = loss(dataclasses.replace(base, denoise_weight=lam))
+    faded = loss(dataclasses.replace(base, denoise_weight=lam, denoise_decay=0.5))
+    # the pair loss is linear in the term's weight, so the faded loss lies that far along plain -> full
+    torch.testing.assert_close(faded, plain + left * (full - plain), rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(full, plain)
+    for bad in ({"denoise_decay": 0.0}, {"denoise_decay": 1.5}, {"denoise_decay": 0.5, "denoise_weight": 0.0}):
+        with pytest.raises(ValueError, match="denoise_decay"):
+            ConsistencyConfig(**{"denoise_weight": lam, **bad})
