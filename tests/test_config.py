@@ -168,6 +168,8 @@ def test_a_checkpoint_from_before_the_act_section_still_matches_its_preset():
     ("consistency.teacher=runs/dp", "consistency.teacher must be a diffusion policy's checkpoint folder with training='cd' "
                                     "(and only then), got 'runs/dp'"),
     ("consistency.ect_top_fraction=1.5", "consistency.ect_top_fraction must be in [0, 1]"),
+    ("consistency.denoise_decay=0.5", "consistency.denoise_decay must be None, or in (0, 1] together with "
+                                      "denoise_weight > 0"),
 ])
 def test_set_values_are_range_checked_where_the_field_is_defined(assignment, needle):
     """Reliability review (bde19e7), low: `--set train.batch_size=0`, `checkpoint_every=0` or an action
