@@ -79,9 +79,10 @@ class ConsistencyConfig:
     on the low-noise levels only, as improved latent consistency training, Dao et al. 2025)."""
     denoise_decay: float | None = None
     """With denoise_weight > 0: the term's weight falls linearly from denoise_weight at step 0 to 0 at this
-    fraction of the run (in (0, 1]) and stays 0 after, so the run ends on the paper's loss alone: the
-    denoising pull toward the clean chunk as a start, as Easy Consistency Tuning starts from denoising.
-    None: the weight is constant."""
+    fraction f of the run (in (0, 1]; step k of K has weight denoise_weight (1 - k / (f K))) and stays 0
+    after, so a run with f < 1 ends on the paper's loss alone (with f = 1 the last step keeps 1/K of the
+    weight): the denoising pull toward the clean chunk as a start, as Easy Consistency Tuning starts from
+    denoising. None: the weight is constant."""
     teacher: str | None = None
     """'cd' only: the checkpoint folder of a trained diffusion policy of the same task, observations and
     demos (``dp`` for a CP student, ``kdp``, the keypose-conditioned one, for a BiKC student) whose DDIM
@@ -106,7 +107,7 @@ class ConsistencyConfig:
              "None, or > 0 together with denoise_weight > 0"),
             ("denoise_decay", self.denoise_decay,
              self.denoise_decay is None or (0 < self.denoise_decay <= 1 and self.denoise_weight > 0),
-             "None, or in (0, 1] together with denoise_weight > 0"),
+             f"None, or in (0, 1] together with denoise_weight > 0 (denoise_weight is {self.denoise_weight})"),
             ("two_step_sigma", self.two_step_sigma, self.sigma_min < self.two_step_sigma < self.sigma_max,
              f"between sigma_min and sigma_max ({self.sigma_min}, {self.sigma_max})"),
             ("training", self.training, self.training in CONSISTENCY_TRAININGS, "'ct', 'ect' or 'cd'"),

@@ -192,7 +192,8 @@ def ct_loss(net: Network, x: torch.Tensor, cond, k: int, total_steps: int,
     the two points x + sigma_{n+1} z (student, with gradients) and x + sigma_n z (target,
     no gradients). The target network theta^- = stopgrad(theta) (mu = 0): by default the
     same ``net`` evaluated under ``torch.no_grad``; pass ``target_net`` for an EMA copy.
-    With ``cfg.denoise_decay`` the pair loss sees the step's weight (:func:`denoise_weight_at`).
+    With ``cfg.denoise_decay`` the pair loss sees the step's weight (:func:`denoise_weight_at`; a ``pair_loss``
+    of one's own that ignores ``cfg.denoise_weight``, as notebook 01's exercise does, ignores the fade too).
     This function draws the pair indices n and z; :func:`ct_pair_loss` (or ``pair_loss``, a
     function with its signature, e.g. a notebook's own) computes the loss from them.
     Returns the batch mean of lambda(sigma_n) d(., .) and a :class:`CTLossInfo`.

@@ -120,7 +120,7 @@ def main(args) -> int:
     if args.offline is not None and not Path(args.offline).is_dir():
         raise FileNotFoundError(f"--offline {args.offline} is not a folder of episodes")
     out = check_writable(args.json, overwrite=args.overwrite, what="--json") if args.json else None
-    check_settings(**settings_of(args))
+    check_settings(**settings_of(args), task=args.task)
     policy = load_policy(args.checkpoint, task=args.task)
     offline = offline_report(policy, args.offline) if args.offline is not None else None
     if args.seeds is None:

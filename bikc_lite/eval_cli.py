@@ -65,8 +65,9 @@ def add_settings_arguments(p) -> None:
 
 def check_settings(*, epsilon=None, epsilon_first=None, action_smoothing=None, keypose_joints=None,
                    no_ensemble: bool = False, sampling_steps=None, keypose=None, keypose_noise=None,
-                   keypose_order=None) -> None:
-    """The value checks of :func:`apply_settings`, for before a policy is loaded."""
+                   keypose_order=None, task: str | None = None) -> None:
+    """The value checks of :func:`apply_settings`, for before a policy is loaded (with ``task``, the
+    evaluation's, also whether ``keypose_order`` exists for it)."""
     from .policies import check_smoothing
     from .policies.policy import check_sampling_steps
 
@@ -81,6 +82,17 @@ def check_settings(*, epsilon=None, epsilon_first=None, action_smoothing=None, k
         check_sampling_steps(sampling_steps, "--sampling-steps")
     if keypose is not None or keypose_noise is not None or keypose_order is not None:
         intervention(keypose, keypose_noise, keypose_order)
+    if keypose_order is not None and task is not None:
+        _check_keypose_order(task, keypose_order)
+
+
+def _check_keypose_order(task: str, order: str) -> None:
+    from .sim.scripted import check_order
+
+    try:
+        check_order(task, order)
+    except ValueError as exc:
+        raise ValueError(f"--keypose-order: {exc}") from None
 
 
 def intervention(keypose=None, keypose_noise=None, keypose_order=None):
@@ -90,6 +102,9 @@ def intervention(keypose=None, keypose_noise=None, keypose_order=None):
 
     if keypose is None and keypose_noise is None and keypose_order is None:
         return None
+    if keypose_order is not None and keypose != "oracle":
+        raise ValueError(f"--keypose-order needs --keypose oracle (it picks the demonstration whose keyposes the "
+                         f"oracle gives); got --keypose {keypose or 'predicted (the default)'}")
     try:
         return KeyposeIntervention(keypose or "predicted", 0.0 if keypose_noise is None else float(keypose_noise),
                                    order=keypose_order)
@@ -125,12 +140,7 @@ def apply_settings(policy, **settings) -> None:
             raise ValueError(f"--keypose, --keypose-noise and --keypose-order apply to BiKC (a policy with a keypose "
                              f"predictor), not {policy.kind}")
         if iv.order is not None:
-            from .sim.scripted import check_order
-
-            try:
-                check_order(policy.task, iv.order)
-            except ValueError as exc:
-                raise ValueError(f"--keypose-order: {exc}") from None
+            _check_keypose_order(policy.task, iv.order)
         policy.keypose_intervention = iv
         policy.reset()
 
@@ -354,7 +364,7 @@ def main(args) -> int:
 
     # Everything that can be checked is checked here, before the (minutes of) rollouts.
     out = _check_args(args)
-    check_settings(**settings_of(args))
+    check_settings(**settings_of(args), task=args.task)
     policy = load_policy(args.checkpoint, task=args.task)
     apply_settings(policy, **settings_of(args))
     if args.realtime:

@@ -12,6 +12,7 @@ The checkpoint folder holds ``policy.pt`` + ``policy.json`` (see :mod:`bikc_lite
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 from pathlib import Path
@@ -22,7 +23,7 @@ from torch.utils.data import default_collate
 
 from .aloha import check_choice, task_names, task_spec
 from .cli import override
-from .config import TRAINING_SECTIONS, Preset, get_preset, preset_name
+from .config import TRAINING_SECTIONS, Preset, get_preset, preset_from_dict, preset_name
 from .datasets import fixed_batches
 from .metrics import action_error, generator_report, keypose_error
 from .policies import KINDS, OBS_MODES, Policy, build_policy, obs_spec
@@ -85,6 +86,19 @@ class _Epochs:
         self.consumed = state["consumed"]
 
 
+def _with_new_defaults(fingerprint: dict) -> dict:
+    """A stored fingerprint with its preset rebuilt by this version (:func:`preset_from_dict`): fields added
+    since it was written take their defaults, so a run resumes after an upgrade that added a setting it
+    does not use; a preset this version cannot read is compared as stored."""
+    if not isinstance(fingerprint.get("preset"), dict):
+        return fingerprint
+    try:
+        rebuilt = preset_from_dict(copy.deepcopy(fingerprint["preset"])).to_dict()
+    except (TypeError, ValueError, KeyError):
+        return fingerprint
+    return {**fingerprint, "preset": rebuilt}
+
+
 def _read_resume(path: Path | None, steps: int, fingerprint: dict | None, name: str, device) -> dict | None:
     """A resume state written by :func:`fit` for this very run, or None when there is none.
 
@@ -105,7 +119,7 @@ def _read_resume(path: Path | None, steps: int, fingerprint: dict | None, name: 
     why = []
     if state.get("steps") != steps:
         why.append(f"it was for {state.get('steps')} steps, this run has {steps}")
-    theirs = state.get("fingerprint") or {}
+    theirs = _with_new_defaults(state.get("fingerprint") or {})
     if fingerprint is not None and theirs != fingerprint:
         keys = sorted(k for k in set(fingerprint) | set(theirs) if theirs.get(k) != fingerprint.get(k))
         why.append(f"it differs in {', '.join(keys)}")

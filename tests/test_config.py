@@ -192,3 +192,12 @@ def test_set_applies_the_assignments_of_a_section_together_in_any_order():
         assert (c.training, c.teacher) == ("cd", "runs/dp")
     later = override(config.get_preset("reference"), ["train.lr=0.1", "train.lr=0.2"])
     assert later.train.lr == 0.2  # the later assignment of a field wins
+
+
+def test_a_faded_denoising_term_is_set_and_survives_the_checkpoints_dict():
+    from bikc_lite.cli import override
+
+    p = override(config.get_preset("reference"), ["consistency.denoise_weight=1", "consistency.denoise_decay=0.5"])
+    assert (p.consistency.denoise_weight, p.consistency.denoise_decay) == (1.0, 0.5)
+    back = config.preset_from_dict(p.to_dict())
+    assert back == p and back.consistency.denoise_decay == 0.5

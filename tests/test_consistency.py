@@ -337,6 +337,11 @@ def test_a_faded_denoising_term_weighs_what_is_left_of_its_fraction_of_the_run(k
     # the pair loss is linear in the term's weight, so the faded loss lies that far along plain -> full
     torch.testing.assert_close(faded, plain + left * (full - plain), rtol=1e-5, atol=1e-6)
     assert not torch.allclose(full, plain)
+    # with a cap too: the capped term fades the same way, and past the fade the cap goes with it
+    capped = dict(denoise_weight=lam, denoise_max_sigma=0.5)
+    plain_c, full_c = plain, loss(dataclasses.replace(base, **capped))
+    faded_c = loss(dataclasses.replace(base, **capped, denoise_decay=0.5))
+    torch.testing.assert_close(faded_c, plain_c + left * (full_c - plain_c), rtol=1e-5, atol=1e-6)
     for bad in ({"denoise_decay": 0.0}, {"denoise_decay": 1.5}, {"denoise_decay": 0.5, "denoise_weight": 0.0}):
         with pytest.raises(ValueError, match="denoise_decay"):
             ConsistencyConfig(**{"denoise_weight": lam, **bad})

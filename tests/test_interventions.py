@@ -149,3 +149,11 @@ def test_a_keypose_order_is_refused_off_the_oracle_and_off_insertion(bikc, tmp_p
     err = capsys.readouterr().err
     assert "--keypose-order" in err and "not 'transfer_cube'" in err
     assert not (tmp_path / "o.json").exists()
+    # an order without the oracle names the flag it needs, not a mode nobody chose
+    assert cli(["eval", "--task", "insertion", "--checkpoint", str(bikc), "--episodes", "1", "--steps", "16",
+                "--json", str(tmp_path / "p.json"), "--keypose-order", "B", "--no-progress"]) == 2
+    assert "--keypose-order needs --keypose oracle" in capsys.readouterr().err
+    # the two orders' oracles differ
+    a = KeyposeIntervention("oracle", order="A").start("insertion", 1000)["oracle"]
+    b = KeyposeIntervention("oracle", order="B").start("insertion", 1000)["oracle"]
+    assert a.shape != b.shape or not np.allclose(a, b)

@@ -1,5 +1,6 @@
 """The train command end to end in the smoke preset, for both observation modes."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -213,3 +214,24 @@ def test_epochs_give_the_shuffling_dataloaders_batches(n, batch):
     epochs = _Epochs(Numbers(), batch, n > batch, g)
     assert [next(epochs).tolist() for _ in want] == want
     assert torch.equal(g.get_state(), g_ref.get_state())
+
+
+def test_a_resume_state_from_before_a_new_setting_resumes_and_one_that_uses_another_value_does_not(tmp_path):
+    # a state written by a version without consistency.denoise_decay (its preset dict lacks the key) is
+    # this run's when the run leaves the new field at its default; not when it sets it
+    import torch
+
+    from bikc_lite.config import get_preset
+    from bikc_lite.train import _read_resume
+
+    preset = get_preset("reference")
+    now = {"preset": preset.to_dict(), "seed": 0}
+    old = {"preset": preset.to_dict(), "seed": 0}
+    del old["preset"]["consistency"]["denoise_decay"]
+    assert old != now
+    torch.save({"steps": 10, "step": 5, "fingerprint": old}, tmp_path / "resume_generator.pt")
+    assert _read_resume(tmp_path / "resume_generator.pt", 10, now, "generator", "cpu")["step"] == 5
+    other = dataclasses.replace(preset, consistency=dataclasses.replace(
+        preset.consistency, denoise_weight=1.0, denoise_decay=0.5))
+    with pytest.raises(FileExistsError, match="differs in preset"):
+        _read_resume(tmp_path / "resume_generator.pt", 10, {"preset": other.to_dict(), "seed": 0}, "generator", "cpu")
