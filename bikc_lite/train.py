@@ -12,7 +12,6 @@ The checkpoint folder holds ``policy.pt`` + ``policy.json`` (see :mod:`bikc_lite
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import time
 from pathlib import Path
@@ -23,11 +22,12 @@ from torch.utils.data import default_collate
 
 from .aloha import check_choice, task_names, task_spec
 from .cli import override
-from .config import TRAINING_SECTIONS, Preset, get_preset, preset_from_dict, preset_name
+from .config import TRAINING_SECTIONS, Preset, get_preset, preset_name
 from .datasets import fixed_batches
 from .metrics import action_error, generator_report, keypose_error
 from .policies import KINDS, OBS_MODES, Policy, build_policy, obs_spec
 from .policies.registry import policy_kinds
+from .resume import read_resume
 from .utils import adamw, atomic_path, check_writable, cosine_lr, file_digests, git_commit, seed_everything, versions, write_json
 from .utils import progress as progress_bar
 
@@ -86,50 +86,6 @@ class _Epochs:
         self.consumed = state["consumed"]
 
 
-def _with_new_defaults(fingerprint: dict) -> dict:
-    """A stored fingerprint with its preset rebuilt by this version (:func:`preset_from_dict`): fields added
-    since it was written take their defaults, so a run resumes after an upgrade that added a setting it
-    does not use; a preset this version cannot read is compared as stored."""
-    if not isinstance(fingerprint.get("preset"), dict):
-        return fingerprint
-    try:
-        rebuilt = preset_from_dict(copy.deepcopy(fingerprint["preset"])).to_dict()
-    except (TypeError, ValueError, KeyError):
-        return fingerprint
-    return {**fingerprint, "preset": rebuilt}
-
-
-def _read_resume(path: Path | None, steps: int, fingerprint: dict | None, name: str, device) -> dict | None:
-    """A resume state written by :func:`fit` for this very run, or None when there is none.
-
-    A state that cannot be read, or that another run left (other steps, or another fingerprint:
-    preset, seed, policy, task, observation mode, demos, keypose settings), is never used and
-    never removed: hours of someone's training may be in it. It raises FileExistsError naming
-    the file, the step it reached and what differs; ``train --overwrite`` discards it.
-    """
-    if path is None or not path.is_file():
-        return None
-    way_out = ("rerun with that run's settings to resume it, pass --overwrite to discard it, "
-               "or choose another output folder")
-    try:
-        state = torch.load(path, map_location=device, weights_only=True)  # plain types and tensors only: a crafted file cannot run code
-    except Exception as exc:  # a truncated or foreign file: never trust it
-        raise FileExistsError(f"{path} cannot be read as the {name}'s resume state ({exc}); it is kept: "
-                              f"{way_out}") from None
-    why = []
-    if state.get("steps") != steps:
-        why.append(f"it was for {state.get('steps')} steps, this run has {steps}")
-    theirs = _with_new_defaults(state.get("fingerprint") or {})
-    if fingerprint is not None and theirs != fingerprint:
-        keys = sorted(k for k in set(fingerprint) | set(theirs) if theirs.get(k) != fingerprint.get(k))
-        why.append(f"it differs in {', '.join(keys)}")
-    if why:
-        reached = "finished" if state.get("done") else f"at step {state.get('step')} of {state.get('steps')}"
-        raise FileExistsError(f"{path} is the {name}'s resume state of another run ({reached}; {'; '.join(why)}); "
-                              f"it is kept: {way_out}")
-    return state
-
-
 def fit(model: torch.nn.Module, loss_fn, train_set, val_batches, *, steps: int, preset: Preset,
         device: str, seed: int, name: str, out: Path | None = None, progress: bool = True,
         val_metric=None, fingerprint: dict | None = None) -> dict:
@@ -158,7 +114,7 @@ def fit(model: torch.nn.Module, loss_fn, train_set, val_batches, *, steps: int, 
     start, losses, val, metric = 0, [], [], []
     earlier, starts = 0.0, []   # loop seconds and start steps of the segments before this one
     resume = out / f"resume_{name}.pt" if out is not None else None
-    state = _read_resume(resume, steps, fingerprint, name, device)
+    state = read_resume(resume, steps, fingerprint, name, device)
     if state is not None and state.get("done"):
         model.load_state_dict(state["model"])
         model.to(device).eval()
@@ -326,7 +282,7 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
             p.unlink()
     else:  # another run's resume state is refused now, before any training, and kept
         for name, steps in (("predictor", tc.predictor_steps), ("generator", tc.generator_steps)):
-            _read_resume(out / f"resume_{name}.pt", steps, fingerprint, name, "cpu")
+            read_resume(out / f"resume_{name}.pt", steps, fingerprint, name, "cpu")
     t_all = time.perf_counter()
     report = {"task": task, "policy": kind, "obs": obs_mode, "preset": preset.name, "overrides": list(overrides),
               "seed": seed, "device": device,

@@ -222,7 +222,7 @@ def test_a_resume_state_from_before_a_new_setting_resumes_and_one_that_uses_anot
     import torch
 
     from bikc_lite.config import get_preset
-    from bikc_lite.train import _read_resume
+    from bikc_lite.resume import read_resume
 
     preset = get_preset("reference")
     now = {"preset": preset.to_dict(), "seed": 0}
@@ -230,8 +230,8 @@ def test_a_resume_state_from_before_a_new_setting_resumes_and_one_that_uses_anot
     del old["preset"]["consistency"]["denoise_decay"]
     assert old != now
     torch.save({"steps": 10, "step": 5, "fingerprint": old}, tmp_path / "resume_generator.pt")
-    assert _read_resume(tmp_path / "resume_generator.pt", 10, now, "generator", "cpu")["step"] == 5
+    assert read_resume(tmp_path / "resume_generator.pt", 10, now, "generator", "cpu")["step"] == 5
     other = dataclasses.replace(preset, consistency=dataclasses.replace(
         preset.consistency, denoise_weight=1.0, denoise_decay=0.5))
     with pytest.raises(FileExistsError, match="differs in preset"):
-        _read_resume(tmp_path / "resume_generator.pt", 10, {"preset": other.to_dict(), "seed": 0}, "generator", "cpu")
+        read_resume(tmp_path / "resume_generator.pt", 10, {"preset": other.to_dict(), "seed": 0}, "generator", "cpu")
