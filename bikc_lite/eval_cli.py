@@ -116,7 +116,7 @@ def apply_settings(policy, **settings) -> None:
     """Check the evaluation settings (each None: the checkpoint preset's) and set them on ``policy``:
     ``epsilon``, ``epsilon_first``, ``action_smoothing``, ``keypose_joints``, ``no_ensemble``,
     ``sampling_steps``, the options of :func:`add_settings_arguments` by their names (also for notebooks)."""
-    check_settings(**settings)
+    check_settings(**settings, task=policy.task)
     get = settings.get
     if get("sampling_steps") is not None:
         from .policies.registry import KINDS
@@ -139,8 +139,6 @@ def apply_settings(policy, **settings) -> None:
         if getattr(policy, "predictor", None) is None:
             raise ValueError(f"--keypose, --keypose-noise and --keypose-order apply to BiKC (a policy with a keypose "
                              f"predictor), not {policy.kind}")
-        if iv.order is not None:
-            _check_keypose_order(policy.task, iv.order)
         policy.keypose_intervention = iv
         policy.reset()
 

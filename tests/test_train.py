@@ -219,9 +219,6 @@ def test_epochs_give_the_shuffling_dataloaders_batches(n, batch):
 def test_a_resume_state_from_before_a_new_setting_resumes_and_one_that_uses_another_value_does_not(tmp_path):
     # a state written by a version without consistency.denoise_decay (its preset dict lacks the key) is
     # this run's when the run leaves the new field at its default; not when it sets it
-    import torch
-
-    from bikc_lite.config import get_preset
     from bikc_lite.resume import read_resume
 
     preset = get_preset("reference")
