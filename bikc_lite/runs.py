@@ -246,6 +246,7 @@ def get_policy(task: str, kind: str, demos, preset: Preset | None = None, *, sou
         r = e["results"]
         recipe = same_recipe(policy.preset)
         named = f"{e['preset']} preset" + (f" = the {recipe} recipe" if recipe and recipe != e["preset"] else "")
+        named += "".join(f" --set {o}" for o in report.get("overrides") or ())   # e.g. the denoising term
         return policy, report, (f"loaded the shipped {kind} ({named}, {e['steps']['generator']} generator "
                                 f"steps, {100 * r['overall_success']:.0f}% on seeds {r['seed']}.."
                                 f"{r['seed'] + r['episodes'] - 1}) from {folder}")
