@@ -243,7 +243,7 @@ def _join(items: Sequence[str]) -> str:
 
 def comparison_sentences(reports: Mapping[str, Mapping[str, Mapping]], kinds: Sequence[str] = ("dp", "cp", "bikc"),
                          paper: Mapping = PAPER_TABLE1, latency_reference: float = 114.0 / 26.0,
-                         dp_label: str = "DP") -> list[str]:
+                         dp_label: str = "DP", recipes: Mapping[str, Mapping[str, str]] | None = None) -> list[str]:
     """Sentences on what matches the paper and what does not, generated from the measured numbers.
 
     Per task: which methods' overall success is consistent with the paper's (the paper's
@@ -252,7 +252,9 @@ def comparison_sentences(reports: Mapping[str, Mapping[str, Mapping]], kinds: Se
     BiKC's weakest sub-stage here and in the paper; BiKC minus CP (the keypose's contribution) here,
     with its two-proportion test, and in the paper; and the latency ratio DP / BiKC beside
     ``latency_reference``, the paper's ratio on its real robot's computer (Table 2: DP 114 ms, BiKC
-    26 ms; DP named ``dp_label``, e.g. 'DP-10').
+    26 ms; DP named ``dp_label``, e.g. 'DP-10'). ``recipes[task][kind]``, when given, describes how each
+    policy was trained (:func:`recipe_label`); where BiKC's and CP's differ, the keypose sentence says
+    that their difference is not the keypose's alone.
     """
     out = []
     for task, by_kind in reports.items():
@@ -265,7 +267,8 @@ def comparison_sentences(reports: Mapping[str, Mapping[str, Mapping]], kinds: Se
         if "bikc" in by_kind:
             out.append(_weakest_stage_sentence(title, by_kind["bikc"], paper[task]["BiKC"]))
         if "bikc" in by_kind and "cp" in by_kind:
-            out.append(_keypose_sentence(title, by_kind, ours, theirs))
+            rec = (recipes or {}).get(task, {})
+            out.append(_keypose_sentence(title, by_kind, ours, theirs, rec.get("bikc"), rec.get("cp")))
         ratio = latency_ratio(by_kind)
         if ratio is not None:
             side = "above" if ratio > latency_reference else "below"
@@ -326,7 +329,15 @@ def _weakest_stage_sentence(title, bikc: Mapping, paper_rates: Sequence[int]) ->
     return s + (" — the same stage." if weakest in weakest_p else " — a different stage.")
 
 
-def _keypose_sentence(title, by_kind, ours, theirs) -> str:
+def recipe_label(train_report: Mapping) -> str:
+    """How a policy was trained, from its ``train.json``: preset, generator steps and ``--set`` overrides,
+    e.g. 'reference preset, 40000 steps, --set consistency.denoise_weight=1'."""
+    steps = (train_report.get("generator") or {}).get("steps")
+    return ", ".join([f"{train_report.get('preset', '?')} preset"] + ([f"{steps} steps"] if steps else [])
+                     + [f"--set {o}" for o in train_report.get("overrides") or ()])
+
+
+def _keypose_sentence(title, by_kind, ours, theirs, bikc_recipe=None, cp_recipe=None) -> str:
     # differences of the rounded percentages the sentences and tables display, so that a
     # reader who subtracts the printed numbers gets the printed difference
     d_ours = float(_pct(ours["bikc"][0])) - float(_pct(ours["cp"][0]))
@@ -338,6 +349,10 @@ def _keypose_sentence(title, by_kind, ours, theirs) -> str:
     else:
         tail = " — the opposite sign to the paper's"
     z, p = two_proportion_test(*successes(by_kind["bikc"]), *successes(by_kind["cp"]))
+    if bikc_recipe is not None and cp_recipe is not None and bikc_recipe != cp_recipe:
+        return (f"{title}: BiKC minus CP is {d_ours:+.0f} points overall here (z = {z:+.2f}, p = {p:.2g}), but "
+                f"the two were trained differently (BiKC: {bikc_recipe}; CP: {cp_recipe}), so the difference "
+                f"is not the keypose's contribution alone; the paper's is {d_paper:+.0f}.")
     return (f"{title}: the keypose's contribution (BiKC minus CP, the same generator without keyposes) "
             f"is {d_ours:+.0f} points overall here and {d_paper:+.0f} in the paper{tail}; "
             f"two-proportion test here: z = {z:+.2f}, p = {p:.2g}"

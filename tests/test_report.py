@@ -294,3 +294,19 @@ def test_where_episodes_end_by_hand():
              SimpleNamespace(targets=[1, 2, 3], max_reward=4), SimpleNamespace(targets=[1, 2], max_reward=4)]
     assert report.stuck_counts(rolls, 4) == {1: {"success": 0, "fail": 2}, 2: {"success": 1, "fail": 0},
                                              3: {"success": 1, "fail": 0}}
+
+
+def test_the_keypose_sentence_names_different_recipes_instead_of_a_contribution():
+    n = 100
+    reps = {"insertion": {k: _report("insertion", _paper_like("insertion", report.PAPER_NAMES[k], n), 2.0)
+                          for k in ("bikc", "cp")}}
+    term = report.recipe_label({"preset": "reference", "generator": {"steps": 40000},
+                                "overrides": ["consistency.denoise_weight=1"]})
+    plain = report.recipe_label({"preset": "reference", "generator": {"steps": 40000}, "overrides": []})
+    assert term == "reference preset, 40000 steps, --set consistency.denoise_weight=1"
+    assert plain == "reference preset, 40000 steps"
+    mixed = "\n".join(report.comparison_sentences(reps, recipes={"insertion": {"bikc": term, "cp": plain}}))
+    assert "trained differently (BiKC: " + term + "; CP: " + plain + ")" in mixed
+    assert "keypose's contribution (" not in mixed
+    same = "\n".join(report.comparison_sentences(reps, recipes={"insertion": {"bikc": term, "cp": term}}))
+    assert "the keypose's contribution (BiKC minus CP" in same and "trained differently" not in same

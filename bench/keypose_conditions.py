@@ -1,0 +1,311 @@
+"""Where the keypose helps: BiKC against CP, condition by condition, from evaluation reports
+(docs/results.md, "Where the keypose helps, condition by condition"; notebook 06, section 9b, draws the
+file this writes).
+
+    python bench/keypose_conditions.py --evals DIR [--out docs/keypose_conditions.json] [--markdown]
+
+Each row of ROWS is one condition (task, demos, recipe, execution) with its BiKC and CP sources:
+``eval`` reports written by ``eval --json`` into ``--evals`` (named in the row with the settings they
+must have; their checkpoints' ``train.json`` give the training seed, steps, time and ``--set``
+overrides), a shipped policy (the manifest's results on both seed blocks), or counts ``recorded`` in
+an earlier measurement of this project (the document named with them), for runs whose reports no
+longer exist. A row whose BiKC and CP were trained differently (seeds, steps, overrides, demos) is
+refused. For each policy the episodes of every source and block are pooled; the row gets Wilson
+intervals, BiKC minus CP in points with the two-proportion test's p-value and each training seed's
+own difference, a finding sentence made from those numbers, and the row's description. Conditions
+not measured yet (for one policy or both) are listed with what they need, so the table shows its
+own gaps. INTERVENTIONS are the two-order BiKC with its targets replaced, with their reach orders.
+
+The commands that made the reports are in each row (``commands``); the evaluations are 50 episodes on
+seeds 1000-1049 and 5000-5049, one thread, the block in lockstep.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bikc_lite.pretrained import entry  # noqa: E402
+from bikc_lite.report import successes, two_proportion_test, wilson_interval  # noqa: E402
+
+BLOCKS = (1000, 5000)
+TRAIN = ("python -m bikc_lite train --preset reference --task {task} --policy {policy} --seed {seed} "
+         "--demos {demos}{extra} --out DIR")
+EVAL = "python -m bikc_lite eval --task insertion --checkpoint DIR --episodes 50 --seed 1000|5000{extra} --json FILE"
+TERM = " --set consistency.denoise_weight=1"
+
+
+def _eval(pattern: str, policy: str, smoothing: int = 9, sampling_steps: int | None = None,
+          keypose: dict | None = None) -> dict:
+    """A pair of ``eval --json`` reports (``pattern`` with ``{block}``) of a ``policy`` checkpoint, evaluated
+    with these settings (checked against each report)."""
+    return {"kind": "eval", "pattern": pattern, "policy": policy, "action_smoothing": smoothing,
+            "sampling_steps": sampling_steps, "keypose_intervention": keypose}
+
+
+ROWS = [
+    {"key": "transfer_paper_loss", "condition": "Transfer, the paper's loss", "task": "transfer_cube",
+     "demos": "50 demos (45 train)", "execution": "one step, W = 9",
+     "bikc": [{"kind": "shipped", "task": "transfer_cube", "policy": "bikc"}],
+     "cp": [{"kind": "shipped", "task": "transfer_cube", "policy": "cp"}],
+     "note": "The reference recipe with the paper's loss; the shipped Transfer policies.",
+     "commands": [TRAIN.format(task="transfer_cube", policy="bikc|cp", seed=0, demos="data/demos/transfer_cube",
+                               extra=""), "pretrained add (evaluates the shipped copy on both blocks)"]},
+    {"key": "insertion_paper_loss", "condition": "Insertion, the paper's loss", "task": "insertion",
+     "demos": "50 demos (45 train)", "execution": "one step, W = 9",
+     "bikc": [{"kind": "recorded", "seed": 0, "steps": 40000, "train_seconds": 4912.3, "overrides": [], "blocks": {"1000": [22, 50], "5000": [23, 50]}},
+              {"kind": "recorded", "seed": 1, "steps": 40000, "train_seconds": None, "overrides": [], "blocks": {"1000": [22, 50], "5000": [22, 50]}}],
+     "cp": [{"kind": "recorded", "seed": 0, "steps": 40000, "train_seconds": 6041.3, "overrides": [], "blocks": {"1000": [23, 50], "5000": [21, 50]}},
+            {"kind": "recorded", "seed": 1, "steps": 40000, "train_seconds": None, "overrides": [], "blocks": {"1000": [20, 50], "5000": [18, 50]}}],
+     "recorded_in": ("docs/results.md, Table 1 at the reference recipe (float32 weights; reports not kept); the "
+                     "seed-0 train times from the manifest that shipped them (the seed-1 times were not recorded)"),
+     "note": "The reference recipe with the paper's loss.",
+     "commands": [TRAIN.format(task="insertion", policy="bikc|cp", seed="0|1", demos="data/demos/insertion", extra=""),
+                  EVAL.format(extra="")]},
+    {"key": "insertion_term", "condition": "Insertion, with the denoising term", "task": "insertion",
+     "demos": "50 demos (45 train)", "execution": "one step, W = 9",
+     "bikc": [_eval("bikc_dw1_s0_w9_{block}.json", "bikc"), _eval("bikc_dw1_s1_w9_{block}.json", "bikc")],
+     "cp": [_eval("cp_dw1_s0_w9_{block}.json", "cp"), _eval("cp_dw1_s1_w9_{block}.json", "cp")],
+     "note": "The reference recipe plus the denoising term (docs/generator.md), executed as shipped.",
+     "commands": [TRAIN.format(task="insertion", policy="bikc|cp", seed="0|1", demos="data/demos/insertion", extra=TERM),
+                  EVAL.format(extra="")]},
+    {"key": "insertion_term_w1", "condition": "Insertion, with the denoising term", "task": "insertion",
+     "demos": "50 demos (45 train)", "execution": "one step, W = 1 (the paper's execution)",
+     "bikc": [_eval("bikc_dw1_s0_w1_{block}.json", "bikc", 1), _eval("bikc_dw1_s1_w1_{block}.json", "bikc", 1)],
+     "cp": [_eval("cp_dw1_s0_w1_{block}.json", "cp", 1), _eval("cp_dw1_s1_w1_{block}.json", "cp", 1)],
+     "note": "The same checkpoints, each chunk executed as sampled.",
+     "commands": [EVAL.format(extra=" --action-smoothing 1")]},
+    {"key": "insertion_term_2s", "condition": "Insertion, with the denoising term", "task": "insertion",
+     "demos": "50 demos (45 train)", "execution": "two steps, W = 9",
+     "bikc": [_eval("bikc_dw1_s0_2s_{block}.json", "bikc", sampling_steps=2), _eval("bikc_dw1_s1_2s_{block}.json", "bikc", sampling_steps=2)],
+     "cp": [_eval("cp_dw1_s0_2s_{block}.json", "cp", sampling_steps=2), _eval("cp_dw1_s1_2s_{block}.json", "cp", sampling_steps=2)],
+     "note": "The same checkpoints sampled with two network calls per chunk.",
+     "commands": [EVAL.format(extra=" --sampling-steps 2")]},
+    {"key": "two_orders_term", "condition": "Insertion in two orders, with the denoising term", "task": "insertion",
+     "demos": "50 demos in two orders (25 + 25; 45 train)", "execution": "one step, W = 9",
+     "bikc": [_eval("bikc_dw1_both_s0_w9_{block}.json", "bikc")],
+     "cp": [],
+     "missing": "CP's reference training on these demos (stopped at step 7 000 of 40 000; it resumes from its checkpoint)",
+     "note": "Half the demos left arm first, half right arm first (demos --order both).",
+     "commands": [TRAIN.format(task="insertion", policy="bikc|cp", seed=0, demos="data/demos/insertion_order_both",
+                               extra=TERM), EVAL.format(extra="")]},
+    {"key": "few_demos", "condition": "Insertion, 10 and 25 demonstrations", "task": "insertion",
+     "missing": "two reference trainings per policy and demo count (about 100 min each at one thread)"},
+    {"key": "images", "condition": "Insertion from camera images", "task": "insertion",
+     "missing": "an image encoder that trains to a useful success in about two hours at one thread"},
+]
+"""The conditions, in the table's order."""
+
+ORACLE = {"mode": "oracle", "noise_rad": 0.0, "arrival": "target"}
+INTERVENTIONS = [
+    {"key": "orders_predicted", "targets": "its own predictor",
+     "sources": [_eval("bikc_dw1_both_s0_w9_{block}.json", "bikc")]},
+    {"key": "orders_oracle_A", "targets": "order A's demonstrated keyposes",
+     "sources": [_eval("bikc_dw1_both_s0_orA_{block}.json", "bikc", keypose={**ORACLE, "order": "A"})]},
+    {"key": "orders_oracle_B", "targets": "order B's demonstrated keyposes",
+     "sources": [_eval("bikc_dw1_both_s0_orB_{block}.json", "bikc", keypose={**ORACLE, "order": "B"})]},
+    {"key": "orders_oracle_A_2s", "targets": "order A's keyposes, two steps",
+     "sources": [_eval("bikc_dw1_both_s0_orA2s_{block}.json", "bikc", sampling_steps=2, keypose={**ORACLE, "order": "A"})]},
+    {"key": "orders_oracle_B_2s", "targets": "order B's keyposes, two steps",
+     "sources": [_eval("bikc_dw1_both_s0_orB2s_{block}.json", "bikc", sampling_steps=2, keypose={**ORACLE, "order": "B"})]},
+]
+INTERVENTION_COMMANDS = [EVAL.format(extra=" [--sampling-steps 2] [--keypose oracle --keypose-order A|B]")]
+"""The two-order BiKC of ROWS with its targets replaced (``eval --keypose oracle --keypose-order A|B``)."""
+
+
+def _train_info(checkpoint: str, report_path: Path) -> dict:
+    path = Path(checkpoint) / "train.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} (the checkpoint of {report_path}) is missing: the table needs its training "
+                                f"seed, steps, time and --set overrides")
+    rep = json.loads(path.read_text())
+    return {"seed": int(rep["seed"]), "steps": int(rep["generator"]["steps"]),
+            "train_seconds": rep.get("train_seconds", rep.get("wall_seconds")),
+            "overrides": sorted(rep.get("overrides") or []), "demos": Path(rep["demos"]).name}
+
+
+SETTINGS = ("policy", "action_smoothing", "sampling_steps", "keypose_intervention")
+"""The evaluation settings an ``eval`` source names and every one of its reports must have."""
+
+
+def read_source(src: dict, evals: Path | None) -> dict:
+    """One training run's counts: ``{"seed", "steps", "train_seconds", "overrides", "blocks": {block: [k, n]}, ...}``."""
+    if src["kind"] == "recorded":
+        return {k: src[k] for k in ("seed", "steps", "train_seconds", "overrides", "blocks")}
+    if src["kind"] == "shipped":
+        from bikc_lite.pretrained import policy_dir
+
+        e = entry(src["task"], src["policy"], order=src.get("order"))
+        res = e["results"]
+        blocks = {}
+        for r in (res, res["second_block"]):
+            n = int(res["episodes"])
+            blocks[str(r["seed"])] = [round(float(r["overall_success"]) * n), n]
+        steps = e["steps"]["generator"] if isinstance(e["steps"], dict) else e["steps"]
+        rep = json.loads((policy_dir(src["task"], src["policy"], order=src.get("order")) / "train.json").read_text())
+        return {"seed": int(e["seed"]), "steps": int(steps), "train_seconds": e["train_seconds"],
+                "overrides": sorted(rep.get("overrides") or []), "blocks": blocks}
+    if src["kind"] != "eval":
+        raise ValueError(f"unknown source kind {src['kind']!r} (expected eval, shipped or recorded)")
+    if evals is None:
+        raise ValueError("eval sources need --evals DIR (the folder of eval --json reports)")
+    out, info, first = {"blocks": {}, "reach": {}, "reports": {}}, None, None
+    for block in BLOCKS:
+        path = evals / src["pattern"].format(block=block)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path} is missing: run the row's eval command with --seed {block} --json {path}")
+        raw = path.read_bytes()
+        rep = json.loads(raw)
+        if int(rep["seed"]) != block:
+            raise ValueError(f"{path} evaluates seeds from {rep['seed']}, not {block}")
+        wrong = [f"{k} {rep.get(k)!r} (expected {src[k]!r})" for k in SETTINGS if k in src and rep.get(k) != src[k]]
+        if wrong:
+            raise ValueError(f"{path} was evaluated with other settings than its row names: {'; '.join(wrong)}")
+        out["blocks"][str(block)] = list(successes(rep))
+        out["reports"][str(block)] = {"file": path.name, "sha256": hashlib.sha256(raw).hexdigest()}
+        reach = (rep.get("modes") or {}).get("reach_histogram")
+        if reach:
+            out["reach"][str(block)] = reach
+        run = _train_info(rep["checkpoint"], path)
+        if info is not None and rep["checkpoint"] != first:
+            raise ValueError(f"{src['pattern']}: the block reports come from different checkpoints "
+                             f"({first} and {rep['checkpoint']})")
+        info, first = run, rep["checkpoint"]
+    if not out["reach"]:
+        del out["reach"]
+    return {**info, **out}
+
+
+def pool(runs: list[dict]) -> dict:
+    """Every block of every run pooled: counts, rate and its Wilson interval, the runs' seeds, steps and times,
+    and the reach-order histogram when every block recorded one."""
+    k = sum(b[0] for r in runs for b in r["blocks"].values())
+    n = sum(b[1] for r in runs for b in r["blocks"].values())
+    lo, hi = wilson_interval(k, n)
+    times = [r["train_seconds"] for r in runs]
+    out = {"successes": k, "episodes": n, "rate": k / n, "wilson95": [lo, hi],
+           "training_seeds": [r["seed"] for r in runs], "steps": sorted({r["steps"] for r in runs}),
+           "train_minutes": [None if t is None else round(t / 60) for t in times], "runs": runs}
+    if runs and all(len(r.get("reach", {})) == len(r["blocks"]) for r in runs):
+        modes = sorted({m for r in runs for h in r["reach"].values() for m in h})
+        out["reach"] = {m: sum(h.get(m, 0) for r in runs for h in r["reach"].values()) for m in modes}
+    return out
+
+
+def training_differences(b_runs: list[dict], c_runs: list[dict]) -> list[str]:
+    """What differs between how BiKC's and CP's runs of a row were trained (empty: trained the same way)."""
+    out = []
+    for what, get in (("training seeds", lambda rs: sorted(r["seed"] for r in rs)),
+                      ("steps", lambda rs: sorted({r["steps"] for r in rs})),
+                      ("--set overrides", lambda rs: sorted({tuple(r["overrides"]) for r in rs})),
+                      ("demos", lambda rs: sorted({r.get("demos") for r in rs} - {None}))):
+        if get(b_runs) != get(c_runs) and (what != "demos" or (get(b_runs) and get(c_runs))):
+            out.append(f"{what}: BiKC {get(b_runs)}, CP {get(c_runs)}")
+    return out
+
+
+def _rate(run: dict) -> float:
+    return sum(b[0] for b in run["blocks"].values()) / sum(b[1] for b in run["blocks"].values())
+
+
+def finding(b: dict, c: dict) -> str:
+    """The sentence a row's numbers say: BiKC minus CP, whether the test separates them at 5%, each
+    training seed's difference when both policies have several, and a ceiling when both are at it."""
+    d = 100 * (b["rate"] - c["rate"])
+    _, p = two_proportion_test(b["successes"], b["episodes"], c["successes"], c["episodes"])
+    if p < 0.05:
+        text = f"{'BiKC' if d > 0 else 'CP'} is ahead by {abs(d):.0f} points (p = {p:.2g})."
+    else:
+        text = f"The test does not separate BiKC and CP at 5% ({d:+.0f} points, p = {p:.2g})."
+    by_seed = {r["seed"]: r for r in c["runs"]}
+    pairs = [(r["seed"], 100 * (_rate(r) - _rate(by_seed[r["seed"]]))) for r in b["runs"] if r["seed"] in by_seed]
+    if len(pairs) > 1:
+        text += " Per training seed: " + ", ".join(f"{dd:+.0f} (seed {sd})" for sd, dd in pairs) + "."
+    if min(b["rate"], c["rate"]) >= 0.95:
+        text += " Both are at the ceiling (95% or more), where a difference cannot show."
+    return text
+
+
+def build(evals: Path | None) -> dict:
+    rows = []
+    for spec in ROWS:
+        row = {k: v for k, v in spec.items() if k not in ("bikc", "cp")}
+        if "missing" in spec:   # not measured, or measured for one policy only: that one is shown
+            row["measured"] = False
+            for kind in ("bikc", "cp"):
+                if spec.get(kind):
+                    row[kind] = pool([read_source(s, evals) for s in spec[kind]])
+            rows.append(row)
+            continue
+        b = pool([read_source(s, evals) for s in spec["bikc"]])
+        c = pool([read_source(s, evals) for s in spec["cp"]])
+        differ = training_differences(b["runs"], c["runs"])
+        if differ:
+            raise ValueError(f"row {spec['key']!r}: BiKC and CP were not trained the same way ({'; '.join(differ)})")
+        z, p = two_proportion_test(b["successes"], b["episodes"], c["successes"], c["episodes"])
+        row.update(measured=True, bikc=b, cp=c, difference_points=100 * (b["rate"] - c["rate"]), z=z, p=p,
+                   finding=finding(b, c) + " " + spec["note"])   # the numbers' sentence, then the condition
+        rows.append(row)
+    iv = []
+    for spec in INTERVENTIONS:
+        got = pool([read_source(s, evals) for s in spec["sources"]])
+        iv.append({**{k: v for k, v in spec.items() if k != "sources"}, **got})
+    return {"format": 1, "made_by": "python bench/keypose_conditions.py --evals DIR --out docs/keypose_conditions.json",
+            "blocks": list(BLOCKS), "intervention_commands": INTERVENTION_COMMANDS,
+            "p_values": ("two-proportion z-tests of the pooled episodes, which treats them as independent draws "
+                         "of these checkpoints: the spread between training seeds is not in p (the per-seed "
+                         "differences show it); one test per row, uncorrected for the number of rows"),
+            "rows": rows, "interventions": iv}
+
+
+def _cell(x: dict) -> str:
+    lo, hi = x["wilson95"]
+    seeds = ", ".join(str(s) for s in x["training_seeds"])
+    mins = ", ".join("-" if m is None else str(m) for m in x["train_minutes"])
+    return (f"{100 * x['rate']:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}] ({x['successes']}/{x['episodes']}; "
+            f"seed {seeds}; {'/'.join(str(s) for s in x['steps'])} steps; {mins} min)")
+
+
+def _reach(x: dict) -> str:
+    return " / ".join(f"{m} {x['reach'][m]}" for m in ("A", "B", "mixed") if m in x.get("reach", {})) or "-"
+
+
+def markdown(table: dict) -> str:
+    lines = ["| condition | execution | BiKC | CP | BiKC - CP, p | finding |", "|---|---|---|---|---|---|"]
+    for r in table["rows"]:
+        if not r["measured"]:
+            got = {k: _cell(r[k]) if k in r else "not measured" for k in ("bikc", "cp")}
+            lines.append(f"| {r['condition']} | {r.get('execution', '-')} | {got['bikc']} | {got['cp']} | - | "
+                         f"needs {r['missing']} |")
+            continue
+        lines.append(f"| {r['condition']} | {r['execution']} | {_cell(r['bikc'])} | {_cell(r['cp'])} | "
+                     f"{r['difference_points']:+.0f}, p = {r['p']:.2g} | {r['finding']} |")
+    lines += ["", "| two-order BiKC, targets | overall (pooled) | reach order (which gripper opened first) |",
+              "|---|---|---|"]
+    lines += [f"| {x['targets']} | {_cell(x)} | {_reach(x)} |" for x in table["interventions"]]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--evals", type=Path, default=None, help="the folder of the rows' eval --json reports")
+    ap.add_argument("--out", type=Path, default=None, help="write the table here (JSON)")
+    ap.add_argument("--markdown", action="store_true", help="print the table as markdown")
+    args = ap.parse_args(argv)
+    table = build(args.evals)
+    if args.out:
+        args.out.write_text(json.dumps(table, indent=1) + "\n")
+        print(f"wrote {args.out}")
+    print(markdown(table) if args.markdown else "\n".join(
+        f"{r['condition']} / {r.get('execution', '-')}: {r.get('finding', 'not measured')}" for r in table["rows"]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,136 @@
+"""bench/keypose_conditions.py: BiKC against CP per condition, pooled from eval reports (docs/keypose_conditions.json)."""
+
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+TABLE = ROOT / "docs" / "keypose_conditions.json"
+
+
+@pytest.fixture(scope="module")
+def kc():
+    spec = importlib.util.spec_from_file_location("keypose_conditions", ROOT / "bench" / "keypose_conditions.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _report(path: Path, checkpoint: Path, seed: int, rewards: list[int], **settings) -> None:
+    path.write_text(json.dumps({"seed": seed, "checkpoint": str(checkpoint), "stage_rewards": [2, 3, 4],
+                                "max_reward_per_episode": rewards, "policy": "cp", "action_smoothing": 9,
+                                "sampling_steps": None, "keypose_intervention": None, **settings,
+                                "modes": {"reach_histogram": {"A": 1, "B": len(rewards) - 1, "mixed": 0}}}))
+
+
+def _run(folder: Path, seed: int, steps: int = 40000) -> Path:
+    folder.mkdir(parents=True)
+    (folder / "train.json").write_text(json.dumps({"seed": seed, "generator": {"steps": steps}, "demos": "/x/insertion",
+                                                   "train_seconds": 600.0, "overrides": ["a=1"]}))
+    return folder
+
+
+def test_an_eval_source_counts_successes_per_block_with_its_training_run(kc, tmp_path):
+    ck = _run(tmp_path / "ck", seed=3)
+    _report(tmp_path / "x_1000.json", ck, 1000, [4, 4, 2, 0, 4])
+    _report(tmp_path / "x_5000.json", ck, 5000, [3, 4, 1, 0, 0])
+    got = kc.read_source(kc._eval("x_{block}.json", "cp"), tmp_path)
+    assert got["blocks"] == {"1000": [3, 5], "5000": [1, 5]}   # reward 4 (the last stage) counts, 3 does not
+    assert (got["seed"], got["steps"], got["train_seconds"], got["overrides"], got["demos"]) == (3, 40000, 600.0, ["a=1"], "insertion")
+    assert got["reach"]["5000"] == {"A": 1, "B": 4, "mixed": 0}
+    assert kc.pool([got, got])["reach"] == {"A": 4, "B": 16, "mixed": 0}   # 1 + 4 per block, 2 blocks, 2 runs
+    assert len(got["reports"]["1000"]["sha256"]) == 64
+
+
+def test_an_eval_source_refuses_a_missing_or_mislabelled_report(kc, tmp_path):
+    ck = _run(tmp_path / "ck", seed=0)
+    _report(tmp_path / "x_1000.json", ck, 1000, [4])
+    src = kc._eval("x_{block}.json", "cp")
+    with pytest.raises(FileNotFoundError, match=r"x_5000\.json is missing: run the row's eval command with --seed 5000"):
+        kc.read_source(src, tmp_path)
+    _report(tmp_path / "x_5000.json", ck, 1000, [4])
+    with pytest.raises(ValueError, match="evaluates seeds from 1000, not 5000"):
+        kc.read_source(src, tmp_path)
+    _report(tmp_path / "x_5000.json", ck, 5000, [4], action_smoothing=1, policy="bikc")
+    with pytest.raises(ValueError, match=r"other settings than its row names: policy 'bikc' \(expected 'cp'\); "
+                                         r"action_smoothing 1 \(expected 9\)"):
+        kc.read_source(src, tmp_path)
+    _report(tmp_path / "x_5000.json", _run(tmp_path / "other", seed=0), 5000, [4])
+    with pytest.raises(ValueError, match="different checkpoints"):
+        kc.read_source(src, tmp_path)
+
+
+def test_pooling_and_the_finding_against_a_hand_computation(kc):
+    runs = [{"seed": 0, "steps": 40000, "train_seconds": 6000.0, "blocks": {"1000": [30, 50], "5000": [30, 50]}}]
+    other = [{"seed": 0, "steps": 40000, "train_seconds": None, "blocks": {"1000": [20, 50]}},
+             {"seed": 1, "steps": 40000, "train_seconds": 60.0, "blocks": {"1000": [20, 50]}}]
+    b, c = kc.pool(runs), kc.pool(other)
+    assert (b["successes"], b["episodes"], c["successes"], c["episodes"]) == (60, 100, 40, 100)
+    assert c["training_seeds"] == [0, 1] and c["train_minutes"] == [None, 1]
+    # Wilson at 60/100 by its closed form
+    z, p = 1.959963984540054, 0.6
+    centre, half = (p + z * z / 200) / (1 + z * z / 100), z * math.sqrt(p * 0.4 / 100 + z * z / 40000) / (1 + z * z / 100)
+    assert b["wilson95"] == pytest.approx([centre - half, centre + half], abs=1e-9)
+    # pooled z = 0.2 / sqrt(0.5 * 0.5 * 0.02) = 2.828..., two-sided p = 0.00468
+    assert kc.finding(b, c) == "BiKC is ahead by 20 points (p = 0.0047)."
+    assert kc.finding(c, b) == "CP is ahead by 20 points (p = 0.0047)."
+    near = kc.pool([{"seed": 0, "steps": 1, "train_seconds": 1.0, "blocks": {"1000": [42, 100]}}])
+    assert kc.finding(near, c).startswith("The test does not separate BiKC and CP at 5% (+2 points")
+    # each training seed's own difference, when both policies have several
+    two = kc.pool([{"seed": 0, "steps": 1, "train_seconds": 1.0, "blocks": {"1000": [30, 50]}},
+                   {"seed": 1, "steps": 1, "train_seconds": 1.0, "blocks": {"1000": [20, 50]}}])
+    assert "Per training seed: +20 (seed 0), +0 (seed 1)." in kc.finding(two, c)
+    top = kc.pool([{"seed": 0, "steps": 1, "train_seconds": 1.0, "blocks": {"1000": [97, 100]}}])
+    assert "at the ceiling" in kc.finding(top, top) and "ceiling" not in kc.finding(b, c)
+
+
+def _runs(seeds, overrides=()):
+    return [{"seed": s, "steps": 40000, "train_seconds": 1.0, "overrides": list(overrides), "blocks": {"1000": [1, 2]}}
+            for s in seeds]
+
+
+def test_a_row_refuses_policies_trained_differently(kc, monkeypatch):
+    assert kc.training_differences(_runs([0, 1]), _runs([1, 0])) == []
+    assert kc.training_differences(_runs([0, 1]), _runs([0])) == ["training seeds: BiKC [0, 1], CP [0]"]
+    assert kc.training_differences(_runs([0], ["x=1"]), _runs([0])) == ["--set overrides: BiKC [('x=1',)], CP [()]"]
+    rec = lambda seeds, ov=(): [{"kind": "recorded", **r} for r in _runs(seeds, ov)]  # noqa: E731
+    monkeypatch.setattr(kc, "ROWS", [{"key": "r", "condition": "c", "note": "n", "bikc": rec([0], ["x=1"]), "cp": rec([0])}])
+    monkeypatch.setattr(kc, "INTERVENTIONS", [])
+    with pytest.raises(ValueError, match="row 'r': BiKC and CP were not trained the same way"):
+        kc.build(None)
+    monkeypatch.setattr(kc, "ROWS", [{"key": "r", "condition": "c", "note": "n", "bikc": rec([0]), "cp": rec([0])}])
+    assert kc.build(None)["rows"][0]["measured"]
+
+
+def test_the_committed_table_is_what_its_runs_give(kc):
+    """docs/keypose_conditions.json was written by the script: each row's pooled numbers, p and finding
+    follow from its runs' block counts, and docs/results.md quotes its markdown."""
+    table = json.loads(TABLE.read_text())
+    measured = [r for r in table["rows"] if r["measured"]]
+    assert [r["key"] for r in table["rows"]] == [r["key"] for r in kc.ROWS]
+    for r, spec in zip(table["rows"], kc.ROWS):   # the file follows the script's rows, source for source
+        assert r["measured"] == ("missing" not in spec), r["key"]
+        for kind in ("bikc", "cp"):
+            srcs = spec.get(kind) or []
+            assert len(r[kind]["runs"] if kind in r else []) == len(srcs), (r["key"], kind)
+            for run, src in zip(r.get(kind, {}).get("runs", []), srcs):
+                if src["kind"] != "eval":   # recorded and shipped sources need no eval files: read them again
+                    assert run == kc.read_source(src, None), (r["key"], kind)
+    assert measured
+    for r in measured:
+        b, c = kc.pool(r["bikc"]["runs"]), kc.pool(r["cp"]["runs"])
+        assert (r["bikc"]["successes"], r["cp"]["successes"]) == (b["successes"], c["successes"]), r["key"]
+        assert r["bikc"]["wilson95"] == pytest.approx(b["wilson95"]) and r["cp"]["rate"] == pytest.approx(c["rate"])
+        assert r["finding"].startswith(kc.finding(b, c)), r["key"]
+    for r in table["rows"]:
+        if not r["measured"]:
+            assert r["missing"], r["key"]
+            for kind in ("bikc", "cp"):
+                if kind in r:   # the side that was measured
+                    assert r[kind]["successes"] == kc.pool(r[kind]["runs"])["successes"], r["key"]
+    for x in table["interventions"]:
+        assert x["successes"] == kc.pool(x["runs"])["successes"]
+    assert kc.markdown(table) in (ROOT / "docs" / "results.md").read_text()
