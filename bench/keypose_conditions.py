@@ -91,7 +91,7 @@ ROWS = [
      "demos": "50 demos in two orders (25 + 25; 45 train)", "execution": "one step, W = 9",
      "bikc": [_eval("bikc_dw1_both_s0_w9_{block}.json", "bikc")],
      "cp": [],
-     "missing": "CP's reference training on these demos (stopped at step 7 000 of 40 000; it resumes from its checkpoint)",
+     "missing": "CP's reference training on these demos (stopped at step 16 000 of 40 000; it resumes from its checkpoint)",
      "note": "Half the demos left arm first, half right arm first (demos --order both).",
      "commands": [TRAIN.format(task="insertion", policy="bikc|cp", seed=0, demos="data/demos/insertion_order_both",
                                extra=TERM), EVAL.format(extra="")]},
