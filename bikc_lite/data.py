@@ -312,6 +312,38 @@ def has_extra(path, name: str) -> bool:
         return f"{_EXTRA_ROOT}/{name}" in f
 
 
+def recorded_differences(a, b) -> list[str]:
+    """How two episode files differ in what was recorded: every dataset and attribute outside
+    ``/extra`` (where later additions such as stored keyposes live), compared exactly.
+    Empty when the recordings are the same, whatever each file stores under ``/extra``."""
+    def contents(path):
+        with _open(Path(path)) as f:
+            items = {"/": {k: _decode_attr(v) for k, v in f.attrs.items()}}
+
+            def visit(name, obj):
+                if name == _EXTRA_ROOT or name.startswith(_EXTRA_ROOT + "/"):
+                    return
+                attrs = {k: _decode_attr(v) for k, v in obj.attrs.items()}
+                items[name] = (obj[()], attrs) if hasattr(obj, "shape") else attrs
+            f.visititems(visit)
+            return items
+
+    ca, cb = contents(a), contents(b)
+    out = [f"'/{k}' is only in {a if k in ca else b}" for k in sorted(set(ca) ^ set(cb))]
+    for k in sorted(set(ca) & set(cb)):
+        x, y = ca[k], cb[k]
+        if isinstance(x, tuple) != isinstance(y, tuple):
+            out.append(f"'/{k}' is a dataset in one file and a group in the other")
+        elif isinstance(x, tuple):
+            if x[0].shape != y[0].shape or x[0].dtype != y[0].dtype or not np.array_equal(x[0], y[0]):
+                out.append(f"dataset '/{k}' differs")
+            if x[1] != y[1]:
+                out.append(f"the attributes of '/{k}' differ")
+        elif x != y:
+            out.append(f"the attributes of '{k if k == '/' else '/' + k}' differ")
+    return out
+
+
 def read_attrs(path) -> dict:
     """The episode file's own attributes (seed, task, belt_speed, ...), without reading its arrays."""
     with _open(Path(path)) as f:

@@ -248,7 +248,7 @@ def _command_matches(e: dict, report: dict) -> bool:
 
 def add(run: Path, *, machine: str, commit: str | None = None, note: str | None = None, root: Path | None = None,
         episodes: int = 50, seed: int = 1000, second_seed: int | None = 5000, half: bool = False,
-        storage: str | None = None, progress: bool = False) -> dict:
+        storage: str | None = None, demos: Path | None = None, progress: bool = False) -> dict:
     """Ship the trained run in ``run`` as ``data/pretrained/<task>/<policy>`` (replacing what was there).
 
     Copies ``policy.json`` and ``train.json`` and the weights (in half precision with ``half``:
@@ -258,6 +258,9 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
     preset's evaluation settings, and writes the entry into the manifest. Returns the entry.
     ``storage`` ('float32', 'float16', 'int8'; default float16 with ``half``, else float32)
     chooses how the weights are stored (:data:`STORAGE`); the evaluation is always of the stored copy.
+    ``demos``: the folder whose files the manifest hashes as the run's demos (default: the one its
+    ``train.json`` names), for a run that trained on a copy with keyposes stored inside: it must
+    hold the same recordings without them (:func:`shipped_demos`).
     """
     from .config import get_preset, preset_from_dict
     from .evaluate import evaluate_policy, json_report, rollout_steps
@@ -276,7 +279,7 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
     stored = preset_from_dict(meta["preset"])
     base = get_preset(rep["preset"])
     steps_flag = stored.train.generator_steps != base.train.generator_steps
-    demos = Path(rep["demos"])
+    demos = shipped_demos(Path(rep["demos"]), None if demos is None else Path(demos))
     summary = json.loads((demos / "summary.json").read_text()) if (demos / "summary.json").is_file() else {}
     n_demos = int(summary.get("episodes", rep["train_episodes"] + rep["val_episodes"]))
     demo_seed = int(summary.get("seed", 0))
@@ -326,6 +329,46 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
         shutil.rmtree(folder, ignore_errors=True)  # the shipped policy and the manifest are as they were
         raise
     return e
+
+
+def shipped_demos(trained: Path, given: Path | None = None) -> Path:
+    """The demo folder whose sha256 a manifest entry records for a run trained on ``trained``.
+
+    The manifest records the files as the entry's ``demos`` command writes them, so a folder
+    whose files hold keyposes stored by ``keyposes`` (``/extra/keyposes``) is refused: its bytes
+    are not what that command regenerates. ``given``, a folder of the same episodes without
+    them, is used instead after checking that every file records the same arrays and
+    attributes as the one trained on (:func:`bikc_lite.data.recorded_differences`).
+    """
+    from .data import KEYPOSE_GROUP, has_extra, recorded_differences
+
+    use = given if given is not None else trained
+    if not use.is_dir():
+        if given is not None:
+            raise FileNotFoundError(f"--demos {given} is not a folder of episode files")
+        return use  # the run's demos are gone: the entry records no sha256 (as before)
+    files = sorted(use.glob("*.hdf5"))
+    annotated = [p.name for p in files if has_extra(p, KEYPOSE_GROUP)]
+    if annotated:
+        raise ValueError(
+            f"{use} holds keyposes stored inside {len(annotated)} of its {len(files)} episode files "
+            f"(/extra/{KEYPOSE_GROUP}, written by `keyposes`; first {annotated[0]}), so their sha256 is not what "
+            f"the demos command regenerates; regenerate the folder with the demos command (or copy it without "
+            f"the stored keyposes) and pass it as --demos")
+    if given is not None and given.resolve() != trained.resolve():
+        if not trained.is_dir():
+            raise FileNotFoundError(f"the run trained on {trained}, which is gone, so --demos {given} cannot be "
+                                    f"checked against it")
+        names = sorted(p.name for p in trained.glob("*.hdf5"))
+        if names != [p.name for p in files]:
+            raise ValueError(f"--demos {given} holds other episode files than the {trained} the run trained on "
+                             f"({len(files)} against {len(names)})")
+        for name in names:
+            diff = recorded_differences(trained / name, given / name)
+            if diff:
+                raise ValueError(f"--demos {given}: {name} is not the recording the run trained on "
+                                 f"({trained / name}): {'; '.join(diff[:3])}")
+    return use
 
 
 def _demos_entry(task: str, demos: Path, n: int, seed: int, order: str | None, belt_speed: float | None = None) -> dict:

@@ -84,6 +84,9 @@ def add_arguments(p) -> None:
                    help="how to store the weights: float32, float16 (= --half) or int8 per output channel "
                         "(a quarter of the size); the evaluation is of the stored copy")
     a.add_argument("--note", default=None, help="one line stored with the entry (e.g. why it is an interim policy)")
+    a.add_argument("--demos", default=None, type=Path,
+                   help="the demo folder to record (default: the run's); for a run trained on a copy with keyposes "
+                        "stored inside, the same episodes as the demos command writes them (checked)")
     a.add_argument("--no-progress", action="store_true")
 
 
@@ -109,7 +112,7 @@ def main(args) -> int:
         print(f"removed {P._name(P._key(e))} from the shipped policies")
         return 0
     e = P.add(Path(args.run), machine=args.machine, commit=args.commit, note=args.note, half=args.half,
-            storage=args.storage, progress=not args.no_progress)
+            storage=args.storage, demos=args.demos, progress=not args.no_progress)
     print(f"shipped {P._name(P._key(e))}: overall {100 * e['results']['overall_success']:.0f}% on seeds "
           f"{e['results']['seed']}..{e['results']['seed'] + e['results']['episodes'] - 1}")
     return 0

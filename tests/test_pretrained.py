@@ -143,6 +143,44 @@ def test_add_then_verify_and_each_kind_of_damage_is_found(smoke_run, tmp_path):
     assert any("does not list" in p for p in pretrained.verify(root))
 
 
+def test_add_records_demos_as_regenerated_never_a_copy_with_stored_keyposes(smoke_run, tmp_path):
+    import shutil
+
+    import h5py
+
+    from bikc_lite.data import read_keyposes, write_keyposes
+
+    clean = smoke_run / "demos"
+    annotated = tmp_path / "annotated"
+    shutil.copytree(clean, annotated)
+    first = sorted(annotated.glob("*.hdf5"))[0]
+    write_keyposes(first, [3], [4], [4], {"threshold": 0.1})
+    assert read_keyposes(first) is not None and file_digests([first]) != file_digests([clean / first.name])
+    # a run that trained on the annotated copy (its train.json names it)
+    run = tmp_path / "run"
+    shutil.copytree(smoke_run / "run", run)
+    rep = json.loads((run / "train.json").read_text())
+    rep["demos"] = str(annotated)
+    (run / "train.json").write_text(json.dumps(rep))
+    root = tmp_path / "pretrained"
+    with pytest.raises(ValueError, match=r"keyposes stored inside 1 of its 2 episode files.*--demos"):
+        pretrained.add(run, machine="test", root=root, episodes=1, second_seed=None)
+    assert not (root / "transfer_cube" / "cp").exists()
+    # a folder that records something else is refused, naming the dataset
+    changed = tmp_path / "changed"
+    shutil.copytree(clean, changed)
+    with h5py.File(changed / first.name, "r+") as f:
+        f["action"][0, 0] += 1e-3
+    with pytest.raises(ValueError, match=r"not the recording the run trained on.*dataset '/action' differs"):
+        pretrained.shipped_demos(annotated, changed)
+    with pytest.raises(ValueError, match="other episode files"):
+        pretrained.shipped_demos(annotated, tmp_path / "run")
+    # the same recordings without the stored keyposes: shipped, with the regenerated files' sha256
+    e = pretrained.add(run, machine="test", root=root, episodes=1, second_seed=None, demos=clean)
+    assert e["demos"]["sha256"] == file_digests(sorted(clean.glob("*.hdf5")))
+    assert pretrained.verify(root) == []
+
+
 def test_add_refuses_to_replace_a_folder_holding_other_files(smoke_run, tmp_path):
     root = tmp_path / "pretrained"
     mine = root / "transfer_cube" / "cp" / "my_notes.txt"
