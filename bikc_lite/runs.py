@@ -259,7 +259,9 @@ def get_policy(task: str, kind: str, demos, preset: Preset | None = None, *, sou
             raise FileNotFoundError(f"policy source {source!r}: neither {folder} nor {root} holds a checkpoint "
                                     f"(expected 'pretrained', 'train' or a folder with <task>/<policy>/policy.json)")
     policy = load_policy(folder, task=task, kind=kind, obs_mode=obs_mode, device=device or lesson_device())
-    return policy, _train_report(folder, policy), f"loaded {kind} ({policy.preset.name} preset) from your folder {folder}"
+    report = _train_report(folder, policy)
+    named = "".join(f" --set {o}" for o in report.get("overrides") or ())
+    return policy, report, f"loaded {kind} ({policy.preset.name} preset{named}) from your folder {folder}"
 
 
 def heldout_sets(task: str, demos, obs_keys: Sequence[str], normalizer, preset: Preset | None = None,

@@ -72,6 +72,11 @@ def test_set_changes_the_run_and_is_stored_with_it(image_demos, tmp_path, capsys
     assert pol.preset.consistency.s0 == get_preset("smoke").consistency.s0  # untouched fields stay
     rep = json.loads((out / "train.json").read_text())
     assert rep["overrides"] == ["consistency.sigma_max=7.5", "consistency.s1=20"]
+    # a lesson that loads the folder names the overrides, as it does for a shipped policy
+    from bikc_lite import runs
+
+    _, _, msg = runs.get_policy("transfer_cube", "cp", image_demos, source=str(out), obs_mode="image", device="cpu")
+    assert "smoke preset --set consistency.sigma_max=7.5 --set consistency.s1=20) from your folder" in msg
     # the manifest's train time: both training loops (summed over resumed segments), not this command's wall time
     loops = rep["generator"]["seconds"] + (rep["predictor"]["seconds"] if rep.get("predictor") else 0.0)
     assert rep["train_seconds"] == pytest.approx(loops, abs=0.11) and rep["train_seconds"] <= rep["wall_seconds"]
