@@ -312,35 +312,46 @@ def has_extra(path, name: str) -> bool:
         return f"{_EXTRA_ROOT}/{name}" in f
 
 
+def has_added(path) -> bool:
+    """Whether the episode file holds an ``/extra`` group (data added after recording, even if emptied)."""
+    with _open(Path(path)) as f:
+        return _EXTRA_ROOT in f
+
+
 def recorded_differences(a, b) -> list[str]:
     """How two episode files differ in what was recorded: every dataset and attribute outside
-    ``/extra`` (where later additions such as stored keyposes live), compared exactly.
-    Empty when the recordings are the same, whatever each file stores under ``/extra``."""
-    def contents(path):
-        with _open(Path(path)) as f:
-            items = {"/": {k: _decode_attr(v) for k, v in f.attrs.items()}}
+    ``/extra`` (where later additions such as stored keyposes live), compared exactly, one
+    dataset at a time (NaN equals NaN). Empty when the recordings are the same, whatever each
+    file stores under ``/extra``."""
+    def names(f):
+        found = {}
 
-            def visit(name, obj):
-                if name == _EXTRA_ROOT or name.startswith(_EXTRA_ROOT + "/"):
-                    return
-                attrs = {k: _decode_attr(v) for k, v in obj.attrs.items()}
-                items[name] = (obj[()], attrs) if hasattr(obj, "shape") else attrs
-            f.visititems(visit)
-            return items
+        def visit(name, obj):
+            if name != _EXTRA_ROOT and not name.startswith(_EXTRA_ROOT + "/"):
+                found[name] = hasattr(obj, "shape")
+        f.visititems(visit)
+        return found
 
-    ca, cb = contents(a), contents(b)
-    out = [f"'/{k}' is only in {a if k in ca else b}" for k in sorted(set(ca) ^ set(cb))]
-    for k in sorted(set(ca) & set(cb)):
-        x, y = ca[k], cb[k]
-        if isinstance(x, tuple) != isinstance(y, tuple):
-            out.append(f"'/{k}' is a dataset in one file and a group in the other")
-        elif isinstance(x, tuple):
-            if x[0].shape != y[0].shape or x[0].dtype != y[0].dtype or not np.array_equal(x[0], y[0]):
-                out.append(f"dataset '/{k}' differs")
-            if x[1] != y[1]:
+    def attrs(obj):
+        return {k: _decode_attr(v) for k, v in obj.attrs.items()}
+
+    out = []
+    with _open(Path(a)) as fa, _open(Path(b)) as fb:
+        na, nb = names(fa), names(fb)
+        out += [f"'/{k}' is only in {a if k in na else b}" for k in sorted(set(na) ^ set(nb))]
+        if attrs(fa) != attrs(fb):
+            out.append("the attributes of '/' differ")
+        for k in sorted(set(na) & set(nb)):
+            if na[k] != nb[k]:
+                out.append(f"'/{k}' is a dataset in one file and a group in the other")
+                continue
+            if na[k]:
+                x, y = fa[k][()], fb[k][()]
+                nan = np.issubdtype(x.dtype, np.floating) and np.issubdtype(y.dtype, np.floating)
+                if x.shape != y.shape or x.dtype != y.dtype or not np.array_equal(x, y, equal_nan=nan):
+                    out.append(f"dataset '/{k}' differs")
+            if attrs(fa[k]) != attrs(fb[k]):
                 out.append(f"the attributes of '/{k}' differ")
-        elif x != y:
-            out.append(f"the attributes of '{k if k == '/' else '/' + k}' differ")
     return out
 
 

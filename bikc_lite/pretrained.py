@@ -335,12 +335,13 @@ def shipped_demos(trained: Path, given: Path | None = None) -> Path:
     """The demo folder whose sha256 a manifest entry records for a run trained on ``trained``.
 
     The manifest records the files as the entry's ``demos`` command writes them, so a folder
-    whose files hold keyposes stored by ``keyposes`` (``/extra/keyposes``) is refused: its bytes
-    are not what that command regenerates. ``given``, a folder of the same episodes without
-    them, is used instead after checking that every file records the same arrays and
-    attributes as the one trained on (:func:`bikc_lite.data.recorded_differences`).
+    whose files hold anything added later (``/extra``, e.g. keyposes stored by ``keyposes``) is
+    refused: its bytes are not what that command regenerates. ``given``, the folder as the demos
+    command regenerates it, is used instead after checking that it holds the same episode files,
+    the same ``summary.json`` (task, order, seeds) and, file by file, the same recorded arrays
+    and attributes as the one trained on (:func:`bikc_lite.data.recorded_differences`).
     """
-    from .data import KEYPOSE_GROUP, has_extra, recorded_differences
+    from .data import _EXTRA_ROOT, has_added, recorded_differences
 
     use = given if given is not None else trained
     if not use.is_dir():
@@ -348,21 +349,30 @@ def shipped_demos(trained: Path, given: Path | None = None) -> Path:
             raise FileNotFoundError(f"--demos {given} is not a folder of episode files")
         return use  # the run's demos are gone: the entry records no sha256 (as before)
     files = sorted(use.glob("*.hdf5"))
-    annotated = [p.name for p in files if has_extra(p, KEYPOSE_GROUP)]
-    if annotated:
+    added = [p.name for p in files if has_added(p)]
+    if added:
         raise ValueError(
-            f"{use} holds keyposes stored inside {len(annotated)} of its {len(files)} episode files "
-            f"(/extra/{KEYPOSE_GROUP}, written by `keyposes`; first {annotated[0]}), so their sha256 is not what "
-            f"the demos command regenerates; regenerate the folder with the demos command (or copy it without "
-            f"the stored keyposes) and pass it as --demos")
+            f"{use} holds data added after recording in {len(added)} of its {len(files)} episode files "
+            f"(/{_EXTRA_ROOT}, e.g. keyposes stored by `keyposes`; first {added[0]}), so their sha256 is not what "
+            f"the demos command regenerates; regenerate the folder with the demos command and pass it as --demos")
     if given is not None and given.resolve() != trained.resolve():
         if not trained.is_dir():
             raise FileNotFoundError(f"the run trained on {trained}, which is gone, so --demos {given} cannot be "
                                     f"checked against it")
         names = sorted(p.name for p in trained.glob("*.hdf5"))
-        if names != [p.name for p in files]:
+        only = sorted(set(names) ^ {p.name for p in files})
+        if only:
+            where = trained if only[0] in names else given
             raise ValueError(f"--demos {given} holds other episode files than the {trained} the run trained on "
-                             f"({len(files)} against {len(names)})")
+                             f"({len(files)} against {len(names)}; {only[0]} is only in {where})")
+        summaries = [{k: v for k, v in json.loads((d / "summary.json").read_text()).items() if k != "seconds"}
+                     if (d / "summary.json").is_file() else None for d in (trained, given)]   # all but the wall time
+        if summaries[0] != summaries[1]:
+            keys = sorted(k for k in set(summaries[0] or {}) | set(summaries[1] or {})
+                          if (summaries[0] or {}).get(k) != (summaries[1] or {}).get(k))
+            raise ValueError(f"--demos {given}: its summary.json is not the one of {trained} the run trained on "
+                             f"(it names the task, order and seeds the entry records; differs in "
+                             f"{', '.join(keys) if summaries[0] and summaries[1] else 'being missing from one'})")
         for name in names:
             diff = recorded_differences(trained / name, given / name)
             if diff:

@@ -163,7 +163,7 @@ def test_add_records_demos_as_regenerated_never_a_copy_with_stored_keyposes(smok
     rep["demos"] = str(annotated)
     (run / "train.json").write_text(json.dumps(rep))
     root = tmp_path / "pretrained"
-    with pytest.raises(ValueError, match=r"keyposes stored inside 1 of its 2 episode files.*--demos"):
+    with pytest.raises(ValueError, match=r"data added after recording in 1 of its 2 episode files.*--demos"):
         pretrained.add(run, machine="test", root=root, episodes=1, second_seed=None)
     assert not (root / "transfer_cube" / "cp").exists()
     # a folder that records something else is refused, naming the dataset
@@ -175,6 +175,22 @@ def test_add_records_demos_as_regenerated_never_a_copy_with_stored_keyposes(smok
         pretrained.shipped_demos(annotated, changed)
     with pytest.raises(ValueError, match="other episode files"):
         pretrained.shipped_demos(annotated, tmp_path / "run")
+    with h5py.File(changed / first.name, "r+") as f:   # the arrays back as recorded, one root attribute changed
+        f["action"][0, 0] -= 1e-3
+        f.attrs["seed"] = 99
+    with pytest.raises(ValueError, match=r"the attributes of '/' differ"):
+        pretrained.shipped_demos(annotated, changed)
+    no_summary = tmp_path / "no_summary"
+    shutil.copytree(clean, no_summary)
+    (no_summary / "summary.json").unlink()
+    with pytest.raises(ValueError, match="summary.json is not the one of"):   # it names the order and seeds
+        pretrained.shipped_demos(annotated, no_summary)
+    emptied = tmp_path / "emptied"   # keyposes deleted again: the bytes are still not the regenerated ones
+    shutil.copytree(annotated, emptied)
+    with h5py.File(emptied / first.name, "r+") as f:
+        del f["extra/keyposes"]
+    with pytest.raises(ValueError, match="data added after recording in 1 of its 2"):
+        pretrained.shipped_demos(emptied)
     # the same recordings without the stored keyposes: shipped, with the regenerated files' sha256
     e = pretrained.add(run, machine="test", root=root, episodes=1, second_seed=None, demos=clean)
     assert e["demos"]["sha256"] == file_digests(sorted(clean.glob("*.hdf5")))
