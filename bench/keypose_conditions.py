@@ -15,6 +15,9 @@ intervals, BiKC minus CP in points with the two-proportion test's p-value and ea
 own difference, a finding sentence made from those numbers, and the row's description. Conditions
 not measured yet (for one policy or both) are listed with what they need, so the table shows its
 own gaps. INTERVENTIONS are the two-order BiKC with its targets replaced, with their reach orders.
+TWO_ORDERS are the four policies trained on the two-order demos at the reference budget (seed 0,
+executed with the preset's W = 9 smoothing): success per block, the first stage, and the grasp and
+reach orders they execute; the table refuses runs trained on other demos or for another number of steps.
 
 The commands that made the reports are in each row (``commands``); the evaluations are 50 episodes on
 seeds 1000-1049 and 5000-5049, one thread, the block in lockstep.
@@ -90,11 +93,16 @@ ROWS = [
     {"key": "two_orders_term", "condition": "Insertion in two orders, with the denoising term", "task": "insertion",
      "demos": "50 demos in two orders (25 + 25; 45 train)", "execution": "one step, W = 9",
      "bikc": [_eval("bikc_dw1_both_s0_w9_{block}.json", "bikc")],
-     "cp": [],
-     "missing": "CP's reference training on these demos (stopped at step 16 000 of 40 000; it resumes from its checkpoint)",
+     "cp": [_eval("cp_dw1_both_s0_w9_{block}.json", "cp")],
      "note": "Half the demos left arm first, half right arm first (demos --order both).",
      "commands": [TRAIN.format(task="insertion", policy="bikc|cp", seed=0, demos="data/demos/insertion_order_both",
                                extra=TERM), EVAL.format(extra="")]},
+    {"key": "two_orders_term_2s", "condition": "Insertion in two orders, with the denoising term", "task": "insertion",
+     "demos": "50 demos in two orders (25 + 25; 45 train)", "execution": "two steps, W = 9",
+     "bikc": [_eval("bikc_dw1_both_s0_2s_{block}.json", "bikc", sampling_steps=2)],
+     "cp": [_eval("cp_dw1_both_s0_2s_{block}.json", "cp", sampling_steps=2)],
+     "note": "The same checkpoints sampled with two network calls per chunk.",
+     "commands": [EVAL.format(extra=" --sampling-steps 2")]},
     {"key": "few_demos", "condition": "Insertion, 10 and 25 demonstrations", "task": "insertion",
      "missing": "two reference trainings per policy and demo count (about 100 min each at one thread)"},
     {"key": "images", "condition": "Insertion from camera images", "task": "insertion",
@@ -115,6 +123,18 @@ INTERVENTIONS = [
     {"key": "orders_oracle_B_2s", "targets": "order B's keyposes, two steps",
      "sources": [_eval("bikc_dw1_both_s0_orB2s_{block}.json", "bikc", sampling_steps=2, keypose={**ORACLE, "order": "B"})]},
 ]
+TWO_ORDERS = [
+    {"policy": "bikc", "sources": [_eval("bikc_dw1_both_s0_w9_{block}.json", "bikc")]},
+    {"policy": "cp", "sources": [_eval("cp_dw1_both_s0_w9_{block}.json", "cp")]},
+    {"policy": "dp", "sources": [_eval("dp_both_s0_w9_{block}.json", "dp")]},
+    {"policy": "act", "sources": [_eval("act_both_s0_w9_{block}.json", "act")]},
+]
+"""The four policies on the two-order demos (``demos --order both``), reference budget (40 000 steps), seed 0."""
+TWO_ORDERS_COMMANDS = [TRAIN.format(task="insertion", policy="bikc|cp", seed=0, demos="data/demos/insertion_order_both",
+                                    extra=TERM),
+                       TRAIN.format(task="insertion", policy="dp|act", seed=0, demos="data/demos/insertion_order_both",
+                                    extra=""), EVAL.format(extra="")]
+
 INTERVENTION_COMMANDS = [EVAL.format(extra=" [--sampling-steps 2] [--keypose oracle --keypose-order A|B]")]
 """The two-order BiKC of ROWS with its targets replaced (``eval --keypose oracle --keypose-order A|B``)."""
 
@@ -155,7 +175,7 @@ def read_source(src: dict, evals: Path | None) -> dict:
         raise ValueError(f"unknown source kind {src['kind']!r} (expected eval, shipped or recorded)")
     if evals is None:
         raise ValueError("eval sources need --evals DIR (the folder of eval --json reports)")
-    out, info, first = {"blocks": {}, "reach": {}, "reports": {}}, None, None
+    out, info, first = {"blocks": {}, "reach": {}, "grasp": {}, "first_stage": {}, "reports": {}}, None, None
     for block in BLOCKS:
         path = evals / src["pattern"].format(block=block)
         if not path.is_file():
@@ -169,16 +189,21 @@ def read_source(src: dict, evals: Path | None) -> dict:
             raise ValueError(f"{path} was evaluated with other settings than its row names: {'; '.join(wrong)}")
         out["blocks"][str(block)] = list(successes(rep))
         out["reports"][str(block)] = {"file": path.name, "sha256": hashlib.sha256(raw).hexdigest()}
-        reach = (rep.get("modes") or {}).get("reach_histogram")
-        if reach:
-            out["reach"][str(block)] = reach
+        for key, field in (("reach", "reach_histogram"), ("grasp", "histogram")):
+            hist = (rep.get("modes") or {}).get(field)
+            if hist:
+                out[key][str(block)] = hist
+        first_reward = rep["stage_rewards"][0]   # episodes that reached the first stage (to grasp: both held)
+        out["first_stage"][str(block)] = [sum(m >= first_reward for m in rep["max_reward_per_episode"]),
+                                          len(rep["max_reward_per_episode"])]
         run = _train_info(rep["checkpoint"], path)
         if info is not None and rep["checkpoint"] != first:
             raise ValueError(f"{src['pattern']}: the block reports come from different checkpoints "
                              f"({first} and {rep['checkpoint']})")
         info, first = run, rep["checkpoint"]
-    if not out["reach"]:
-        del out["reach"]
+    for key in ("reach", "grasp"):
+        if not out[key]:
+            del out[key]
     return {**info, **out}
 
 
@@ -192,9 +217,12 @@ def pool(runs: list[dict]) -> dict:
     out = {"successes": k, "episodes": n, "rate": k / n, "wilson95": [lo, hi],
            "training_seeds": [r["seed"] for r in runs], "steps": sorted({r["steps"] for r in runs}),
            "train_minutes": [None if t is None else round(t / 60) for t in times], "runs": runs}
-    if runs and all(len(r.get("reach", {})) == len(r["blocks"]) for r in runs):
-        modes = sorted({m for r in runs for h in r["reach"].values() for m in h})
-        out["reach"] = {m: sum(h.get(m, 0) for r in runs for h in r["reach"].values()) for m in modes}
+    for key in ("reach", "grasp"):
+        if runs and all(len(r.get(key, {})) == len(r["blocks"]) for r in runs):
+            modes = sorted({m for r in runs for h in r[key].values() for m in h})
+            out[key] = {m: sum(h.get(m, 0) for r in runs for h in r[key].values()) for m in modes}
+    if runs and all("first_stage" in r for r in runs):
+        out["first_stage"] = [sum(b[i] for r in runs for b in r["first_stage"].values()) for i in (0, 1)]
     return out
 
 
@@ -256,12 +284,22 @@ def build(evals: Path | None) -> dict:
     for spec in INTERVENTIONS:
         got = pool([read_source(s, evals) for s in spec["sources"]])
         iv.append({**{k: v for k, v in spec.items() if k != "sources"}, **got})
+    two = []
+    for spec in TWO_ORDERS:
+        runs = [read_source(s, evals) for s in spec["sources"]]
+        if any(r.get("demos") not in (None, "insertion_order_both") for r in runs):
+            raise ValueError(f"two orders, {spec['policy']}: trained on {[r.get('demos') for r in runs]}, "
+                             f"not the two-order demos")
+        if any(r["steps"] != 40000 for r in runs):
+            raise ValueError(f"two orders, {spec['policy']}: {[r['steps'] for r in runs]} generator steps, not the "
+                             f"reference budget's 40000")
+        two.append({"policy": spec["policy"], **pool(runs)})
     return {"format": 1, "made_by": "python bench/keypose_conditions.py --evals DIR --out docs/keypose_conditions.json",
             "blocks": list(BLOCKS), "intervention_commands": INTERVENTION_COMMANDS,
             "p_values": ("two-proportion z-tests of the pooled episodes, which treats them as independent draws "
                          "of these checkpoints: the spread between training seeds is not in p (the per-seed "
                          "differences show it); one test per row, uncorrected for the number of rows"),
-            "rows": rows, "interventions": iv}
+            "rows": rows, "interventions": iv, "two_orders": two, "two_orders_commands": TWO_ORDERS_COMMANDS}
 
 
 def _cell(x: dict) -> str:
@@ -272,8 +310,16 @@ def _cell(x: dict) -> str:
             f"seed {seeds}; {'/'.join(str(s) for s in x['steps'])} steps; {mins} min)")
 
 
-def _reach(x: dict) -> str:
-    return " / ".join(f"{m} {x['reach'][m]}" for m in ("A", "B", "mixed") if m in x.get("reach", {})) or "-"
+def _reach(x: dict, key: str = "reach", modes=("A", "B", "mixed")) -> str:
+    return " / ".join(f"{m} {x[key][m]}" for m in modes if m in x.get(key, {})) or "-"
+
+
+NAMES = {"bikc": "BiKC", "cp": "CP", "dp": "DP-10", "act": "ACT"}
+
+
+def _recipe(x: dict) -> str:
+    sets = sorted({o for r in x["runs"] for o in r["overrides"]})
+    return "/".join(str(s) for s in x["steps"]) + " steps" + "".join(f", `{o}`" for o in sets)
 
 
 def markdown(table: dict) -> str:
@@ -289,6 +335,18 @@ def markdown(table: dict) -> str:
     lines += ["", "| two-order BiKC, targets | overall (pooled) | reach order (which gripper opened first) |",
               "|---|---|---|"]
     lines += [f"| {x['targets']} | {_cell(x)} | {_reach(x)} |" for x in table["interventions"]]
+    if table.get("two_orders"):
+        lines += ["", "| policy on two orders | recipe | overall, 1000 / 5000 -> pooled | to grasp (both held) | "
+                      "grasp order A / B / mixed / neither | reach order A / B / mixed / neither |", "|---|---|---|---|---|---|"]
+        for x in table["two_orders"]:
+            per_block = " / ".join(f"{100 * k / n:.0f}" for r in x["runs"] for k, n in r["blocks"].values())
+            lo, hi = x["wilson95"]
+            k1, n1 = x.get("first_stage") or (None, None)
+            lines.append(f"| {NAMES.get(x['policy'], x['policy'])} | {_recipe(x)} | {per_block}% -> "
+                         f"{100 * x['rate']:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}] | "
+                         f"{'-' if k1 is None else f'{100 * k1 / n1:.0f}%'} | "
+                         f"{_reach(x, 'grasp', ('A', 'B', 'mixed', 'neither'))} | "
+                         f"{_reach(x, 'reach', ('A', 'B', 'mixed', 'neither'))} |")
     return "\n".join(lines)
 
 

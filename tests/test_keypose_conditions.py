@@ -23,7 +23,8 @@ def _report(path: Path, checkpoint: Path, seed: int, rewards: list[int], **setti
     path.write_text(json.dumps({"seed": seed, "checkpoint": str(checkpoint), "stage_rewards": [2, 3, 4],
                                 "max_reward_per_episode": rewards, "policy": "cp", "action_smoothing": 9,
                                 "sampling_steps": None, "keypose_intervention": None, **settings,
-                                "modes": {"reach_histogram": {"A": 1, "B": len(rewards) - 1, "mixed": 0}}}))
+                                "modes": {"reach_histogram": {"A": 1, "B": len(rewards) - 1, "mixed": 0},
+                                          "histogram": {"A": 0, "B": 1, "mixed": 0, "neither": len(rewards) - 1}}}))
 
 
 def _run(folder: Path, seed: int, steps: int = 40000) -> Path:
@@ -42,6 +43,9 @@ def test_an_eval_source_counts_successes_per_block_with_its_training_run(kc, tmp
     assert (got["seed"], got["steps"], got["train_seconds"], got["overrides"], got["demos"]) == (3, 40000, 600.0, ["a=1"], "insertion")
     assert got["reach"]["5000"] == {"A": 1, "B": 4, "mixed": 0}
     assert kc.pool([got, got])["reach"] == {"A": 4, "B": 16, "mixed": 0}   # 1 + 4 per block, 2 blocks, 2 runs
+    assert kc.pool([got])["grasp"] == {"A": 0, "B": 2, "mixed": 0, "neither": 8}
+    # the first stage (reward 2 here): 4 of 5 reach it on seeds 1000, 2 of 5 on 5000 (rewards 1 and 0 do not)
+    assert got["first_stage"] == {"1000": [4, 5], "5000": [2, 5]} and kc.pool([got])["first_stage"] == [6, 10]
     assert len(got["reports"]["1000"]["sha256"]) == 64
 
 
@@ -99,10 +103,37 @@ def test_a_row_refuses_policies_trained_differently(kc, monkeypatch):
     rec = lambda seeds, ov=(): [{"kind": "recorded", **r} for r in _runs(seeds, ov)]  # noqa: E731
     monkeypatch.setattr(kc, "ROWS", [{"key": "r", "condition": "c", "note": "n", "bikc": rec([0], ["x=1"]), "cp": rec([0])}])
     monkeypatch.setattr(kc, "INTERVENTIONS", [])
+    monkeypatch.setattr(kc, "TWO_ORDERS", [])
     with pytest.raises(ValueError, match="row 'r': BiKC and CP were not trained the same way"):
         kc.build(None)
     monkeypatch.setattr(kc, "ROWS", [{"key": "r", "condition": "c", "note": "n", "bikc": rec([0]), "cp": rec([0])}])
     assert kc.build(None)["rows"][0]["measured"]
+
+
+def test_the_two_order_table_from_reports_and_its_refusals(kc, tmp_path, monkeypatch):
+    both = tmp_path / "both"
+    both.mkdir()
+    ck = _run(both / "ck", seed=0)
+    rep = json.loads((ck / "train.json").read_text())
+    (ck / "train.json").write_text(json.dumps({**rep, "demos": "/x/insertion_order_both", "overrides": []}))
+    _report(both / "dp_1000.json", ck, 1000, [4, 2, 0, 0], policy="dp")
+    _report(both / "dp_5000.json", ck, 5000, [4, 4, 3, 0], policy="dp")
+    monkeypatch.setattr(kc, "ROWS", [])
+    monkeypatch.setattr(kc, "INTERVENTIONS", [])
+    monkeypatch.setattr(kc, "TWO_ORDERS", [{"policy": "dp", "sources": [kc._eval("dp_{block}.json", "dp")]}])
+    table = kc.build(both)
+    (x,) = table["two_orders"]
+    assert (x["successes"], x["episodes"], x["first_stage"]) == (3, 8, [5, 8])
+    assert x["grasp"] == {"A": 0, "B": 2, "mixed": 0, "neither": 6} and x["reach"] == {"A": 2, "B": 6, "mixed": 0}
+    lo, hi = kc.wilson_interval(3, 8)
+    assert (f"| DP-10 | 40000 steps | 25 / 50% -> 38% [{100 * lo:.0f}, {100 * hi:.0f}] | 62% | "
+            "A 0 / B 2 / mixed 0 / neither 6 | A 2 / B 6 / mixed 0 |") in kc.markdown(table)
+    (ck / "train.json").write_text(json.dumps({**rep, "demos": "/x/insertion"}))   # one order's demos: refused
+    with pytest.raises(ValueError, match="not the two-order demos"):
+        kc.build(both)
+    (ck / "train.json").write_text(json.dumps({**rep, "demos": "/x/insertion_order_both", "generator": {"steps": 5000}}))
+    with pytest.raises(ValueError, match="5000] generator steps, not the reference budget's 40000"):
+        kc.build(both)
 
 
 def test_the_committed_table_is_what_its_runs_give(kc):
@@ -133,4 +164,12 @@ def test_the_committed_table_is_what_its_runs_give(kc):
                     assert r[kind]["successes"] == kc.pool(r[kind]["runs"])["successes"], r["key"]
     for x in table["interventions"]:
         assert x["successes"] == kc.pool(x["runs"])["successes"]
-    assert kc.markdown(table) in (ROOT / "docs" / "results.md").read_text()
+    assert [x["policy"] for x in table["two_orders"]] == [t["policy"] for t in kc.TWO_ORDERS]
+    for x in table["two_orders"]:   # each policy of the two-order table: its counts are its runs' counts
+        again = kc.pool(x["runs"])
+        assert (x["successes"], x["first_stage"], x["grasp"], x["reach"]) == \
+            (again["successes"], again["first_stage"], again["grasp"], again["reach"]), x["policy"]
+        assert sum(x["grasp"].values()) == sum(x["reach"].values()) == x["episodes"], x["policy"]
+    results = (ROOT / "docs" / "results.md").read_text()
+    for part in kc.markdown(table).split("\n\n"):   # each table quoted verbatim (they may sit in different sections)
+        assert part in results, part[:80]
