@@ -312,49 +312,6 @@ def has_extra(path, name: str) -> bool:
         return f"{_EXTRA_ROOT}/{name}" in f
 
 
-def has_added(path) -> bool:
-    """Whether the episode file holds an ``/extra`` group (data added after recording, even if emptied)."""
-    with _open(Path(path)) as f:
-        return _EXTRA_ROOT in f
-
-
-def recorded_differences(a, b) -> list[str]:
-    """How two episode files differ in what was recorded: every dataset and attribute outside
-    ``/extra`` (where later additions such as stored keyposes live), compared exactly, one
-    dataset at a time (NaN equals NaN). Empty when the recordings are the same, whatever each
-    file stores under ``/extra``."""
-    def names(f):
-        found = {}
-
-        def visit(name, obj):
-            if name != _EXTRA_ROOT and not name.startswith(_EXTRA_ROOT + "/"):
-                found[name] = hasattr(obj, "shape")
-        f.visititems(visit)
-        return found
-
-    def attrs(obj):
-        return {k: _decode_attr(v) for k, v in obj.attrs.items()}
-
-    out = []
-    with _open(Path(a)) as fa, _open(Path(b)) as fb:
-        na, nb = names(fa), names(fb)
-        out += [f"'/{k}' is only in {a if k in na else b}" for k in sorted(set(na) ^ set(nb))]
-        if attrs(fa) != attrs(fb):
-            out.append("the attributes of '/' differ")
-        for k in sorted(set(na) & set(nb)):
-            if na[k] != nb[k]:
-                out.append(f"'/{k}' is a dataset in one file and a group in the other")
-                continue
-            if na[k]:
-                x, y = fa[k][()], fb[k][()]
-                nan = np.issubdtype(x.dtype, np.floating) and np.issubdtype(y.dtype, np.floating)
-                if x.shape != y.shape or x.dtype != y.dtype or not np.array_equal(x, y, equal_nan=nan):
-                    out.append(f"dataset '/{k}' differs")
-            if attrs(fa[k]) != attrs(fb[k]):
-                out.append(f"the attributes of '/{k}' differ")
-    return out
-
-
 def read_attrs(path) -> dict:
     """The episode file's own attributes (seed, task, belt_speed, ...), without reading its arrays."""
     with _open(Path(path)) as f:

@@ -23,6 +23,7 @@ import shutil
 from pathlib import Path
 
 from .aloha import check_choice, task_spec
+from .demo_identity import shipped_demos
 from .utils import file_digests, write_json
 from .weights import STORAGE, half_precision_copy, int8_copy  # noqa: F401  (re-exported)
 
@@ -258,17 +259,14 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
     preset's evaluation settings, and writes the entry into the manifest. Returns the entry.
     ``storage`` ('float32', 'float16', 'int8'; default float16 with ``half``, else float32)
     chooses how the weights are stored (:data:`STORAGE`); the evaluation is always of the stored copy.
-    ``demos``: the folder whose files the manifest hashes as the run's demos (default: the one its
-    ``train.json`` names), for a run that trained on a copy with keyposes stored inside: it must
-    hold the same recordings without them (:func:`shipped_demos`).
+    ``demos``: the demo folder to record instead of the run's (:func:`bikc_lite.demo_identity.shipped_demos`).
     """
     from .config import get_preset, preset_from_dict
     from .evaluate import evaluate_policy, json_report, rollout_steps
     from .policies import load_policy, read_checkpoint_meta
 
     run, root = Path(run), Path(root or ROOT)
-    storage = storage or ("float16" if half else "float32")
-    check_choice("storage", storage, tuple(STORAGE))
+    check_choice("storage", storage := storage or ("float16" if half else "float32"), tuple(STORAGE))
     meta = read_checkpoint_meta(run)
     report_path = run / "train.json"
     if not report_path.is_file():
@@ -329,56 +327,6 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
         shutil.rmtree(folder, ignore_errors=True)  # the shipped policy and the manifest are as they were
         raise
     return e
-
-
-def shipped_demos(trained: Path, given: Path | None = None) -> Path:
-    """The demo folder whose sha256 a manifest entry records for a run trained on ``trained``.
-
-    The manifest records the files as the entry's ``demos`` command writes them, so a folder
-    whose files hold anything added later (``/extra``, e.g. keyposes stored by ``keyposes``) is
-    refused: its bytes are not what that command regenerates. ``given``, the folder as the demos
-    command regenerates it, is used instead after checking that it holds the same episode files,
-    the same ``summary.json`` (task, order, seeds) and, file by file, the same recorded arrays
-    and attributes as the one trained on (:func:`bikc_lite.data.recorded_differences`).
-    """
-    from .data import _EXTRA_ROOT, has_added, recorded_differences
-
-    use = given if given is not None else trained
-    if not use.is_dir():
-        if given is not None:
-            raise FileNotFoundError(f"--demos {given} is not a folder of episode files")
-        return use  # the run's demos are gone: the entry records no sha256 (as before)
-    files = sorted(use.glob("*.hdf5"))
-    added = [p.name for p in files if has_added(p)]
-    if added:
-        raise ValueError(
-            f"{use} holds data added after recording in {len(added)} of its {len(files)} episode files "
-            f"(/{_EXTRA_ROOT}, e.g. keyposes stored by `keyposes`; first {added[0]}), so their sha256 is not what "
-            f"the demos command regenerates; regenerate the folder with the demos command and pass it as --demos")
-    if given is not None and given.resolve() != trained.resolve():
-        if not trained.is_dir():
-            raise FileNotFoundError(f"the run trained on {trained}, which is gone, so --demos {given} cannot be "
-                                    f"checked against it")
-        names = sorted(p.name for p in trained.glob("*.hdf5"))
-        only = sorted(set(names) ^ {p.name for p in files})
-        if only:
-            where = trained if only[0] in names else given
-            raise ValueError(f"--demos {given} holds other episode files than the {trained} the run trained on "
-                             f"({len(files)} against {len(names)}; {only[0]} is only in {where})")
-        summaries = [{k: v for k, v in json.loads((d / "summary.json").read_text()).items() if k != "seconds"}
-                     if (d / "summary.json").is_file() else None for d in (trained, given)]   # all but the wall time
-        if summaries[0] != summaries[1]:
-            keys = sorted(k for k in set(summaries[0] or {}) | set(summaries[1] or {})
-                          if (summaries[0] or {}).get(k) != (summaries[1] or {}).get(k))
-            raise ValueError(f"--demos {given}: its summary.json is not the one of {trained} the run trained on "
-                             f"(it names the task, order and seeds the entry records; differs in "
-                             f"{', '.join(keys) if summaries[0] and summaries[1] else 'being missing from one'})")
-        for name in names:
-            diff = recorded_differences(trained / name, given / name)
-            if diff:
-                raise ValueError(f"--demos {given}: {name} is not the recording the run trained on "
-                                 f"({trained / name}): {'; '.join(diff[:3])}")
-    return use
 
 
 def _demos_entry(task: str, demos: Path, n: int, seed: int, order: str | None, belt_speed: float | None = None) -> dict:
