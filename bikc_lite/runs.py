@@ -139,6 +139,11 @@ def _train_report(folder: Path, policy) -> dict:
     return json.loads(path.read_text()) if path.is_file() else dict(policy.train_info)
 
 
+def _set_flags(report: dict) -> str:
+    """The run's ``--set`` overrides as they appear on its command line (' --set a=1 --set b=2'), or ''."""
+    return "".join(f" --set {o}" for o in report.get("overrides") or ())
+
+
 def load_or_train(task: str, kind: str, demos, preset: Preset | None = None, *, obs_mode: str = "state",
                   seed: int = 0, progress: bool = False, order: str | None = None, device: str | None = None):
     """A trained policy of ``kind`` for ``task``: loaded when a matching checkpoint exists, else trained.
@@ -246,7 +251,7 @@ def get_policy(task: str, kind: str, demos, preset: Preset | None = None, *, sou
         r = e["results"]
         recipe = same_recipe(policy.preset)
         named = f"{e['preset']} preset" + (f" = the {recipe} recipe" if recipe and recipe != e["preset"] else "")
-        named += "".join(f" --set {o}" for o in report.get("overrides") or ())   # e.g. the denoising term
+        named += _set_flags(report)   # e.g. the denoising term
         return policy, report, (f"loaded the shipped {kind} ({named}, {e['steps']['generator']} generator "
                                 f"steps, {100 * r['overall_success']:.0f}% on seeds {r['seed']}.."
                                 f"{r['seed'] + r['episodes'] - 1}) from {folder}")
@@ -260,8 +265,7 @@ def get_policy(task: str, kind: str, demos, preset: Preset | None = None, *, sou
                                     f"(expected 'pretrained', 'train' or a folder with <task>/<policy>/policy.json)")
     policy = load_policy(folder, task=task, kind=kind, obs_mode=obs_mode, device=device or lesson_device())
     report = _train_report(folder, policy)
-    named = "".join(f" --set {o}" for o in report.get("overrides") or ())
-    return policy, report, f"loaded {kind} ({policy.preset.name} preset{named}) from your folder {folder}"
+    return policy, report, f"loaded {kind} ({policy.preset.name} preset{_set_flags(report)}) from your folder {folder}"
 
 
 def heldout_sets(task: str, demos, obs_keys: Sequence[str], normalizer, preset: Preset | None = None,
