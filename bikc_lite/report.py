@@ -112,8 +112,9 @@ def results_record(reports: Mapping[str, Mapping[str, Mapping]], preset: str,
 
     Per task and policy: episodes, first seed, conditional and cumulative stage rates, overall
     with its Wilson interval, latency per chunk, and where the policy came from (``sources``
-    maps (task, kind) to the message of :func:`bikc_lite.runs.get_policy`), plus the
-    shipped policy's manifest entry when the source was the shipped one.
+    maps (task, kind) to the message of :func:`bikc_lite.runs.get_policy`), whether the rates are
+    the shipped policy's recorded evaluation (:func:`bikc_lite.runs.evaluate_lesson`) or this
+    run's, plus the shipped policy's manifest entry when the source was the shipped one.
     """
     from . import pretrained
 
@@ -127,6 +128,7 @@ def results_record(reports: Mapping[str, Mapping[str, Mapping]], preset: str,
                 "episodes": r["episodes"], "seed": r["seed"], "stage_success": r["stage_success"],
                 "stage_success_cumulative": r["stage_success_cumulative"], "overall_success": overall,
                 "overall_wilson95": [lo, hi], "latency_ms_per_chunk": r["latency_ms"], "source": src,
+                "rates_from": "the shipped policy's recorded evaluation" if r.get("recorded") else "this run",
                 "manifest": shipped.get((task, kind)) if src and "shipped" in src else None}
     return out
 

@@ -9,9 +9,10 @@ import the package of the checkout the runner belongs to (its root goes first on
 ``PYTHONPATH``), so a clone never runs another clone's installed code.
 
 With ``--jobs N`` (default: 2 on a machine with at least 2 cores) N notebooks run at once,
-each in its own process and kernel with ``cpu_count // N`` math threads, in lesson order:
-a worker that finishes takes the next notebook. Every notebook makes (or reuses) the demos it
-needs itself, and :func:`bikc_lite.sim.demos.ensure_demos` holds a lock on the folder while it
+each in its own process and kernel with ``cpu_count // N`` math threads, the longest first
+(each notebook's metadata records how long an earlier run of the preset took; the others
+follow in lesson order): a worker that finishes takes the next notebook. Every notebook makes
+(or reuses) the demos it needs itself, and :func:`bikc_lite.sim.demos.ensure_demos` holds a lock on the folder while it
 fills it, so two notebooks that need the same demos never write them at once (the second one
 waits, then reuses them).
 """
@@ -229,7 +230,8 @@ def run_all(preset: str, *, only: list[str] | None = None, out_dir: Path | None 
     """Execute the notebooks (those whose name starts with an entry of ``only``), ``jobs`` at a time.
 
     ``jobs`` (default :func:`default_jobs`): how many notebooks run at once, each in its own
-    process with ``cpu_count // jobs`` math threads; they start in lesson order. With one job
+    process with ``cpu_count // jobs`` math threads; they start longest first (:func:`start_order`,
+    from the times recorded in each notebook), and a worker that finishes takes the next. With one job
     (or one notebook) they run in this process, one after another. A failure stops the run:
     notebooks not yet started are skipped, those running are let finish, and the first
     failure is raised. With ``solutions``, every exercise is filled in with its solution and
@@ -252,6 +254,7 @@ def run_all(preset: str, *, only: list[str] | None = None, out_dir: Path | None 
     check_out_dir(out_dir, notebook_paths())  # every source notebook, not only the chosen ones
     workers = min(jobs, len(paths))
     n = len(paths)
+    starts = start_order(paths, preset) if workers > 1 else paths
     runs: dict[Path, NotebookRun] = {}
     total0 = time.perf_counter()
     if workers == 1:
@@ -265,7 +268,8 @@ def run_all(preset: str, *, only: list[str] | None = None, out_dir: Path | None 
 
         threads = max(1, (os.cpu_count() or 1) // workers)
         print(f"running {n} notebooks, {workers} at a time ({threads} math thread(s) each)", flush=True)
-        queue = list(enumerate(paths, 1))
+        number = {p: i for i, p in enumerate(paths, 1)}
+        queue = [(number[p], p) for p in starts]   # the longest first; [i/n] keeps the lesson number
         failure_box: list[BaseException | None] = [None]
         with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             running = {}
@@ -300,6 +304,27 @@ def run_all(preset: str, *, only: list[str] | None = None, out_dir: Path | None 
                                         "versions": versions()})
     print(f"all {n} notebooks ran in {total / 60:.1f} min ({workers} at a time); executed copies in {out_dir}")
     return ordered
+
+
+SECONDS_KEY = "bikc_lite_seconds"
+"""Notebook metadata: ``{preset: seconds}`` one run of that preset took (two at a time, one thread each)."""
+
+
+def start_order(paths: list[Path], preset: str) -> list[Path]:
+    """The order in which :func:`run_all` starts ``paths`` with several workers: longest first.
+
+    A notebook's expected time is ``metadata[SECONDS_KEY][preset]`` of its source (seconds measured
+    in an earlier run of that preset); starting the long ones first keeps a long notebook from
+    running alone at the end. Notebooks without a time for ``preset`` follow, in lesson order.
+    """
+    import nbformat
+
+    def expected(p: Path) -> float:
+        value = nbformat.read(p, as_version=4).metadata.get(SECONDS_KEY, {}).get(preset)
+        return float(value) if isinstance(value, (int, float)) and value > 0 else 0.0
+
+    costs = {p: expected(p) for p in paths}
+    return sorted(paths, key=lambda p: -costs[p])   # stable: ties and unknown times keep the lesson order
 
 
 def _drain(running, queue, workers, start_next, runs, out_dir, n, failure_box) -> None:

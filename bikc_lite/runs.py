@@ -288,3 +288,74 @@ def heldout_sets(task: str, demos, obs_keys: Sequence[str], normalizer, preset: 
     return {"files": val_files, "episodes": eps,
             "keypose": ds.KeyposeDataset(eps, obs_keys, normalizer),
             "traj": ds.TrajectoryDataset(eps, obs_keys, normalizer, pc.obs_horizon, pc.horizon)}
+
+
+EXECUTION_KEYS = ("keypose_threshold", "first_keypose_threshold", "action_smoothing", "temporal_ensemble",
+                  "keypose_joints", "sampling_steps", "keypose_intervention")
+"""The ``eval --json`` fields that say how a policy's chunks were executed (:func:`shipped_record` compares them)."""
+
+
+def shipped_record(task: str, kind: str, policy, episodes: int, seed: int, steps: int, *,
+                   order: str | None = None) -> dict | None:
+    """The shipped policy's recorded evaluation (its ``eval.json``) when it answers exactly this question, else None.
+
+    Exactly: the same first seed, number of episodes and episode length, and the execution ``policy``
+    has now (:data:`EXECUTION_KEYS`: switching thresholds, smoothing, ensembling, sampling steps, no
+    keypose intervention). A record written before a field existed counts as that field's default,
+    None. The record is of the shipped files themselves (``pretrained add`` evaluates the stored
+    copy, one episode at a time), and :func:`bikc_lite.pretrained.load` checks their hashes.
+    """
+    from . import pretrained
+    from .evaluate import json_report
+
+    path = pretrained.policy_dir(task, kind, order=order) / "eval.json"
+    if not path.is_file():
+        return None
+    record = json.loads(path.read_text())
+    now = json_report({"task": task}, policy, "")
+    if (record.get("task"), record.get("seed"), record.get("episodes"), record.get("steps")) != (task, seed, episodes, steps):
+        return None
+    if any(record.get(k) != now[k] for k in EXECUTION_KEYS):
+        return None
+    return record
+
+
+def evaluate_lesson(policy, task: str, kind: str, episodes: int, seed: int, *, steps: int, source: str,
+                    live: int = 10, order: str | None = None, timed_episodes: int = 0, **kw) -> tuple[dict, list]:
+    """The closed-loop results a lesson shows: ``(report, rollouts)``.
+
+    With ``source='pretrained'`` and a :func:`shipped_record` of exactly these ``episodes``, the rates
+    are the record's and only the first ``live`` seeds run here, in lockstep: their rollouts (for
+    videos and plots) and this machine's times (the first ``timed_episodes`` again one at a time,
+    :func:`bikc_lite.evaluate.evaluate_policy`). The report then has ``"recorded": True`` and
+    ``"live"``: the live episodes' max rewards and success, to compare with the record's first
+    seeds. Otherwise all ``episodes`` run here in lockstep (``"recorded": False``). ``kw`` goes to
+    :func:`bikc_lite.evaluate.evaluate_policy` (videos, frame_stride, belt_speed, ...).
+    """
+    from .evaluate import TIME_KEYS, evaluate_policy
+
+    if live < 1:
+        raise ValueError(f"live must be at least 1 episode, got {live}")
+    record = shipped_record(task, kind, policy, episodes, seed, steps, order=order) if source == "pretrained" else None
+    n = episodes if record is None else min(live, episodes)
+    rep, rollouts = evaluate_policy(policy, task, n, seed, steps=steps, progress=False, batch=n,
+                                    timed_episodes=min(timed_episodes, n), **kw)
+    if record is None:
+        return {**rep, "recorded": False}, rollouts
+    times = {k: rep[k] for k in TIME_KEYS + ("timed_episodes",) if k in rep}
+    live_part = {"episodes": n, "max_reward_per_episode": rep["max_reward_per_episode"],
+                 "overall_success": rep["overall_success"]}
+    return {**record, **times, "recorded": True, "live": live_part}, rollouts
+
+
+def describe_lesson_eval(report: dict) -> str:
+    """One line on where :func:`evaluate_lesson`'s rates come from, and how the live episodes compare."""
+    n = report["episodes"]
+    first = f"seeds {report['seed']}..{report['seed'] + n - 1}"
+    if not report.get("recorded"):
+        return f"{n} episodes run here ({first})"
+    live = report["live"]
+    k = live["episodes"]
+    same = sum(a == b for a, b in zip(live["max_reward_per_episode"], report["max_reward_per_episode"][:k]))
+    return (f"{n} episodes from the shipped policy's recorded evaluation ({first}); the first {k} run again here: "
+            f"{100 * live['overall_success']:.0f}% of {k}, the same max reward as the record on {same} of {k}")

@@ -155,6 +155,33 @@ def test_two_jobs_run_two_notebooks_at_once(tmp_path, monkeypatch):
     assert [(marks / f"{n}.threads").read_text() for n in ("01", "02")] == [want, want]
 
 
+def test_start_order_is_longest_first_by_recorded_time_then_lesson_order(tmp_path):
+    import nbformat
+    from nbformat.v4 import new_notebook
+
+    from bikc_lite.run_notebooks import SECONDS_KEY, start_order
+
+    times = {"01_a": {"lesson": 50}, "02_b": {}, "03_c": {"lesson": 300, "smoke": 1}, "04_d": {"lesson": 120},
+             "05_e": {"smoke": 9}, "06_f": {"lesson": "fast"}}   # a time that is not a number counts as unknown
+    for name, t in times.items():
+        nbformat.write(new_notebook(metadata={SECONDS_KEY: t}), tmp_path / f"{name}.ipynb")
+    paths = sorted(tmp_path.glob("*.ipynb"))
+    assert [p.stem for p in start_order(paths, "lesson")] == ["03_c", "04_d", "01_a", "02_b", "05_e", "06_f"]
+    assert [p.stem for p in start_order(paths, "smoke")] == ["05_e", "03_c", "01_a", "02_b", "04_d", "06_f"]
+    assert start_order(paths, "paper") == paths   # no times for a preset: lesson order
+
+
+def test_each_lesson_records_its_lesson_time():
+    # the runner starts the longest lessons first from these; a notebook without one would start last
+    import nbformat
+
+    from bikc_lite.run_notebooks import SECONDS_KEY
+
+    for p in NOTEBOOKS:
+        t = nbformat.read(p, as_version=4).metadata.get(SECONDS_KEY, {}).get("lesson")
+        assert isinstance(t, (int, float)) and t > 0, p.name
+
+
 @pytest.mark.slow
 def test_a_failure_with_two_jobs_stops_the_queue(tmp_path, monkeypatch):
     """The first notebook fails at once; the one already running finishes; the third never starts."""
@@ -272,3 +299,33 @@ def test_readme_counts_each_notebooks_exercises_and_the_load_bearing_ones():
     m = re.search(r"(\w+) of the (\d+) exercises are \*\*load-bearing\*\*", readme)
     assert m and int(m.group(2)) == total and words[m.group(1).lower()] == bearing, (m and m.group(0), bearing, total)
     assert bearing >= 10
+
+
+def test_recorded_lesson_times_go_into_the_metadata_and_nothing_else(tmp_path):
+    import importlib.util
+    import shutil
+
+    import nbformat
+
+    from bikc_lite.run_notebooks import REPO, SECONDS_KEY, start_order
+
+    spec = importlib.util.spec_from_file_location("record_lesson_times", REPO / "bench" / "record_lesson_times.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    for p in NOTEBOOKS[:3]:
+        shutil.copy(p, tmp_path / p.name)
+    names = [p.name for p in NOTEBOOKS[:3]]
+    times = tmp_path / "times.json"
+    times.write_text(json.dumps({"preset": "smoke", "jobs": 2, "notebooks": dict(zip(names, (5.4, 30.2, 12.0)))}))
+    assert tool.record(times, tmp_path) == dict(zip(names, (5, 30, 12)))
+    for p in NOTEBOOKS[:3]:
+        before, after = nbformat.read(p, as_version=4), nbformat.read(tmp_path / p.name, as_version=4)
+        assert [c.source for c in after.cells] == [c.source for c in before.cells]
+        assert after.metadata[SECONDS_KEY]["lesson"] == before.metadata[SECONDS_KEY]["lesson"]   # other presets kept
+    assert [p.name for p in start_order(sorted(tmp_path.glob("*.ipynb")), "smoke")] == [names[1], names[2], names[0]]
+    times.write_text(json.dumps({"preset": "smoke", "jobs": 1, "notebooks": dict(zip(names, (1, 2, 3)))}))
+    with pytest.raises(ValueError, match="one at a time"):
+        tool.record(times, tmp_path)
+    times.write_text(json.dumps({"preset": "smoke", "jobs": 2, "notebooks": {names[0]: 1}}))
+    with pytest.raises(ValueError, match=f"no time for {names[1]}"):
+        tool.record(times, tmp_path)
