@@ -254,7 +254,6 @@ def run_all(preset: str, *, only: list[str] | None = None, out_dir: Path | None 
     check_out_dir(out_dir, notebook_paths())  # every source notebook, not only the chosen ones
     workers = min(jobs, len(paths))
     n = len(paths)
-    starts = start_order(paths, preset) if workers > 1 else paths
     runs: dict[Path, NotebookRun] = {}
     total0 = time.perf_counter()
     if workers == 1:
@@ -264,39 +263,7 @@ def run_all(preset: str, *, only: list[str] | None = None, out_dir: Path | None 
                                      out_dir / path.name)
             print(f"[{i}/{n}] {path.name} done in {runs[path].seconds:.1f} s", flush=True)
     else:
-        import multiprocessing
-
-        threads = max(1, (os.cpu_count() or 1) // workers)
-        print(f"running {n} notebooks, {workers} at a time ({threads} math thread(s) each)", flush=True)
-        number = {p: i for i, p in enumerate(paths, 1)}
-        queue = [(number[p], p) for p in starts]   # the longest first; [i/n] keeps the lesson number
-        failure_box: list[BaseException | None] = [None]
-        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-            running = {}
-
-            def start_next():
-                i, path = queue.pop(0)
-                print(f"[{i}/{n}] {path.name} ({preset}) ...", flush=True)
-                running[pool.submit(_run_one, path, preset, out_dir, html, timeout, threads, solutions)] = (i, path)
-
-            while queue and len(running) < workers:
-                start_next()
-            try:
-                _drain(running, queue, workers, start_next, runs, out_dir, n, failure_box)
-            except KeyboardInterrupt:
-                # Ctrl-C: end the workers now (their kernels exit with them: ipykernel watches its parent)
-                # instead of waiting for the running notebooks, then report 130 like every command
-                print("interrupted: stopping the running notebooks", file=sys.stderr, flush=True)
-                for proc in list(getattr(pool, "_processes", {}).values()):
-                    proc.terminate()
-                pool.shutdown(wait=False, cancel_futures=True)
-                raise
-        failure = failure_box[0]
-        if failure is not None:
-            skipped = [p.name for _, p in queue]
-            if skipped:
-                print(f"not run after the failure: {', '.join(skipped)}", flush=True)
-            raise failure
+        _run_in_workers(paths, preset, out_dir, html, timeout, workers, solutions, runs)
     total = time.perf_counter() - total0
     ordered = [runs[p] for p in paths]
     write_json(out_dir / "times.json", {"preset": preset, "total_seconds": round(total, 1), "jobs": workers,
@@ -304,6 +271,80 @@ def run_all(preset: str, *, only: list[str] | None = None, out_dir: Path | None 
                                         "versions": versions()})
     print(f"all {n} notebooks ran in {total / 60:.1f} min ({workers} at a time); executed copies in {out_dir}")
     return ordered
+
+
+def _run_in_workers(paths: list[Path], preset: str, out_dir: Path, html: bool, timeout: int, workers: int,
+                    solutions: bool, runs: dict) -> None:
+    """:func:`run_all` with several workers: the notebooks of ``paths`` longest first (:func:`start_order`), each
+    after its prerequisites (:func:`prerequisites`), into ``runs``; the first failure is raised."""
+    import multiprocessing
+
+    n = len(paths)
+    starts = start_order(paths, preset)
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    print(f"running {n} notebooks, {workers} at a time ({threads} math thread(s) each)", flush=True)
+    number = {p: i for i, p in enumerate(paths, 1)}
+    queue = [(number[p], p) for p in starts]   # the longest first; [i/n] keeps the lesson number
+    needs = prerequisites(paths)
+    failure_box: list[BaseException | None] = [None]
+    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        running = {}
+
+        def start_next() -> bool:
+            """Start the first queued notebook whose prerequisites have finished; False when none can start."""
+            ready = [k for k, (_, path) in enumerate(queue) if needs[path] <= set(runs)]
+            if not ready:
+                return False
+            i, path = queue.pop(ready[0])
+            print(f"[{i}/{n}] {path.name} ({preset}) ...", flush=True)
+            running[pool.submit(_run_one, path, preset, out_dir, html, timeout, threads, solutions)] = (i, path)
+            return True
+
+        while queue and len(running) < workers and start_next():
+            pass
+        try:
+            _drain(running, queue, workers, start_next, runs, out_dir, n, failure_box)
+        except KeyboardInterrupt:
+            # Ctrl-C: end the workers now (their kernels exit with them: ipykernel watches its parent)
+            # instead of waiting for the running notebooks, then report 130 like every command
+            print("interrupted: stopping the running notebooks", file=sys.stderr, flush=True)
+            for proc in list(getattr(pool, "_processes", {}).values()):
+                proc.terminate()
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+    failure = failure_box[0]
+    if failure is not None:
+        skipped = [p.name for _, p in queue]
+        if skipped:
+            print(f"not run after the failure: {', '.join(skipped)}", flush=True)
+        raise failure
+
+
+AFTER_KEY = "bikc_lite_after"
+"""Notebook metadata: names of earlier notebooks whose files it reads (08 reads 01's toy_modes.json);
+with several workers it starts only after those of this run have finished."""
+
+
+def prerequisites(paths: list[Path]) -> dict[Path, set[Path]]:
+    """For each of ``paths``, the notebooks among ``paths`` it must start after (its ``AFTER_KEY``).
+
+    Raises ValueError for a name that is not an earlier lesson notebook (lesson order then always
+    satisfies them, so one job at a time needs no scheduling). A prerequisite left out of this run
+    (``--only``) is not waited for: the notebook reads whatever an earlier run left.
+    """
+    import nbformat
+
+    every = [p.name for p in notebook_paths(paths[0].parent)] if paths else []
+    by_name = {p.name: p for p in paths}
+    out = {}
+    for p in paths:
+        names = nbformat.read(p, as_version=4).metadata.get(AFTER_KEY, [])
+        bad = [x for x in names if x not in every or every.index(x) >= every.index(p.name)]
+        if bad:
+            raise ValueError(f"{p.name}: metadata {AFTER_KEY} names {bad}, which are not earlier lesson notebooks "
+                             f"(have: {', '.join(every)})")
+        out[p] = {by_name[x] for x in names if x in by_name}
+    return out
 
 
 SECONDS_KEY = "bikc_lite_seconds"
@@ -343,8 +384,8 @@ def _drain(running, queue, workers, start_next, runs, out_dir, n, failure_box) -
                 continue
             runs[path] = NotebookRun(path, sec, out_dir / path.name)
             print(f"[{i}/{n}] {path.name} done in {sec:.1f} s", flush=True)
-        while failure_box[0] is None and queue and len(running) < workers:
-            start_next()
+        while failure_box[0] is None and queue and len(running) < workers and start_next():
+            pass
 
 
 def add_arguments(p) -> None:

@@ -296,16 +296,17 @@ EXECUTION_KEYS = ("keypose_threshold", "first_keypose_threshold", "action_smooth
 
 
 def shipped_record(task: str, kind: str, policy, episodes: int, seed: int, steps: int, *,
-                   order: str | None = None) -> dict | None:
+                   order: str | None = None, belt_speed: float | None = None) -> dict | None:
     """The shipped policy's recorded evaluation (its ``eval.json``) when it answers exactly this question, else None.
 
     Exactly: the same first seed, number of episodes and episode length, and the execution ``policy``
     has now (:data:`EXECUTION_KEYS`: switching thresholds, smoothing, ensembling, sampling steps, no
-    keypose intervention). A record written before a field existed counts as that field's default,
-    None. The record is of the shipped files themselves (``pretrained add`` evaluates the stored
+    keypose intervention), and on a belt the same speed (``belt_speed``; None: the task's default).
+    A record written before a field existed counts as that field's default, None. The record is of the shipped files themselves (``pretrained add`` evaluates the stored
     copy, one episode at a time), and :func:`bikc_lite.pretrained.load` checks their hashes.
     """
     from . import pretrained
+    from .aloha import task_spec
     from .evaluate import json_report
 
     path = pretrained.policy_dir(task, kind, order=order) / "eval.json"
@@ -316,6 +317,9 @@ def shipped_record(task: str, kind: str, policy, episodes: int, seed: int, steps
     if (record.get("task"), record.get("seed"), record.get("episodes"), record.get("steps")) != (task, seed, episodes, steps):
         return None
     if any(record.get(k) != now[k] for k in EXECUTION_KEYS):
+        return None
+    speed = task_spec(task).belt_speed if belt_speed is None else belt_speed
+    if speed and (record.get("belt_speed") is None or abs(float(record["belt_speed"]) - float(speed)) > 1e-9):
         return None
     return record
 
@@ -336,7 +340,8 @@ def evaluate_lesson(policy, task: str, kind: str, episodes: int, seed: int, *, s
 
     if live < 1:
         raise ValueError(f"live must be at least 1 episode, got {live}")
-    record = shipped_record(task, kind, policy, episodes, seed, steps, order=order) if source == "pretrained" else None
+    record = (shipped_record(task, kind, policy, episodes, seed, steps, order=order, belt_speed=kw.get("belt_speed"))
+              if source == "pretrained" else None)
     n = episodes if record is None else min(live, episodes)
     rep, rollouts = evaluate_policy(policy, task, n, seed, steps=steps, progress=False, batch=n,
                                     timed_episodes=min(timed_episodes, n), **kw)

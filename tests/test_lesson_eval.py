@@ -58,5 +58,28 @@ def test_evaluate_lesson_reads_the_rates_and_runs_the_first_seeds_again(shipped)
     assert not mine["recorded"] and len(mine_rolls) == 2
     assert mine["max_reward_per_episode"] == ref["max_reward_per_episode"]
     assert runs.describe_lesson_eval(mine).startswith("2 episodes run here")
+    # shipped, but no record of these 2 episodes: every episode runs here too
+    other, other_rolls = runs.evaluate_lesson(policy, TASK, KIND, 2, seed, steps=steps, source="pretrained", live=1)
+    assert not other["recorded"] and len(other_rolls) == 2
+    assert other["max_reward_per_episode"] == ref["max_reward_per_episode"]
     with pytest.raises(ValueError, match="live must be at least 1"):
         runs.evaluate_lesson(policy, TASK, KIND, 2, seed, steps=steps, source="pretrained", live=0)
+
+
+@pytest.mark.parametrize("task", ["transfer_cube", "insertion"])
+def test_every_record_the_evaluation_lessons_read_matches_its_shipped_policy(task):
+    # notebooks 06 and 06b read these eight records; one that stopped matching would silently run 50 episodes live
+    preset = get_preset("lesson")
+    steps = evaluate.rollout_steps(task, preset.eval)
+    for kind in ("bikc", "cp", "dp", "act"):
+        policy, _, _ = runs.get_policy(task, kind, None, preset, source="pretrained", device="cpu")
+        assert runs.shipped_record(task, kind, policy, preset.eval.episodes, preset.eval.seed, steps) is not None, kind
+
+
+def test_a_belt_record_counts_only_at_its_speed():
+    preset = get_preset("lesson")
+    policy, _, _ = runs.get_policy("conveyor", "bikc", None, preset, source="pretrained", device="cpu")
+    record = json.loads((pretrained.policy_dir("conveyor", "bikc") / "eval.json").read_text())
+    args = ("conveyor", "bikc", policy, record["episodes"], record["seed"], record["steps"])
+    assert runs.shipped_record(*args, belt_speed=record["belt_speed"]) == record
+    assert runs.shipped_record(*args, belt_speed=record["belt_speed"] + 0.05) is None

@@ -183,6 +183,36 @@ def test_each_lesson_records_its_lesson_time():
 
 
 @pytest.mark.slow
+def test_a_notebook_starts_after_the_one_whose_file_it_reads(tmp_path, monkeypatch):
+    """02 is the longest and reads what 01 writes: with two workers it still starts after 01 has
+    finished (03 runs meanwhile), not first, as its time alone would have it."""
+    import nbformat
+
+    from bikc_lite import run_notebooks as R
+
+    nbs = tmp_path / "notebooks"
+    nbs.mkdir()
+    made = tmp_path / "made.txt"
+    _tiny(nbs, "01_a.ipynb", f"import time\ntime.sleep(3)\nopen({str(made)!r}, 'w').write('from 01')")
+    _tiny(nbs, "02_b.ipynb", f"assert open({str(made)!r}).read() == 'from 01', 'started before 01 finished'")
+    _tiny(nbs, "03_c.ipynb", "x = 1")
+    for name, seconds, after in (("01_a", 10, []), ("02_b", 99, ["01_a.ipynb"]), ("03_c", 5, [])):
+        nb = nbformat.read(nbs / f"{name}.ipynb", as_version=4)
+        nb.metadata.update({R.SECONDS_KEY: {"smoke": seconds}, R.AFTER_KEY: after})
+        nbformat.write(nb, nbs / f"{name}.ipynb")
+    assert [p.name for p in R.start_order(R.notebook_paths(nbs), "smoke")] == ["02_b.ipynb", "01_a.ipynb", "03_c.ipynb"]
+    monkeypatch.setattr(R, "REPO", tmp_path)
+    runs = R.run_all("smoke", out_dir=tmp_path / "out", html=False, timeout=120, jobs=2)
+    assert [r.path.name for r in runs] == ["01_a.ipynb", "02_b.ipynb", "03_c.ipynb"]
+    # a prerequisite that is not an earlier notebook is refused before anything runs
+    nb = nbformat.read(nbs / "01_a.ipynb", as_version=4)
+    nb.metadata[R.AFTER_KEY] = ["02_b.ipynb"]
+    nbformat.write(nb, nbs / "01_a.ipynb")
+    with pytest.raises(ValueError, match="01_a.ipynb: metadata bikc_lite_after names"):
+        R.run_all("smoke", out_dir=tmp_path / "out2", html=False, timeout=120, jobs=2)
+
+
+@pytest.mark.slow
 def test_a_failure_with_two_jobs_stops_the_queue(tmp_path, monkeypatch):
     """The first notebook fails at once; the one already running finishes; the third never starts."""
     from bikc_lite import run_notebooks as R
@@ -318,10 +348,10 @@ def test_recorded_lesson_times_go_into_the_metadata_and_nothing_else(tmp_path):
     times = tmp_path / "times.json"
     times.write_text(json.dumps({"preset": "smoke", "jobs": 2, "notebooks": dict(zip(names, (5.4, 30.2, 12.0)))}))
     assert tool.record(times, tmp_path) == dict(zip(names, (5, 30, 12)))
-    for p in NOTEBOOKS[:3]:
-        before, after = nbformat.read(p, as_version=4), nbformat.read(tmp_path / p.name, as_version=4)
-        assert [c.source for c in after.cells] == [c.source for c in before.cells]
-        assert after.metadata[SECONDS_KEY]["lesson"] == before.metadata[SECONDS_KEY]["lesson"]   # other presets kept
+    for p in NOTEBOOKS[:3]:   # the whole file is as it was, but for the new entry
+        before, after = json.loads(p.read_text()), json.loads((tmp_path / p.name).read_text())
+        assert after["metadata"][SECONDS_KEY].pop("smoke") in (5, 30, 12)
+        assert after == before
     assert [p.name for p in start_order(sorted(tmp_path.glob("*.ipynb")), "smoke")] == [names[1], names[2], names[0]]
     times.write_text(json.dumps({"preset": "smoke", "jobs": 1, "notebooks": dict(zip(names, (1, 2, 3)))}))
     with pytest.raises(ValueError, match="one at a time"):
