@@ -8,6 +8,8 @@
   folder of the student's own runs;
 - :func:`heldout_sets`: the validation episodes of the split training used, as datasets
   normalized with the checkpoint's own normalizer;
+- :func:`shipped_record`, :func:`evaluate_lesson`: a shipped policy's recorded evaluation where
+  it answers the lesson's question exactly, with its first seeds run again live;
 - :func:`lesson_device`, :func:`lesson_obs`, :func:`lesson_demos`: where the lessons train and
   run (a GPU when there is one), which observations they use (``$BIKC_LITE_OBS``), and the
   demos of that observation mode.
