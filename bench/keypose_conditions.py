@@ -40,15 +40,18 @@ from bikc_lite.report import successes, two_proportion_test, wilson_interval  # 
 BLOCKS = (1000, 5000)
 TRAIN = ("python -m bikc_lite train --preset reference --task {task} --policy {policy} --seed {seed} "
          "--demos {demos}{extra} --out DIR")
-EVAL = "python -m bikc_lite eval --task insertion --checkpoint DIR --episodes 50 --seed 1000|5000{extra} --json FILE"
+EVAL = "python -m bikc_lite eval --task {task} --checkpoint DIR --episodes 50 --seed 1000|5000{extra} --json FILE"
 TERM = " --set consistency.denoise_weight=1"
+IMAGE_TRAIN = ("python -m bikc_lite train --preset lesson --obs image --task transfer_cube --policy {policy} --seed 0 "
+               "--demos data/demos/transfer_cube_top_48x64 --steps 10000 --set policy.image_size=48x64 "
+               "--set policy.resnet_widths=8,16,32,64" + TERM + " --out DIR")
 
 
 def _eval(pattern: str, policy: str, smoothing: int = 9, sampling_steps: int | None = None,
-          keypose: dict | None = None) -> dict:
-    """A pair of ``eval --json`` reports (``pattern`` with ``{block}``) of a ``policy`` checkpoint, evaluated
-    with these settings (checked against each report)."""
-    return {"kind": "eval", "pattern": pattern, "policy": policy, "action_smoothing": smoothing,
+          keypose: dict | None = None, obs: str = "state") -> dict:
+    """A pair of ``eval --json`` reports (``pattern`` with ``{block}``) of a ``policy`` checkpoint that observes
+    ``obs``, evaluated with these settings (checked against each report, with the row's task)."""
+    return {"kind": "eval", "pattern": pattern, "policy": policy, "obs": obs, "action_smoothing": smoothing,
             "sampling_steps": sampling_steps, "keypose_intervention": keypose}
 
 
@@ -70,43 +73,67 @@ ROWS = [
                      "seed-0 train times from the manifest that shipped them (the seed-1 times were not recorded)"),
      "note": "The reference recipe with the paper's loss.",
      "commands": [TRAIN.format(task="insertion", policy="bikc|cp", seed="0|1", demos="data/demos/insertion", extra=""),
-                  EVAL.format(extra="")]},
+                  EVAL.format(task="insertion", extra="")]},
     {"key": "insertion_term", "condition": "Insertion, with the denoising term", "task": "insertion",
      "demos": "50 demos (45 train)", "execution": "one step, W = 9",
      "bikc": [_eval("bikc_dw1_s0_w9_{block}.json", "bikc"), _eval("bikc_dw1_s1_w9_{block}.json", "bikc")],
      "cp": [_eval("cp_dw1_s0_w9_{block}.json", "cp"), _eval("cp_dw1_s1_w9_{block}.json", "cp")],
      "note": "The reference recipe plus the denoising term (docs/generator.md), executed as shipped.",
      "commands": [TRAIN.format(task="insertion", policy="bikc|cp", seed="0|1", demos="data/demos/insertion", extra=TERM),
-                  EVAL.format(extra="")]},
+                  EVAL.format(task="insertion", extra="")]},
     {"key": "insertion_term_w1", "condition": "Insertion, with the denoising term", "task": "insertion",
      "demos": "50 demos (45 train)", "execution": "one step, W = 1 (the paper's execution)",
      "bikc": [_eval("bikc_dw1_s0_w1_{block}.json", "bikc", 1), _eval("bikc_dw1_s1_w1_{block}.json", "bikc", 1)],
      "cp": [_eval("cp_dw1_s0_w1_{block}.json", "cp", 1), _eval("cp_dw1_s1_w1_{block}.json", "cp", 1)],
      "note": "The same checkpoints, each chunk executed as sampled.",
-     "commands": [EVAL.format(extra=" --action-smoothing 1")]},
+     "commands": [EVAL.format(task="insertion", extra=" --action-smoothing 1")]},
     {"key": "insertion_term_2s", "condition": "Insertion, with the denoising term", "task": "insertion",
      "demos": "50 demos (45 train)", "execution": "two steps, W = 9",
      "bikc": [_eval("bikc_dw1_s0_2s_{block}.json", "bikc", sampling_steps=2), _eval("bikc_dw1_s1_2s_{block}.json", "bikc", sampling_steps=2)],
      "cp": [_eval("cp_dw1_s0_2s_{block}.json", "cp", sampling_steps=2), _eval("cp_dw1_s1_2s_{block}.json", "cp", sampling_steps=2)],
      "note": "The same checkpoints sampled with two network calls per chunk.",
-     "commands": [EVAL.format(extra=" --sampling-steps 2")]},
+     "commands": [EVAL.format(task="insertion", extra=" --sampling-steps 2")]},
     {"key": "two_orders_term", "condition": "Insertion in two orders, with the denoising term", "task": "insertion",
      "demos": "50 demos in two orders (25 + 25; 45 train)", "execution": "one step, W = 9",
      "bikc": [_eval("bikc_dw1_both_s0_w9_{block}.json", "bikc")],
      "cp": [_eval("cp_dw1_both_s0_w9_{block}.json", "cp")],
      "note": "Half the demos left arm first, half right arm first (demos --order both).",
      "commands": [TRAIN.format(task="insertion", policy="bikc|cp", seed=0, demos="data/demos/insertion_order_both",
-                               extra=TERM), EVAL.format(extra="")]},
+                               extra=TERM), EVAL.format(task="insertion", extra="")]},
     {"key": "two_orders_term_2s", "condition": "Insertion in two orders, with the denoising term", "task": "insertion",
      "demos": "50 demos in two orders (25 + 25; 45 train)", "execution": "two steps, W = 9",
      "bikc": [_eval("bikc_dw1_both_s0_2s_{block}.json", "bikc", sampling_steps=2)],
      "cp": [_eval("cp_dw1_both_s0_2s_{block}.json", "cp", sampling_steps=2)],
      "note": "The same checkpoints sampled with two network calls per chunk.",
-     "commands": [EVAL.format(extra=" --sampling-steps 2")]},
-    {"key": "few_demos", "condition": "Insertion, 10 and 25 demonstrations", "task": "insertion",
-     "missing": "two reference trainings per policy and demo count (about 100 min each at one thread)"},
-    {"key": "images", "condition": "Insertion from camera images", "task": "insertion",
-     "missing": "an image encoder that trains to a useful success in about two hours at one thread"},
+     "commands": [EVAL.format(task="insertion", extra=" --sampling-steps 2")]},
+    {"key": "few_demos_10", "condition": "Insertion, 10 demonstrations, with the denoising term", "task": "insertion",
+     "demos": "10 demos (9 train)", "execution": "one step, W = 9",
+     "bikc": [_eval("bikc_dw1_d10_s0_w9_{block}.json", "bikc")],
+     "cp": [_eval("cp_dw1_d10_s0_w9_{block}.json", "cp")],
+     "note": "The first 10 of the standard demos (seeds 0-9), the same recipe and 40 000 steps.",
+     "commands": ["python -m bikc_lite demos --task insertion --episodes 10 --out data/demos/insertion_10",
+                  TRAIN.format(task="insertion", policy="bikc|cp", seed=0, demos="data/demos/insertion_10", extra=TERM),
+                  EVAL.format(task="insertion", extra="")]},
+    {"key": "few_demos_10_2s", "condition": "Insertion, 10 demonstrations, with the denoising term", "task": "insertion",
+     "demos": "10 demos (9 train)", "execution": "two steps, W = 9",
+     "bikc": [_eval("bikc_dw1_d10_s0_2s_{block}.json", "bikc", sampling_steps=2)],
+     "cp": [_eval("cp_dw1_d10_s0_2s_{block}.json", "cp", sampling_steps=2)],
+     "note": "The same checkpoints sampled with two network calls per chunk.",
+     "commands": [EVAL.format(task="insertion", extra=" --sampling-steps 2")]},
+    {"key": "few_demos_25", "condition": "Insertion, 25 demonstrations", "task": "insertion",
+     "missing": "a reference training of BiKC and of CP on 25 demos (about 100 min each at one thread)"},
+    {"key": "images_transfer", "condition": "Transfer from a 48x64 top-camera image, with the denoising term",
+     "task": "transfer_cube", "demos": "50 image demos (45 train)", "execution": "one step, W = 9",
+     "bikc": [_eval("bikc_img48_s0_w9_{block}.json", "bikc", obs="image")],
+     "cp": [_eval("cp_img48_s0_w9_{block}.json", "cp", obs="image")],
+     "note": ("Joints plus one 48x64 top-camera image (no object poses): from above, a cube on the table and a "
+              "lifted cube look nearly alike. The lesson networks with a small ResNet (widths 8-16-32-64), 10 000 "
+              "steps."),
+     "commands": ["python -m bikc_lite demos --task transfer_cube --camera top --image-size 48x64",
+                  IMAGE_TRAIN.format(policy="bikc|cp"), EVAL.format(task="transfer_cube", extra="")]},
+    {"key": "images_insertion", "condition": "Insertion from camera images", "task": "insertion",
+     "missing": ("an image training that reaches a useful success on Insertion, whose peg and socket are 1-3 "
+                 "pixels wide in a 48x64 top-camera image; not tried (Transfer was tried first)")},
 ]
 """The conditions, in the table's order."""
 
@@ -133,9 +160,9 @@ TWO_ORDERS = [
 TWO_ORDERS_COMMANDS = [TRAIN.format(task="insertion", policy="bikc|cp", seed=0, demos="data/demos/insertion_order_both",
                                     extra=TERM),
                        TRAIN.format(task="insertion", policy="dp|act", seed=0, demos="data/demos/insertion_order_both",
-                                    extra=""), EVAL.format(extra="")]
+                                    extra=""), EVAL.format(task="insertion", extra="")]
 
-INTERVENTION_COMMANDS = [EVAL.format(extra=" [--sampling-steps 2] [--keypose oracle --keypose-order A|B]")]
+INTERVENTION_COMMANDS = [EVAL.format(task="insertion", extra=" [--sampling-steps 2] [--keypose oracle --keypose-order A|B]")]
 """The two-order BiKC of ROWS with its targets replaced (``eval --keypose oracle --keypose-order A|B``)."""
 
 
@@ -150,12 +177,16 @@ def _train_info(checkpoint: str, report_path: Path) -> dict:
             "overrides": sorted(rep.get("overrides") or []), "demos": Path(rep["demos"]).name}
 
 
-SETTINGS = ("policy", "action_smoothing", "sampling_steps", "keypose_intervention")
-"""The evaluation settings an ``eval`` source names and every one of its reports must have."""
+SETTINGS = ("task", "policy", "obs", "action_smoothing", "sampling_steps", "keypose_intervention")
+"""The evaluation settings an ``eval`` source names (the task is its row's) and every one of its reports must have."""
 
 
-def read_source(src: dict, evals: Path | None) -> dict:
-    """One training run's counts: ``{"seed", "steps", "train_seconds", "overrides", "blocks": {block: [k, n]}, ...}``."""
+def read_source(src: dict, evals: Path | None, task: str | None = None) -> dict:
+    """One training run's counts: ``{"seed", "steps", "train_seconds", "overrides", "blocks": {block: [k, n]}, ...}``.
+
+    ``task``: the task of the source's row, which each of its eval reports must have (None: not checked)."""
+    if task is not None and src["kind"] == "eval":
+        src = {**src, "task": task}
     if src["kind"] == "recorded":
         return {k: src[k] for k in ("seed", "steps", "train_seconds", "overrides", "blocks")}
     if src["kind"] == "shipped":
@@ -163,19 +194,20 @@ def read_source(src: dict, evals: Path | None) -> dict:
 
         e = entry(src["task"], src["policy"], order=src.get("order"))
         res = e["results"]
-        blocks = {}
+        blocks, stages, n = {}, {}, int(res["episodes"])
         for r in (res, res["second_block"]):
-            n = int(res["episodes"])
             blocks[str(r["seed"])] = [round(float(r["overall_success"]) * n), n]
+            stages[str(r["seed"])] = _cumulative_counts([r["stage_success"][k] for k in res["stage_names"]], n)
         steps = e["steps"]["generator"] if isinstance(e["steps"], dict) else e["steps"]
         rep = json.loads((policy_dir(src["task"], src["policy"], order=src.get("order")) / "train.json").read_text())
         return {"seed": int(e["seed"]), "steps": int(steps), "train_seconds": e["train_seconds"],
-                "overrides": sorted(rep.get("overrides") or []), "blocks": blocks}
+                "overrides": sorted(rep.get("overrides") or []), "blocks": blocks, "stages": stages,
+                "stage_names": list(res["stage_names"])}
     if src["kind"] != "eval":
         raise ValueError(f"unknown source kind {src['kind']!r} (expected eval, shipped or recorded)")
     if evals is None:
         raise ValueError("eval sources need --evals DIR (the folder of eval --json reports)")
-    out, info, first = {"blocks": {}, "reach": {}, "grasp": {}, "first_stage": {}, "reports": {}}, None, None
+    out, info, first = {"blocks": {}, "reach": {}, "grasp": {}, "first_stage": {}, "stages": {}, "reports": {}}, None, None
     for block in BLOCKS:
         path = evals / src["pattern"].format(block=block)
         if not path.is_file():
@@ -194,6 +226,8 @@ def read_source(src: dict, evals: Path | None) -> dict:
             if hist:
                 out[key][str(block)] = hist
         first_reward = rep["stage_rewards"][0]   # episodes that reached the first stage (to grasp: both held)
+        out["stages"][str(block)] = [sum(m >= r for m in rep["max_reward_per_episode"]) for r in rep["stage_rewards"]]
+        out["stage_names"] = list(rep["stage_names"])
         out["first_stage"][str(block)] = [sum(m >= first_reward for m in rep["max_reward_per_episode"]),
                                           len(rep["max_reward_per_episode"])]
         run = _train_info(rep["checkpoint"], path)
@@ -205,6 +239,15 @@ def read_source(src: dict, evals: Path | None) -> dict:
         if not out[key]:
             del out[key]
     return {**info, **out}
+
+
+def _cumulative_counts(conditional: list[float], n: int) -> list[int]:
+    """Episodes (of ``n``) that reached each stage, from the conditional stage rates (their running product)."""
+    out, rate = [], 1.0
+    for c in conditional:
+        rate *= float(c)
+        out.append(round(rate * n))
+    return out
 
 
 def pool(runs: list[dict]) -> dict:
@@ -221,6 +264,9 @@ def pool(runs: list[dict]) -> dict:
         if runs and all(len(r.get(key, {})) == len(r["blocks"]) for r in runs):
             modes = sorted({m for r in runs for h in r[key].values() for m in h})
             out[key] = {m: sum(h.get(m, 0) for r in runs for h in r[key].values()) for m in modes}
+    if runs and all(r.get("stages") for r in runs) and len({tuple(r["stage_names"]) for r in runs}) == 1:
+        out["stage_names"] = runs[0]["stage_names"]   # episodes that reached each stage (cumulative), pooled
+        out["stages"] = [sum(b[i] for r in runs for b in r["stages"].values()) for i in range(len(out["stage_names"]))]
     if runs and all("first_stage" in r for r in runs):
         out["first_stage"] = [sum(b[i] for r in runs for b in r["first_stage"].values()) for i in (0, 1)]
     return out
@@ -268,25 +314,28 @@ def build(evals: Path | None) -> dict:
             row["measured"] = False
             for kind in ("bikc", "cp"):
                 if spec.get(kind):
-                    row[kind] = pool([read_source(s, evals) for s in spec[kind]])
+                    row[kind] = pool([read_source(s, evals, spec.get("task")) for s in spec[kind]])
             rows.append(row)
             continue
-        b = pool([read_source(s, evals) for s in spec["bikc"]])
-        c = pool([read_source(s, evals) for s in spec["cp"]])
+        b = pool([read_source(s, evals, spec.get("task")) for s in spec["bikc"]])
+        c = pool([read_source(s, evals, spec.get("task")) for s in spec["cp"]])
         differ = training_differences(b["runs"], c["runs"])
         if differ:
             raise ValueError(f"row {spec['key']!r}: BiKC and CP were not trained the same way ({'; '.join(differ)})")
         z, p = two_proportion_test(b["successes"], b["episodes"], c["successes"], c["episodes"])
         row.update(measured=True, bikc=b, cp=c, difference_points=100 * (b["rate"] - c["rate"]), z=z, p=p,
                    finding=finding(b, c) + " " + spec["note"])   # the numbers' sentence, then the condition
+        if "stages" in b and "stages" in c:   # the same test on the episodes that reached each stage
+            row["stage_p"] = [two_proportion_test(kb, b["episodes"], kc, c["episodes"])[1]
+                              for kb, kc in zip(b["stages"], c["stages"])]
         rows.append(row)
     iv = []
     for spec in INTERVENTIONS:
-        got = pool([read_source(s, evals) for s in spec["sources"]])
+        got = pool([read_source(s, evals, "insertion") for s in spec["sources"]])
         iv.append({**{k: v for k, v in spec.items() if k != "sources"}, **got})
     two = []
     for spec in TWO_ORDERS:
-        runs = [read_source(s, evals) for s in spec["sources"]]
+        runs = [read_source(s, evals, "insertion") for s in spec["sources"]]
         if any(r.get("demos") not in (None, "insertion_order_both") for r in runs):
             raise ValueError(f"two orders, {spec['policy']}: trained on {[r.get('demos') for r in runs]}, "
                              f"not the two-order demos")
@@ -314,6 +363,14 @@ def _reach(x: dict, key: str = "reach", modes=("A", "B", "mixed")) -> str:
     return " / ".join(f"{m} {x[key][m]}" for m in modes if m in x.get(key, {})) or "-"
 
 
+def _stages(x: dict) -> str:
+    """Percent of episodes that reached each stage, and in brackets each stage's rate among those that reached
+    the one before (the paper's conditional reading)."""
+    n, got = x["episodes"], x["stages"]
+    cond = [k / prev if prev else 0.0 for k, prev in zip(got, [n, *got[:-1]])]
+    return " / ".join(f"{100 * k / n:.0f}" for k in got) + "% (" + " / ".join(f"{100 * c:.0f}" for c in cond) + "%)"
+
+
 NAMES = {"bikc": "BiKC", "cp": "CP", "dp": "DP-10", "act": "ACT"}
 
 
@@ -332,6 +389,13 @@ def markdown(table: dict) -> str:
             continue
         lines.append(f"| {r['condition']} | {r['execution']} | {_cell(r['bikc'])} | {_cell(r['cp'])} | "
                      f"{r['difference_points']:+.0f}, p = {r['p']:.2g} | {r['finding']} |")
+    staged = [r for r in table["rows"] if r["measured"] and "stage_p" in r]
+    if staged:
+        lines += ["", "| condition | execution | stages | BiKC, reached (conditional) | CP, reached (conditional) | "
+                      "p per stage |", "|---|---|---|---|---|---|"]
+        lines += [f"| {r['condition']} | {r['execution']} | {' / '.join(r['bikc']['stage_names'])} | "
+                  f"{_stages(r['bikc'])} | {_stages(r['cp'])} | {' / '.join(f'{p:.2g}' for p in r['stage_p'])} |"
+                  for r in staged]
     lines += ["", "| two-order BiKC, targets | overall (pooled) | reach order (which gripper opened first) |",
               "|---|---|---|"]
     lines += [f"| {x['targets']} | {_cell(x)} | {_reach(x)} |" for x in table["interventions"]]

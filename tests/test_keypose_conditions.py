@@ -21,7 +21,9 @@ def kc():
 
 def _report(path: Path, checkpoint: Path, seed: int, rewards: list[int], **settings) -> None:
     path.write_text(json.dumps({"seed": seed, "checkpoint": str(checkpoint), "stage_rewards": [2, 3, 4],
-                                "max_reward_per_episode": rewards, "policy": "cp", "action_smoothing": 9,
+                                "stage_names": ["a", "b", "c"],
+                                "max_reward_per_episode": rewards, "task": "insertion", "policy": "cp", "obs": "state",
+                                "action_smoothing": 9,
                                 "sampling_steps": None, "keypose_intervention": None, **settings,
                                 "modes": {"reach_histogram": {"A": 1, "B": len(rewards) - 1, "mixed": 0},
                                           "histogram": {"A": 0, "B": 1, "mixed": 0, "neither": len(rewards) - 1}}}))
@@ -47,6 +49,17 @@ def test_an_eval_source_counts_successes_per_block_with_its_training_run(kc, tmp
     # the first stage (reward 2 here): 4 of 5 reach it on seeds 1000, 2 of 5 on 5000 (rewards 1 and 0 do not)
     assert got["first_stage"] == {"1000": [4, 5], "5000": [2, 5]} and kc.pool([got])["first_stage"] == [6, 10]
     assert len(got["reports"]["1000"]["sha256"]) == 64
+    # episodes that reached each stage (reward 2, 3, 4): 4 / 3 / 3 of 5 and 2 / 2 / 1 of 5; pooled 6 / 5 / 4 of 10,
+    # 60 / 50 / 40%, and among those that reached the stage before: 60, 5 of 6 = 83, 4 of 5 = 80%
+    assert got["stages"] == {"1000": [4, 3, 3], "5000": [2, 2, 1]} and kc.pool([got])["stages"] == [6, 5, 4]
+    assert kc._stages(kc.pool([got])) == "60 / 50 / 40% (60 / 83 / 80%)"
+
+
+def test_stage_counts_of_a_shipped_record_from_its_conditional_rates(kc):
+    # a block of 50 with conditional rates 0.58 and 27/29: 29 reached the first stage, 27 the second, which
+    # is the block's recorded cumulative rate 0.54 (27 of 50)
+    assert kc._cumulative_counts([0.58, 27 / 29], 50) == [29, 27]
+    assert kc._cumulative_counts([1.0, 0.0, 1.0], 50) == [50, 0, 0]
 
 
 def test_an_eval_source_refuses_a_missing_or_mislabelled_report(kc, tmp_path):
@@ -62,6 +75,13 @@ def test_an_eval_source_refuses_a_missing_or_mislabelled_report(kc, tmp_path):
     with pytest.raises(ValueError, match=r"other settings than its row names: policy 'bikc' \(expected 'cp'\); "
                                          r"action_smoothing 1 \(expected 9\)"):
         kc.read_source(src, tmp_path)
+    _report(tmp_path / "x_5000.json", ck, 5000, [4], obs="image")   # an image policy in a state row
+    with pytest.raises(ValueError, match=r"other settings than its row names: obs 'image' \(expected 'state'\)"):
+        kc.read_source(src, tmp_path)
+    _report(tmp_path / "x_5000.json", ck, 5000, [4])
+    assert kc.read_source(src, tmp_path, "insertion")["blocks"] == {"1000": [1, 1], "5000": [1, 1]}
+    with pytest.raises(ValueError, match=r"task 'insertion' \(expected 'transfer_cube'\)"):   # the row's task
+        kc.read_source(src, tmp_path, "transfer_cube")
     _report(tmp_path / "x_5000.json", _run(tmp_path / "other", seed=0), 5000, [4])
     with pytest.raises(ValueError, match="different checkpoints"):
         kc.read_source(src, tmp_path)
@@ -156,6 +176,9 @@ def test_the_committed_table_is_what_its_runs_give(kc):
         assert (r["bikc"]["successes"], r["cp"]["successes"]) == (b["successes"], c["successes"]), r["key"]
         assert r["bikc"]["wilson95"] == pytest.approx(b["wilson95"]) and r["cp"]["rate"] == pytest.approx(c["rate"])
         assert r["finding"].startswith(kc.finding(b, c)), r["key"]
+        if "stage_p" in r:   # per stage: the same test on the episodes that reached it
+            assert r["stage_p"] == pytest.approx([kc.two_proportion_test(kb, b["episodes"], kk, c["episodes"])[1]
+                                                  for kb, kk in zip(b["stages"], c["stages"])]), r["key"]
     for r in table["rows"]:
         if not r["measured"]:
             assert r["missing"], r["key"]
