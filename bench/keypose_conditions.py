@@ -227,7 +227,8 @@ def read_source(src: dict, evals: Path | None, task: str | None = None) -> dict:
                 out[key][str(block)] = hist
         first_reward = rep["stage_rewards"][0]   # episodes that reached the first stage (to grasp: both held)
         out["stages"][str(block)] = [sum(m >= r for m in rep["max_reward_per_episode"]) for r in rep["stage_rewards"]]
-        out["stage_names"] = list(rep["stage_names"])
+        if out.setdefault("stage_names", list(rep["stage_names"])) != list(rep["stage_names"]):
+            raise ValueError(f"{path}: stages {rep['stage_names']}, not the other block's {out['stage_names']}")
         out["first_stage"][str(block)] = [sum(m >= first_reward for m in rep["max_reward_per_episode"]),
                                           len(rep["max_reward_per_episode"])]
         run = _train_info(rep["checkpoint"], path)
@@ -242,10 +243,11 @@ def read_source(src: dict, evals: Path | None, task: str | None = None) -> dict:
 
 
 def _cumulative_counts(conditional: list[float], n: int) -> list[int]:
-    """Episodes (of ``n``) that reached each stage, from the conditional stage rates (their running product)."""
+    """Episodes (of ``n``) that reached each stage, from the conditional stage rates (their running product;
+    None, a stage no episode came to, counts as 0)."""
     out, rate = [], 1.0
     for c in conditional:
-        rate *= float(c)
+        rate *= 0.0 if c is None else float(c)
         out.append(round(rate * n))
     return out
 
@@ -326,6 +328,8 @@ def build(evals: Path | None) -> dict:
         row.update(measured=True, bikc=b, cp=c, difference_points=100 * (b["rate"] - c["rate"]), z=z, p=p,
                    finding=finding(b, c) + " " + spec["note"])   # the numbers' sentence, then the condition
         if "stages" in b and "stages" in c:   # the same test on the episodes that reached each stage
+            if b["stage_names"] != c["stage_names"]:
+                raise ValueError(f"row {spec['key']!r}: BiKC's stages {b['stage_names']}, CP's {c['stage_names']}")
             row["stage_p"] = [two_proportion_test(kb, b["episodes"], kc, c["episodes"])[1]
                               for kb, kc in zip(b["stages"], c["stages"])]
         rows.append(row)
@@ -367,8 +371,8 @@ def _stages(x: dict) -> str:
     """Percent of episodes that reached each stage, and in brackets each stage's rate among those that reached
     the one before (the paper's conditional reading)."""
     n, got = x["episodes"], x["stages"]
-    cond = [k / prev if prev else 0.0 for k, prev in zip(got, [n, *got[:-1]])]
-    return " / ".join(f"{100 * k / n:.0f}" for k in got) + "% (" + " / ".join(f"{100 * c:.0f}" for c in cond) + "%)"
+    cond = ["-" if not prev else f"{100 * k / prev:.0f}" for k, prev in zip(got, [n, *got[:-1]])]   # -: none came to it
+    return " / ".join(f"{100 * k / n:.0f}" for k in got) + "% (" + " / ".join(cond) + "%)"
 
 
 NAMES = {"bikc": "BiKC", "cp": "CP", "dp": "DP-10", "act": "ACT"}

@@ -59,7 +59,9 @@ def test_stage_counts_of_a_shipped_record_from_its_conditional_rates(kc):
     # a block of 50 with conditional rates 0.58 and 27/29: 29 reached the first stage, 27 the second, which
     # is the block's recorded cumulative rate 0.54 (27 of 50)
     assert kc._cumulative_counts([0.58, 27 / 29], 50) == [29, 27]
-    assert kc._cumulative_counts([1.0, 0.0, 1.0], 50) == [50, 0, 0]
+    assert kc._cumulative_counts([1.0, 0.0, None], 50) == [50, 0, 0]   # None: no episode came to the stage
+    # a stage nobody came to has no conditional rate: shown as "-", not 0%
+    assert kc._stages({"episodes": 4, "stages": [2, 0, 0]}) == "50 / 0 / 0% (50 / 0 / -%)"
 
 
 def test_an_eval_source_refuses_a_missing_or_mislabelled_report(kc, tmp_path):
@@ -176,6 +178,9 @@ def test_the_committed_table_is_what_its_runs_give(kc):
         assert (r["bikc"]["successes"], r["cp"]["successes"]) == (b["successes"], c["successes"]), r["key"]
         assert r["bikc"]["wilson95"] == pytest.approx(b["wilson95"]) and r["cp"]["rate"] == pytest.approx(c["rate"])
         assert r["finding"].startswith(kc.finding(b, c)), r["key"]
+        for x in (r["bikc"], r["cp"]):   # the committed stage counts are the runs' and end in the successes
+            if "stages" in x:
+                assert x["stages"] == kc.pool(x["runs"])["stages"] and x["stages"][-1] == x["successes"], r["key"]
         if "stage_p" in r:   # per stage: the same test on the episodes that reached it
             assert r["stage_p"] == pytest.approx([kc.two_proportion_test(kb, b["episodes"], kk, c["episodes"])[1]
                                                   for kb, kk in zip(b["stages"], c["stages"])]), r["key"]
