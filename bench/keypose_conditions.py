@@ -42,6 +42,7 @@ TRAIN = ("python -m bikc_lite train --preset reference --task {task} --policy {p
          "--demos {demos}{extra} --out DIR")
 EVAL = "python -m bikc_lite eval --task {task} --checkpoint DIR --episodes 50 --seed 1000|5000{extra} --json FILE"
 TERM = " --set consistency.denoise_weight=1"
+# NOTE(bikc): the image condition sees a 48x64 top-camera image through a ResNet of widths 8-16-32-64 for 10 000 steps (paper: 240x320 crops, ResNet-18, 500 epochs), what one CPU thread trains in about 75 min.
 IMAGE_TRAIN = ("python -m bikc_lite train --preset lesson --obs image --task transfer_cube --policy {policy} --seed 0 "
                "--demos data/demos/transfer_cube_top_48x64 --steps 10000 --set policy.image_size=48x64 "
                "--set policy.resnet_widths=8,16,32,64" + TERM + " --out DIR")
