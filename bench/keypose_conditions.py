@@ -42,8 +42,8 @@ TRAIN = ("python -m bikc_lite train --preset reference --task {task} --policy {p
          "--demos {demos}{extra} --out DIR")
 EVAL = "python -m bikc_lite eval --task {task} --checkpoint DIR --episodes 50 --seed 1000|5000{extra} --json FILE"
 TERM = " --set consistency.denoise_weight=1"
-# NOTE(bikc): the image condition sees a 48x64 top-camera image through a ResNet of widths 8-16-32-64 for 10 000 steps (paper: 240x320 crops, ResNet-18, 500 epochs), what one CPU thread trains in about 75 min.
-IMAGE_TRAIN = ("python -m bikc_lite train --preset lesson --obs image --task transfer_cube --policy {policy} --seed 0 "
+# NOTE(bikc): the image condition sees a 48x64 top-camera image through a ResNet of widths 8-16-32-64 for 10 000 steps (paper: 240x320 crops, ResNet-18, 500 epochs), what one CPU thread trains in 40-75 min.
+IMAGE_TRAIN = ("python -m bikc_lite train --preset lesson --obs image --task transfer_cube --policy {policy} --seed {seed} "
                "--demos data/demos/transfer_cube_top_48x64 --steps 10000 --set policy.image_size=48x64 "
                "--set policy.resnet_widths=8,16,32,64" + TERM + " --out DIR")
 
@@ -125,13 +125,15 @@ ROWS = [
      "missing": "a reference training of BiKC and of CP on 25 demos (about 100 min each at one thread)"},
     {"key": "images_transfer", "condition": "Transfer from a 48x64 top-camera image, with the denoising term",
      "task": "transfer_cube", "demos": "50 image demos (45 train)", "execution": "one step, W = 9",
-     "bikc": [_eval("bikc_img48_s0_w9_{block}.json", "bikc", obs="image")],
-     "cp": [_eval("cp_img48_s0_w9_{block}.json", "cp", obs="image")],
+     "bikc": [_eval("bikc_img48_s0_w9_{block}.json", "bikc", obs="image"),
+              _eval("bikc_img48_s1_w9_{block}.json", "bikc", obs="image")],
+     "cp": [_eval("cp_img48_s0_w9_{block}.json", "cp", obs="image"),
+            _eval("cp_img48_s1_w9_{block}.json", "cp", obs="image")],
      "note": ("Joints plus one 48x64 top-camera image (no object poses): from above, a cube on the table and a "
               "lifted cube look nearly alike. The lesson networks with a small ResNet (widths 8-16-32-64), 10 000 "
               "steps."),
      "commands": ["python -m bikc_lite demos --task transfer_cube --camera top --image-size 48x64",
-                  IMAGE_TRAIN.format(policy="bikc|cp"), EVAL.format(task="transfer_cube", extra="")]},
+                  IMAGE_TRAIN.format(policy="bikc|cp", seed="0|1"), EVAL.format(task="transfer_cube", extra="")]},
     {"key": "images_insertion", "condition": "Insertion from camera images", "task": "insertion",
      "missing": ("an image training that reaches a useful success on Insertion, whose peg and socket are 1-3 "
                  "pixels wide in a 48x64 top-camera image; not tried (Transfer was tried first)")},
