@@ -228,12 +228,11 @@ def read_source(src: dict, evals: Path | None, task: str | None = None) -> dict:
             hist = (rep.get("modes") or {}).get(field)
             if hist:
                 out[key][str(block)] = hist
-        first_reward = rep["stage_rewards"][0]   # episodes that reached the first stage (to grasp: both held)
+        # episodes that reached each stage (max reward at least the stage's); the first is to grasp (both held)
         out["stages"][str(block)] = [sum(m >= r for m in rep["max_reward_per_episode"]) for r in rep["stage_rewards"]]
         if out.setdefault("stage_names", list(rep["stage_names"])) != list(rep["stage_names"]):
             raise ValueError(f"{path}: stages {rep['stage_names']}, not the other block's {out['stage_names']}")
-        out["first_stage"][str(block)] = [sum(m >= first_reward for m in rep["max_reward_per_episode"]),
-                                          len(rep["max_reward_per_episode"])]
+        out["first_stage"][str(block)] = [out["stages"][str(block)][0], len(rep["max_reward_per_episode"])]
         run = _train_info(rep["checkpoint"], path)
         if info is not None and rep["checkpoint"] != first:
             raise ValueError(f"{src['pattern']}: the block reports come from different checkpoints "
