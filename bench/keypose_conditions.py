@@ -2,14 +2,17 @@
 (docs/results.md, "Where the keypose helps, condition by condition"; notebook 06, section 9b, draws the
 file this writes).
 
-    python bench/keypose_conditions.py --evals DIR [--out docs/keypose_conditions.json] [--markdown]
+    python bench/keypose_conditions.py --evals DIR [--keep docs/keypose_conditions.json]
+        [--out docs/keypose_conditions.json] [--markdown]
 
 Each row of ROWS is one condition (task, demos, recipe, execution) with its BiKC and CP sources:
 ``eval`` reports written by ``eval --json`` into ``--evals`` (named in the row with the settings they
 must have; their checkpoints' ``train.json`` give the training seed, steps, time and ``--set``
 overrides), a shipped policy (the manifest's results on both seed blocks), or counts ``recorded`` in
 an earlier measurement of this project (the document named with them), for runs whose reports no
-longer exist. A row whose BiKC and CP were trained differently (seeds, steps, overrides, demos) is
+longer exist. With ``--keep`` an earlier table of this script stands in for the reports it was made from:
+a run none of whose reports is in ``--evals`` is carried over from it as it was recorded (marked
+``carried``), so that a new row can be added when the older reports are gone. A row whose BiKC and CP were trained differently (seeds, steps, overrides, demos) is
 refused. For each policy the episodes of every source and block are pooled; the row gets Wilson
 intervals, BiKC minus CP in points with the two-proportion test's p-value and each training seed's
 own difference, a finding sentence made from those numbers, and the row's description. Conditions
@@ -184,10 +187,12 @@ SETTINGS = ("task", "policy", "obs", "action_smoothing", "sampling_steps", "keyp
 """The evaluation settings an ``eval`` source names (the task is its row's) and every one of its reports must have."""
 
 
-def read_source(src: dict, evals: Path | None, task: str | None = None) -> dict:
+def read_source(src: dict, evals: Path | None, task: str | None = None, kept: dict | None = None) -> dict:
     """One training run's counts: ``{"seed", "steps", "train_seconds", "overrides", "blocks": {block: [k, n]}, ...}``.
 
-    ``task``: the task of the source's row, which each of its eval reports must have (None: not checked)."""
+    ``task``: the task of the source's row, which each of its eval reports must have (None: not checked).
+    ``kept``: runs of an earlier table by their report file names (``kept_runs``); an eval source none of whose
+    reports is in ``evals`` is that run, marked ``"carried": true``, when the table has it."""
     if task is not None and src["kind"] == "eval":
         src = {**src, "task": task}
     if src["kind"] == "recorded":
@@ -208,6 +213,9 @@ def read_source(src: dict, evals: Path | None, task: str | None = None) -> dict:
                 "stage_names": list(res["stage_names"])}
     if src["kind"] != "eval":
         raise ValueError(f"unknown source kind {src['kind']!r} (expected eval, shipped or recorded)")
+    names = tuple(src["pattern"].format(block=block) for block in BLOCKS)
+    if kept and names in kept and (evals is None or not any((evals / n).exists() for n in names)):
+        return {**kept[names], "carried": True}   # its reports are gone; the earlier table recorded what they held
     if evals is None:
         raise ValueError("eval sources need --evals DIR (the folder of eval --json reports)")
     out, info, first = {"blocks": {}, "reach": {}, "grasp": {}, "first_stage": {}, "stages": {}, "reports": {}}, None, None
@@ -242,6 +250,13 @@ def read_source(src: dict, evals: Path | None, task: str | None = None) -> dict:
         if not out[key]:
             del out[key]
     return {**info, **out}
+
+
+def kept_runs(table: dict) -> dict:
+    """Every eval-made run of a table this script wrote, by its reports' file names (block by block)."""
+    groups = [r.get(k) for r in table["rows"] for k in ("bikc", "cp")] + table["interventions"] + table["two_orders"]
+    return {tuple(run["reports"][str(b)]["file"] for b in BLOCKS): run
+            for g in groups if g for run in g["runs"] if "reports" in run}
 
 
 def _cumulative_counts(conditional: list[float], n: int) -> list[int]:
@@ -310,19 +325,21 @@ def finding(b: dict, c: dict) -> str:
     return text
 
 
-def build(evals: Path | None) -> dict:
-    rows = []
+def build(evals: Path | None, keep: dict | None = None) -> dict:
+    """The table from the eval reports in ``evals``; with ``keep`` (an earlier table), runs whose reports are not
+    in ``evals`` are carried over from it (``read_source``)."""
+    kept, rows = kept_runs(keep) if keep else None, []
     for spec in ROWS:
         row = {k: v for k, v in spec.items() if k not in ("bikc", "cp")}
         if "missing" in spec:   # not measured, or measured for one policy only: that one is shown
             row["measured"] = False
             for kind in ("bikc", "cp"):
                 if spec.get(kind):
-                    row[kind] = pool([read_source(s, evals, spec.get("task")) for s in spec[kind]])
+                    row[kind] = pool([read_source(s, evals, spec.get("task"), kept) for s in spec[kind]])
             rows.append(row)
             continue
-        b = pool([read_source(s, evals, spec.get("task")) for s in spec["bikc"]])
-        c = pool([read_source(s, evals, spec.get("task")) for s in spec["cp"]])
+        b = pool([read_source(s, evals, spec.get("task"), kept) for s in spec["bikc"]])
+        c = pool([read_source(s, evals, spec.get("task"), kept) for s in spec["cp"]])
         differ = training_differences(b["runs"], c["runs"])
         if differ:
             raise ValueError(f"row {spec['key']!r}: BiKC and CP were not trained the same way ({'; '.join(differ)})")
@@ -337,11 +354,11 @@ def build(evals: Path | None) -> dict:
         rows.append(row)
     iv = []
     for spec in INTERVENTIONS:
-        got = pool([read_source(s, evals, "insertion") for s in spec["sources"]])
+        got = pool([read_source(s, evals, "insertion", kept) for s in spec["sources"]])
         iv.append({**{k: v for k, v in spec.items() if k != "sources"}, **got})
     two = []
     for spec in TWO_ORDERS:
-        runs = [read_source(s, evals, "insertion") for s in spec["sources"]]
+        runs = [read_source(s, evals, "insertion", kept) for s in spec["sources"]]
         if any(r.get("demos") not in (None, "insertion_order_both") for r in runs):
             raise ValueError(f"two orders, {spec['policy']}: trained on {[r.get('demos') for r in runs]}, "
                              f"not the two-order demos")
@@ -349,7 +366,10 @@ def build(evals: Path | None) -> dict:
             raise ValueError(f"two orders, {spec['policy']}: {[r['steps'] for r in runs]} generator steps, not the "
                              f"reference budget's 40000")
         two.append({"policy": spec["policy"], **pool(runs)})
-    return {"format": 1, "made_by": "python bench/keypose_conditions.py --evals DIR --out docs/keypose_conditions.json",
+    return {"format": 1, "made_by": ("python bench/keypose_conditions.py --evals DIR [--keep "
+                                      "docs/keypose_conditions.json] --out docs/keypose_conditions.json"),
+            "carried": ("a run marked carried: its eval reports were not in DIR, and it is the earlier table's "
+                        "record of them (the reports' names and sha256 are in it)"),
             "blocks": list(BLOCKS), "intervention_commands": INTERVENTION_COMMANDS,
             "p_values": ("two-proportion z-tests of the pooled episodes, which treats them as independent draws "
                          "of these checkpoints: the spread between training seeds is not in p (the per-seed "
@@ -425,8 +445,15 @@ def main(argv=None) -> int:
     ap.add_argument("--evals", type=Path, default=None, help="the folder of the rows' eval --json reports")
     ap.add_argument("--out", type=Path, default=None, help="write the table here (JSON)")
     ap.add_argument("--markdown", action="store_true", help="print the table as markdown")
+    ap.add_argument("--keep", type=Path, default=None,
+                    help="an earlier table (JSON) whose runs stand in for reports that are not in --evals")
     args = ap.parse_args(argv)
-    table = build(args.evals)
+    keep = None
+    if args.keep:
+        if not args.keep.is_file():
+            ap.error(f"--keep {args.keep}: no such file (expected a table this script wrote)")
+        keep = json.loads(args.keep.read_text())
+    table = build(args.evals, keep)
     if args.out:
         args.out.write_text(json.dumps(table, indent=1) + "\n")
         print(f"wrote {args.out}")

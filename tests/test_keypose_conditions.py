@@ -158,6 +158,42 @@ def test_the_two_order_table_from_reports_and_its_refusals(kc, tmp_path, monkeyp
         kc.build(both)
 
 
+def _strip(x):
+    if isinstance(x, dict):
+        return {k: _strip(v) for k, v in x.items() if k not in ("carried", "made_by")}
+    return [_strip(v) for v in x] if isinstance(x, list) else x
+
+
+def test_an_earlier_table_stands_in_for_reports_that_are_gone(kc, tmp_path, monkeypatch):
+    ck = _run(tmp_path / "ck", seed=0)
+    for name, rewards in (("b", [4, 3, 2]), ("c", [4, 0, 0])):
+        for block in (1000, 5000):
+            _report(tmp_path / f"{name}_{block}.json", ck, block, rewards, policy={"b": "bikc", "c": "cp"}[name])
+    monkeypatch.setattr(kc, "ROWS", [{"key": "r", "condition": "c", "note": "n", "task": "insertion",
+                                      "bikc": [kc._eval("b_{block}.json", "bikc")], "cp": [kc._eval("c_{block}.json", "cp")]}])
+    monkeypatch.setattr(kc, "INTERVENTIONS", [])
+    monkeypatch.setattr(kc, "TWO_ORDERS", [])
+    first = json.loads(json.dumps(kc.build(tmp_path)))   # as written to and read back from a file
+    for f in tmp_path.glob("*_*.json"):
+        f.unlink()
+    with pytest.raises(FileNotFoundError, match=r"b_1000\.json is missing"):   # no reports, no earlier table
+        kc.build(tmp_path)
+    again = kc.build(tmp_path, keep=first)
+    assert _strip(again) == _strip(first) and again["rows"][0]["bikc"]["runs"][0]["carried"] is True
+    assert again["rows"][0]["bikc"]["stages"] == [6, 4, 2]   # rewards 4, 3, 2 reach 3 / 2 / 1 stages, per block
+    # one block's report back: the earlier record is not mixed with it, the other block is asked for
+    _report(tmp_path / "b_1000.json", ck, 1000, [4, 3, 2], policy="bikc")
+    with pytest.raises(FileNotFoundError, match=r"b_5000\.json is missing"):
+        kc.build(tmp_path, keep=first)
+
+
+def test_the_committed_table_rebuilds_from_itself(kc):
+    """Every source of the script's rows is found in docs/keypose_conditions.json (as a carried run), and
+    rebuilding from it gives the same table: pooled counts, p-values, findings and stages are today's code's."""
+    table = json.loads(TABLE.read_text())
+    assert _strip(kc.build(None, keep=table)) == _strip(table)
+
+
 def test_the_committed_table_is_what_its_runs_give(kc):
     """docs/keypose_conditions.json was written by the script: each row's pooled numbers, p and finding
     follow from its runs' block counts, and docs/results.md quotes its markdown."""
