@@ -12,8 +12,10 @@ overrides), a shipped policy (the manifest's results on both seed blocks), or co
 an earlier measurement of this project (the document named with them), for runs whose reports no
 longer exist. With ``--keep`` an earlier table of this script stands in for the reports it was made from:
 a run none of whose reports is in ``--evals`` is carried over from it as it was recorded (marked
-``carried``), so that a new row can be added when the older reports are gone. A row whose BiKC and CP were trained differently (seeds, steps, overrides, demos) is
-refused. For each policy the episodes of every source and block are pooled; the row gets Wilson
+``carried``; refused if the settings it was evaluated with are not its source's now; a run with one of
+its reports present is read from the reports or refused), so that a new row can be added when the
+older reports are gone. A row whose BiKC and CP were trained differently (seeds, steps, overrides,
+demos) is refused. For each policy the episodes of every source and block are pooled; the row gets Wilson
 intervals, BiKC minus CP in points with the two-proportion test's p-value and each training seed's
 own difference, a finding sentence made from those numbers, and the row's description. Conditions
 not measured yet (for one policy or both) are listed with what they need, so the table shows its
@@ -192,7 +194,9 @@ def read_source(src: dict, evals: Path | None, task: str | None = None, kept: di
 
     ``task``: the task of the source's row, which each of its eval reports must have (None: not checked).
     ``kept``: runs of an earlier table by their report file names (``kept_runs``); an eval source none of whose
-    reports is in ``evals`` is that run, marked ``"carried": true``, when the table has it."""
+    reports is in ``evals`` is that run, marked ``"carried": true``, when the table has it and it was evaluated
+    with the source's settings (a run recorded before the table stored settings takes its source's: that
+    table was checked against the same rows when it was made)."""
     if task is not None and src["kind"] == "eval":
         src = {**src, "task": task}
     if src["kind"] == "recorded":
@@ -214,8 +218,13 @@ def read_source(src: dict, evals: Path | None, task: str | None = None, kept: di
     if src["kind"] != "eval":
         raise ValueError(f"unknown source kind {src['kind']!r} (expected eval, shipped or recorded)")
     names = tuple(src["pattern"].format(block=block) for block in BLOCKS)
+    settings = {k: src[k] for k in SETTINGS if k in src}
     if kept and names in kept and (evals is None or not any((evals / n).exists() for n in names)):
-        return {**kept[names], "carried": True}   # its reports are gone; the earlier table recorded what they held
+        run = kept[names]   # its reports are gone; the earlier table recorded what they held
+        if run.get("settings", settings) != settings:
+            raise ValueError(f"{names[0]}: the kept table's run was evaluated with {run['settings']}, but its row "
+                             f"now names {settings}; evaluate again or give the row other report names")
+        return {**run, "settings": settings, "carried": True}
     if evals is None:
         raise ValueError("eval sources need --evals DIR (the folder of eval --json reports)")
     out, info, first = {"blocks": {}, "reach": {}, "grasp": {}, "first_stage": {}, "stages": {}, "reports": {}}, None, None
@@ -249,7 +258,7 @@ def read_source(src: dict, evals: Path | None, task: str | None = None, kept: di
     for key in ("reach", "grasp"):
         if not out[key]:
             del out[key]
-    return {**info, **out}
+    return {**info, **out, "settings": settings}
 
 
 def kept_runs(table: dict) -> dict:
@@ -448,12 +457,19 @@ def main(argv=None) -> int:
     ap.add_argument("--keep", type=Path, default=None,
                     help="an earlier table (JSON) whose runs stand in for reports that are not in --evals")
     args = ap.parse_args(argv)
+    if args.evals is not None and not args.evals.is_dir():
+        ap.error(f"--evals {args.evals}: no such folder (expected the folder of the rows' eval --json reports)")
     keep = None
     if args.keep:
         if not args.keep.is_file():
             ap.error(f"--keep {args.keep}: no such file (expected a table this script wrote)")
         keep = json.loads(args.keep.read_text())
     table = build(args.evals, keep)
+    carried = sorted({run["reports"]["1000"]["file"] for run in kept_runs(table).values() if run.get("carried")})
+    if carried:
+        where = f"not in {args.evals}" if args.evals else "no --evals given"
+        print(f"{len(carried)} runs carried over from {args.keep} ({where}): "
+              + ", ".join(carried), file=sys.stderr)
     if args.out:
         args.out.write_text(json.dumps(table, indent=1) + "\n")
         print(f"wrote {args.out}")

@@ -179,8 +179,13 @@ def test_an_earlier_table_stands_in_for_reports_that_are_gone(kc, tmp_path, monk
     with pytest.raises(FileNotFoundError, match=r"b_1000\.json is missing"):   # no reports, no earlier table
         kc.build(tmp_path)
     again = kc.build(tmp_path, keep=first)
-    assert _strip(again) == _strip(first) and again["rows"][0]["bikc"]["runs"][0]["carried"] is True
+    assert _strip(again) == _strip(first)
+    assert [run.get("carried") for k in ("bikc", "cp") for run in again["rows"][0][k]["runs"]] == [True, True]
     assert again["rows"][0]["bikc"]["stages"] == [6, 4, 2]   # rewards 4, 3, 2 reach 3 / 2 / 1 stages, per block
+    # the row now names other settings under the same report names: the record is not carried under them
+    monkeypatch.setattr(kc, "ROWS", [{**kc.ROWS[0], "cp": [kc._eval("c_{block}.json", "cp", smoothing=1)]}])
+    with pytest.raises(ValueError, match=r"c_1000\.json: the kept table's run was evaluated with .*'action_smoothing': 9"):
+        kc.build(tmp_path, keep=first)
     # one block's report back: the earlier record is not mixed with it, the other block is asked for
     _report(tmp_path / "b_1000.json", ck, 1000, [4, 3, 2], policy="bikc")
     with pytest.raises(FileNotFoundError, match=r"b_5000\.json is missing"):
