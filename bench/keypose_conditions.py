@@ -47,10 +47,16 @@ TRAIN = ("python -m bikc_lite train --preset reference --task {task} --policy {p
          "--demos {demos}{extra} --out DIR")
 EVAL = "python -m bikc_lite eval --task {task} --checkpoint DIR --episodes 50 --seed 1000|5000{extra} --json FILE"
 TERM = " --set consistency.denoise_weight=1"
-# NOTE(bikc): the image condition sees a 48x64 top-camera image through a ResNet of widths 8-16-32-64 for 10 000 steps (paper: 240x320 crops, ResNet-18, 500 epochs), what one CPU thread trains in 40-75 min.
-IMAGE_TRAIN = ("python -m bikc_lite train --preset lesson --obs image --task transfer_cube --policy {policy} --seed {seed} "
-               "--demos data/demos/transfer_cube_top_48x64 --steps 10000 --set policy.image_size=48x64 "
-               "--set policy.resnet_widths=8,16,32,64" + TERM + " --out DIR")
+# NOTE(bikc): the image conditions see one 48x64 camera image through a ResNet of widths 8-16-32-64 for 10 000 steps (paper: 240x320 crops, ResNet-18, 500 epochs), what one CPU thread trains in 40-75 min.
+IMAGE_TRAIN = ("python -m bikc_lite train --preset lesson --obs image --task {task} --policy {policy} --seed {seed} "
+               "--demos data/demos/{task}_{camera}_48x64 --steps 10000 --set policy.image_size=48x64 "
+               "--set policy.resnet_widths=8,16,32,64{camera_set}" + TERM + " --out DIR")
+
+
+def _image_train(task: str, camera: str, seed: str) -> str:
+    """The image condition's training command for ``task`` seen from ``camera`` (the policy default is top)."""
+    return IMAGE_TRAIN.format(task=task, policy="bikc|cp", seed=seed, camera=camera,
+                              camera_set="" if camera == "top" else f" --set policy.camera={camera}")
 
 
 def _eval(pattern: str, policy: str, smoothing: int = 9, sampling_steps: int | None = None,
@@ -150,7 +156,7 @@ ROWS = [
               "lifted cube look nearly alike. The lesson networks with a small ResNet (widths 8-16-32-64), 10 000 "
               "steps."),
      "commands": ["python -m bikc_lite demos --task transfer_cube --camera top --image-size 48x64",
-                  IMAGE_TRAIN.format(policy="bikc|cp", seed="0|1"), EVAL.format(task="transfer_cube", extra="")]},
+                  _image_train("transfer_cube", "top", "0|1"), EVAL.format(task="transfer_cube", extra="")]},
     {"key": "images_insertion", "condition": "Insertion from camera images", "task": "insertion",
      "missing": ("an image training that reaches a useful success on Insertion, whose peg and socket are 1-3 "
                  "pixels wide in a 48x64 top-camera image; not tried (Transfer was tried first)")},

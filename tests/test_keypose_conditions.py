@@ -242,3 +242,18 @@ def test_the_committed_table_is_what_its_runs_give(kc):
     results = (ROOT / "docs" / "results.md").read_text()
     for part in kc.markdown(table).split("\n\n"):   # each table quoted verbatim (they may sit in different sections)
         assert part in results, part[:80]
+
+
+def test_the_stage_test_count_in_the_prose_is_the_tables():
+    """docs/results.md corrects the per-stage p-values for the number of stage tests in the second table;
+    each count and Bonferroni threshold it states is the committed table's (so a new row cannot leave it stale)."""
+    import re
+    table = json.loads(TABLE.read_text())
+    n = sum(len(r.get("stage_p", [])) for r in table["rows"])
+    text = (ROOT / "docs" / "results.md").read_text()
+    counts = [int(m) for m in re.findall(r"(\d+)\s+(?:stage\s+tests|tests\s+in\s+the\s+second\s+table)", text)]
+    thresholds = re.findall(r"0\.05\s*/\s*(\d+)\s*=\s*([0-9.]+)", text)
+    assert counts and thresholds, "results.md no longer states the stage-test count"
+    assert counts == [n] * len(counts)
+    for k, value in thresholds:
+        assert int(k) == n and float(value) == pytest.approx(0.05 / n, rel=0.05), (k, value)
