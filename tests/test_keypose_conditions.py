@@ -3,6 +3,7 @@
 import importlib.util
 import json
 import math
+import re
 from pathlib import Path
 
 import pytest
@@ -247,7 +248,6 @@ def test_the_committed_table_is_what_its_runs_give(kc):
 def test_the_stage_test_count_in_the_prose_is_the_tables():
     """docs/results.md corrects the per-stage p-values for the number of stage tests in the second table;
     each count and Bonferroni threshold it states is the committed table's (so a new row cannot leave it stale)."""
-    import re
     table = json.loads(TABLE.read_text())
     n = sum(len(r.get("stage_p", [])) for r in table["rows"])
     text = (ROOT / "docs" / "results.md").read_text()
