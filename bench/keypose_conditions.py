@@ -162,13 +162,15 @@ ROWS = [
     # NOTE(bikc): Insertion's image condition looks through the angled camera (the paper's policies: the top camera), from which the peg's and socket's heights can be seen.
     {"key": "images_insertion", "condition": "Insertion from a 48x64 angled-camera image, with the denoising term",
      "task": "insertion", "demos": "50 image demos (45 train)", "execution": "one step, W = 9",
-     "bikc": [_eval("bikc_img48ang_ins_s0_w9_{block}.json", "bikc", obs="image")],
-     "cp": [_eval("cp_img48ang_ins_s0_w9_{block}.json", "cp", obs="image")],
+     "bikc": [_eval("bikc_img48ang_ins_s0_w9_{block}.json", "bikc", obs="image"),
+              _eval("bikc_img48ang_ins_s1_w9_{block}.json", "bikc", obs="image")],
+     "cp": [_eval("cp_img48ang_ins_s0_w9_{block}.json", "cp", obs="image"),
+            _eval("cp_img48ang_ins_s1_w9_{block}.json", "cp", obs="image")],
      "note": ("Joints plus one 48x64 image from the angled camera (no object poses), in which the peg and the "
               "socket are a few pixels each. The Transfer image recipe: the lesson networks with a small ResNet "
               "(widths 8-16-32-64), 10 000 steps."),
      "commands": ["python -m bikc_lite demos --task insertion --camera angle --image-size 48x64",
-                  _image_train("insertion", "angle", "0"), EVAL.format(task="insertion", extra="")]},
+                  _image_train("insertion", "angle", "0|1"), EVAL.format(task="insertion", extra="")]},
 ]
 """The conditions, in the table's order."""
 
