@@ -228,6 +228,15 @@ class PolicyConfig:
     """Dropout of the keypose predictor."""
     state_tokens: int = 4
     """Memory tokens made from a state observation (the image mode uses feature-map cells)."""
+    predictor_head: str = "mse"
+    """How the keypose predictor turns its query into the next keypose: 'mse' (the paper's regressor), 'bins'
+    (k-means bins + offsets, a discrete choice of mode) or 'consistency' (a consistency model over the keypose)."""
+    predictor_bins: int = 16
+    """'bins' head: number of k-means bins K over the training keyposes."""
+    predictor_offset_weight: float = 10.0
+    """'bins' head: weight of the offset's squared error beside the bin's cross-entropy."""
+    predictor_head_width: int = 256
+    """'consistency' head: hidden width of its MLP denoiser."""
 
     def __post_init__(self):
         _require("policy", [
@@ -239,7 +248,13 @@ class PolicyConfig:
                                                                           for d in self.down_dims),
              f"one or more channel counts, each a multiple of n_groups ({self.n_groups})"),
             ("kernel_size", self.kernel_size, self.kernel_size >= 1 and self.kernel_size % 2 == 1, "an odd number >= 1"),
-            ("predictor_dropout", self.predictor_dropout, 0 <= self.predictor_dropout < 1, "in [0, 1)")])
+            ("predictor_dropout", self.predictor_dropout, 0 <= self.predictor_dropout < 1, "in [0, 1)"),
+            ("predictor_head", self.predictor_head, self.predictor_head in ("mse", "bins", "consistency"),
+             "one of mse, bins, consistency"),
+            ("predictor_bins", self.predictor_bins, isinstance(self.predictor_bins, int) and self.predictor_bins >= 2,
+             "a whole number >= 2"),
+            ("predictor_offset_weight", self.predictor_offset_weight, self.predictor_offset_weight >= 0, ">= 0"),
+            ("predictor_head_width", self.predictor_head_width, self.predictor_head_width >= 1, ">= 1")])
 
 
 @dataclass(frozen=True)
@@ -336,6 +351,8 @@ class EvalConfig:
     """epsilon for arriving at the first predicted target only (the grasp keypose), later targets use keypose_threshold; None: keypose_threshold for every target (the paper's single epsilon)."""
     keypose_joints: str = "all"
     """Which joints BiKC's arrival test compares: 'all' 14 (the paper's ||q - k||) or 'arms', the 12 arm joints without the grippers."""
+    keypose_sampling: str = "sample"
+    """BiKC with a modal keypose head ('bins', 'consistency'): draw each new target from the head ('sample') or take its most probable answer ('mode'); each target is drawn once, when it is needed, and kept until arrival."""
     action_smoothing: int = 1
     """Window (steps, odd) of a centered moving average applied along time to every generated chunk before it is executed; 1 = off (the paper)."""
     temporal_ensemble: bool = True

@@ -99,10 +99,22 @@ def add_arguments(p) -> None:
                    help="also (or, without --seeds, only) measure the generator on the held-out windows of the "
                         "demos it was trained on: action error and chunk jitter by sampling steps, and for "
                         "consistency generators the noise dependence and the denoising error across sigma")
+    p.add_argument("--first-targets", default=None, metavar="FIRST:COUNT",
+                   help="BiKC on a task with demonstrated orders (Insertion): where the first predicted target lies "
+                        "from these initial states, against each order's first demonstrated keypose and their mean")
+    p.add_argument("--target-samples", type=int, default=1, metavar="N",
+                   help="with --first-targets: draws per initial state (a modal keypose head draws anew each time)")
     add_settings_arguments(p)  # the evaluation settings, as eval's
     p.add_argument("--json", default=None, help="also write the outcomes and counts here")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
     p.add_argument("--no-progress", action="store_true")
+
+
+def _seed_range(text: str, flag: str) -> tuple[int, int]:
+    first, _, count = str(text).partition(":")
+    if not (first.isdigit() and count.isdigit() and int(count) >= 1):
+        raise ValueError(f"{flag} must look like FIRST:COUNT with COUNT >= 1, e.g. 1000:50; got {text!r}")
+    return int(first), int(count)
 
 
 def main(args) -> int:
@@ -112,21 +124,30 @@ def main(args) -> int:
     from .utils import check_writable, write_json_or_print
 
     spec = task_spec(args.task)
-    if args.seeds is None and args.offline is None:
-        raise ValueError("diagnose needs --seeds FIRST:COUNT (closed-loop rollouts), --offline DEMOS, or both")
-    first, _, count = str(args.seeds).partition(":")
-    if args.seeds is not None and not (first.isdigit() and count.isdigit() and int(count) >= 1):
-        raise ValueError(f"--seeds must look like FIRST:COUNT with COUNT >= 1, e.g. 1000:50; got {args.seeds!r}")
+    if args.seeds is None and args.offline is None and args.first_targets is None:
+        raise ValueError("diagnose needs --seeds FIRST:COUNT (closed-loop rollouts), --offline DEMOS, "
+                         "--first-targets FIRST:COUNT, or several")
+    first, count = _seed_range(args.seeds, "--seeds") if args.seeds is not None else (None, None)
+    targets = _seed_range(args.first_targets, "--first-targets") if args.first_targets is not None else None
     if args.offline is not None and not Path(args.offline).is_dir():
         raise FileNotFoundError(f"--offline {args.offline} is not a folder of episodes")
     out = check_writable(args.json, overwrite=args.overwrite, what="--json") if args.json else None
     check_settings(**settings_of(args), task=args.task)
     policy = load_policy(args.checkpoint, task=args.task)
     offline = offline_report(policy, args.offline) if args.offline is not None else None
+    first_targets = None
+    if targets is not None:
+        from .first_targets import first_target_report, print_report
+
+        apply_settings(policy, **settings_of(args))
+        first_targets = first_target_report(policy, args.task, range(targets[0], targets[0] + targets[1]),
+                                            args.target_samples)
+        print_report(first_targets)
+    extra = {k: v for k, v in (("offline", offline), ("first_targets", first_targets)) if v is not None}
     if args.seeds is None:
         if out is not None:
             write_json_or_print(out, {"task": args.task, "checkpoint": str(Path(args.checkpoint).resolve()),
-                                      "offline": offline})
+                                      **extra})
             print(f"wrote {out}")
         return 0
     apply_settings(policy, **settings_of(args))
@@ -146,6 +167,6 @@ def main(args) -> int:
                                   "keypose_joints": policy.keypose_joints,
                                   "stage_names": list(spec.stage_names), "stage_success": report["stage_success"],
                                   "overall_success": report["overall_success"], "taxonomy": tax,
-                                  "outcomes": outcomes, **({"offline": offline} if offline is not None else {})})
+                                  "outcomes": outcomes, **extra})
         print(f"wrote {out}")
     return 0

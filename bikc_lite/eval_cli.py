@@ -53,6 +53,10 @@ def add_settings_arguments(p) -> None:
     p.add_argument("--sampling-steps", type=int, default=None, metavar="K",
                    help="network calls per chunk: K-step consistency sampling for BiKC and CP (default 1, the paper's), "
                         "K DDIM steps for DP (default diffusion.eval_steps); ACT has one")
+    p.add_argument("--keypose-sampling", default=None, choices=("sample", "mode"),
+                   help="BiKC with a modal keypose head (policy.predictor_head bins or consistency): draw each new "
+                        "target (sample) or take the head's most probable one (mode) (default: the checkpoint "
+                        "preset's eval.keypose_sampling)")
     p.add_argument("--keypose", default=None, choices=("predicted", "frozen", "oracle"),
                    help="BiKC intervention: where the targets come from: the predictor (default), the first prediction "
                         "never replaced (frozen), or the keyposes of a scripted demonstration from the same seed (oracle)")
@@ -65,7 +69,7 @@ def add_settings_arguments(p) -> None:
 
 def check_settings(*, epsilon=None, epsilon_first=None, action_smoothing=None, keypose_joints=None,
                    no_ensemble: bool = False, sampling_steps=None, keypose=None, keypose_noise=None,
-                   keypose_order=None, task: str | None = None) -> None:
+                   keypose_order=None, keypose_sampling=None, task: str | None = None) -> None:
     """The value checks of :func:`apply_settings`, for before a policy is loaded (with ``task``, the
     evaluation's, also whether ``keypose_order`` exists for it)."""
     from .policies import check_smoothing
@@ -78,6 +82,10 @@ def check_settings(*, epsilon=None, epsilon_first=None, action_smoothing=None, k
         raise ValueError(f"--keypose-joints must be 'all' or 'arms', got {keypose_joints!r}")
     if action_smoothing is not None:
         check_smoothing(action_smoothing)
+    if keypose_sampling is not None:
+        from .policies.policy import check_keypose_sampling
+
+        check_keypose_sampling(keypose_sampling)
     if sampling_steps is not None:
         check_sampling_steps(sampling_steps, "--sampling-steps")
     if keypose is not None or keypose_noise is not None or keypose_order is not None:
@@ -134,6 +142,12 @@ def apply_settings(policy, **settings) -> None:
         policy.temporal_ensemble = False
     if get("keypose_joints") is not None:
         policy.keypose_joints = get("keypose_joints")
+    if get("keypose_sampling") is not None:
+        if not getattr(policy, "modal_keypose", False):
+            raise ValueError(f"--keypose-sampling applies to BiKC with a modal keypose head (policy.predictor_head "
+                             f"bins or consistency); this {policy.kind} policy's predictor is "
+                             f"{getattr(getattr(policy, 'predictor', None), 'head_kind', 'absent')}")
+        policy.keypose_sampling = get("keypose_sampling")
     iv = intervention(get("keypose"), get("keypose_noise"), get("keypose_order"))
     if iv is not None:
         if getattr(policy, "predictor", None) is None:
@@ -146,7 +160,8 @@ def apply_settings(policy, **settings) -> None:
 def settings_of(args) -> dict:
     """The :func:`apply_settings` keywords of parsed ``eval`` / ``diagnose`` options."""
     return {k: getattr(args, k) for k in ("epsilon", "epsilon_first", "action_smoothing", "keypose_joints",
-                                          "no_ensemble", "sampling_steps", "keypose", "keypose_noise", "keypose_order")}
+                                          "no_ensemble", "sampling_steps", "keypose", "keypose_noise", "keypose_order",
+                                          "keypose_sampling")}
 
 
 def add_arguments(p) -> None:

@@ -426,6 +426,9 @@ def json_report(report: dict, policy, checkpoint: str) -> dict:
             "action_smoothing": policy.action_smoothing,
             "temporal_ensemble": policy.ensembling, "keypose_joints": policy.keypose_joints,
             "sampling_steps": getattr(policy, "sampling_steps", None),
+            # recorded for a modal keypose head only (an MSE head's targets do not depend on it)
+            "keypose_head": getattr(getattr(policy, "predictor", None), "head_kind", None),
+            "keypose_sampling": policy.keypose_sampling if getattr(policy, "modal_keypose", False) else None,
             "keypose_intervention": (policy.keypose_intervention.describe()
                                      if getattr(policy, "keypose_intervention", None) is not None else None)}
 

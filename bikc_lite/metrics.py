@@ -304,14 +304,15 @@ def latency_rows(generators: dict, obs: dict, target, settings: Sequence[tuple[s
 # --------------------------------------------------------------------------- keypose predictor
 
 @torch.no_grad()
-def _keypose_pass(predictor, batches: Iterable[dict], normalizer, device=None):
-    """Per held-out sample: stage, raw prediction, raw target, raw last keypose; and the normalized MSE per batch."""
+def _keypose_pass(predictor, batches: Iterable[dict], normalizer, device=None, sampling: str | None = None):
+    """Per held-out sample: stage, raw prediction, raw target, raw last keypose; and the normalized MSE per batch.
+    ``sampling`` ('sample' or 'mode') is passed to a modal head (None: the head's default, a draw)."""
     was = predictor.training
     predictor.eval()
     stages, pred, tgt, last, mse = [], [], [], [], []
     for b in batches:
         b = _to(b, device)
-        p = predictor(b["obs"], b["last_keypose"])
+        p = predictor(b["obs"], b["last_keypose"], **({"sampling": sampling} if sampling else {}))
         mse.append(((p - b["target_keypose"]) ** 2).mean().item())
         stages += [int(s) for s in b["stage"].tolist()]
         pred.append(normalizer.unnormalize("qpos", _numpy(p)))
@@ -323,14 +324,15 @@ def _keypose_pass(predictor, batches: Iterable[dict], normalizer, device=None):
     return np.asarray(stages), np.concatenate(pred), np.concatenate(tgt), np.concatenate(last), mse
 
 
-def keypose_error(predictor, batches: Iterable[dict], normalizer, device=None) -> dict:
-    """Predicted vs true next keypose on held-out T_keypose batches (teacher forcing).
+def keypose_error(predictor, batches: Iterable[dict], normalizer, device=None, sampling: str | None = None) -> dict:
+    """Predicted vs true next keypose on held-out T_keypose batches (teacher forcing); a modal head's
+    prediction is one draw per sample (``sampling`` 'sample', the default) or its most probable answer ('mode').
 
     Returns ``{"keypose_mse_normalized": mean squared error in the normalized space,
     "keypose_l2_raw_per_stage": {"j": mean ||g_w(o_t, k_j) - k_{j+1}||_2 in raw units}}``;
     ``{}`` without batches.
     """
-    out = _keypose_pass(predictor, batches, normalizer, device)
+    out = _keypose_pass(predictor, batches, normalizer, device, sampling)
     if out is None:
         return {}
     stages, pred, tgt, _, mse = out

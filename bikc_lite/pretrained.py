@@ -226,24 +226,48 @@ def entry_problems(e: dict, root: Path | None = None) -> list[str]:
     command = e.get("command", "")
     if not (isinstance(command, str) and command.startswith("python -m bikc_lite train ")):
         out.append(f"{what}: its command is not a train command: {command!r}")
+    pred = e.get("predictor_command")
+    if pred is not None and not (isinstance(pred, str) and pred.startswith("python -m bikc_lite train ")
+                                 and "--predictor-only" in shlex.split(pred)):
+        out.append(f"{what}: its predictor command is not a train --predictor-only command: {pred!r}")
     return out
 
 
 # --------------------------------------------------------------------------- add
 
 def train_command(report: dict, steps_flag: bool) -> list[str]:
-    """The ``train`` argv that reproduces a run from its ``train.json`` (demos and out as placeholders)."""
-    cmd = ["train", "--preset", report["preset"], "--task", report["task"], "--policy", report["policy"],
-           "--obs", report["obs"], "--seed", str(report["seed"])]
+    """The ``train`` argv that reproduces a run from its ``train.json`` (demos and out as placeholders); for a
+    run whose predictor was trained on its own (``train --predictor-only``), the command of its generator."""
+    gen = (report.get("generator_from") or {}).get("train") or report
+    cmd = ["train", "--preset", gen["preset"], "--task", gen["task"], "--policy", gen["policy"],
+           "--obs", gen["obs"], "--seed", str(gen["seed"])]
     if steps_flag:
         cmd += ["--steps", str(report["generator"]["steps"])]
-    for o in report.get("overrides", []):
+    for o in gen.get("overrides") or []:
+        cmd += ["--set", o]
+    return cmd + ["--demos", "{demos}", "--out", "{out}", "--no-progress"]
+
+
+def predictor_command(report: dict) -> list[str] | None:
+    """For a ``train --predictor-only`` run: the argv that trains its predictor beside the generator that
+    :func:`train_command` reproduces (``{generator}`` the generator's folder); None for any other run."""
+    po = report.get("predictor_only")
+    if not po:
+        return None
+    cmd = ["train", "--task", report["task"], "--policy", report["policy"], "--obs", report["obs"],
+           "--seed", str(po["seed"]), "--predictor-only", "--from", "{generator}",
+           "--predictor-steps", str(po["steps"])]
+    for o in po.get("overrides") or []:
         cmd += ["--set", o]
     return cmd + ["--demos", "{demos}", "--out", "{out}", "--no-progress"]
 
 
 def _command_matches(e: dict, report: dict) -> bool:
-    """Whether the entry's command is the train command its ``train.json`` records (with or without --steps)."""
+    """Whether the entry's command is the train command its ``train.json`` records (with or without --steps),
+    and its predictor command (if any) the one of a predictor-only run."""
+    pred = predictor_command(report)
+    if (e.get("predictor_command") or None) != ("python -m bikc_lite " + shlex.join(pred) if pred else None):
+        return False
     return e["command"] in {"python -m bikc_lite " + shlex.join(train_command(report, flag)) for flag in (False, True)}
 
 
@@ -278,6 +302,9 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
     base = get_preset(rep["preset"])
     steps_flag = stored.train.generator_steps != base.train.generator_steps
     demos = shipped_demos(Path(rep["demos"]), None if demos is None else Path(demos))
+    pred_cmd = predictor_command(rep)
+    if pred_cmd is not None:
+        _check_predictor_demos(rep, demos)
     summary = json.loads((demos / "summary.json").read_text()) if (demos / "summary.json").is_file() else {}
     n_demos = int(summary.get("episodes", rep["train_episodes"] + rep["val_episodes"]))
     demo_seed = int(summary.get("seed", 0))
@@ -307,6 +334,7 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
             "task": task, "policy": kind, **({"order": order} if order else {}),
             "obs": meta["obs"], "seed": rep["seed"], "preset": rep["preset"],
             "command": "python -m bikc_lite " + shlex.join(train_command(rep, steps_flag)),
+            **({"predictor_command": "python -m bikc_lite " + shlex.join(pred_cmd)} if pred_cmd else {}),
             "demos": _demos_entry(task, demos, n_demos, demo_seed, order, belt),
             **({"belt_speed": belt} if belt is not None else {}),
             "commit": commit or rep.get("commit"),
@@ -327,6 +355,19 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
         shutil.rmtree(folder, ignore_errors=True)  # the shipped policy and the manifest are as they were
         raise
     return e
+
+
+def _check_predictor_demos(rep: dict, demos: Path) -> None:
+    """A predictor-only run ships only when its predictor learned from the same demos as its generator (the
+    manifest records one demo set, which ``reproduce`` regenerates for both commands)."""
+    pd = Path(rep["predictor_only"]["demos"])
+    if not pd.is_dir():
+        raise FileNotFoundError(f"the predictor's demos {pd} (train.json predictor_only.demos) are not here; "
+                                f"they must be the generator's demos to ship this run")
+    mine, theirs = file_digests(sorted(pd.glob("*.hdf5"))), file_digests(sorted(Path(demos).glob("*.hdf5")))
+    if mine != theirs:
+        raise ValueError(f"the predictor was trained on {pd}, which differs from the generator's demos {demos}; "
+                         f"a shipped policy's two models learn from one demo set")
 
 
 def _demos_entry(task: str, demos: Path, n: int, seed: int, order: str | None, belt_speed: float | None = None) -> dict:

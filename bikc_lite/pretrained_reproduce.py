@@ -19,7 +19,8 @@ def reproduce(task: str, kind: str, out: Path, *, root: Path | None = None, demo
 
     The demos are regenerated with the entry's ``demos`` command (into ``out/demos`` unless
     ``demos`` is given) and compared with the recorded sha256; the policy is trained into
-    ``out/policy``. Returns the train command's exit status. ``order`` picks a policy trained on
+    ``out/policy`` (an entry with a ``predictor_command``: its generator into ``out/generator``, then the
+    predictor beside it into ``out/policy``). Returns the train command's exit status. ``order`` picks a policy trained on
     one-arm-first demos (:func:`folder_name`).
     """
     e = entry(task, kind, root, order)
@@ -57,7 +58,14 @@ def reproduce(task: str, kind: str, out: Path, *, root: Path | None = None, demo
             diff = sorted(k for k in set(got) | set(want) if got.get(k) != want.get(k))
             print(f"warning: {len(diff)} demo files differ from the ones the shipped policy learned from "
                   f"(first: {diff[:3]}); the retrained weights will differ too", flush=True)
-    cmd = _argv(e["command"], demos=demos, out=out / "policy")
+    pred = e.get("predictor_command")
+    cmd = _argv(e["command"], demos=demos, out=out / ("generator" if pred else "policy"))
+    print("$", shlex.join(cmd), flush=True)
+    rc = subprocess.call([sys.executable, "-m", "bikc_lite", *cmd[3:]])
+    if rc or not pred:
+        return rc
+    # a predictor trained on its own beside that generator (train --predictor-only)
+    cmd = _argv(pred, demos=demos, generator=out / "generator", out=out / "policy")
     print("$", shlex.join(cmd), flush=True)
     return subprocess.call([sys.executable, "-m", "bikc_lite", *cmd[3:]])
 

@@ -293,7 +293,7 @@ def heldout_sets(task: str, demos, obs_keys: Sequence[str], normalizer, preset: 
 
 
 EXECUTION_KEYS = ("keypose_threshold", "first_keypose_threshold", "action_smoothing", "temporal_ensemble",
-                  "keypose_joints", "sampling_steps", "keypose_intervention")
+                  "keypose_joints", "sampling_steps", "keypose_sampling", "keypose_intervention")
 """The ``eval --json`` fields that say how a policy's chunks were executed (:func:`shipped_record` compares them)."""
 
 

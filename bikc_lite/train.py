@@ -24,7 +24,7 @@ from .aloha import check_choice, task_names, task_spec
 from .cli import override
 from .config import TRAINING_SECTIONS, Preset, get_preset, preset_name
 from .datasets import fixed_batches
-from .metrics import action_error, generator_report, keypose_error
+from .metrics import action_error, generator_report
 from .policies import KINDS, OBS_MODES, Policy, build_policy, obs_spec
 from .policies.registry import policy_kinds
 from .resume import read_resume
@@ -296,12 +296,14 @@ def train_policy(task: str, kind: str, demos, out, *, preset: Preset | None = No
     traj_tr, traj_va = data["traj"]
     traj_val = fixed_batches(traj_va, tc.val_batches, tc.batch_size, seed)
     if policy.predictor is not None:
+        from .train_keypose import fit_predictor
+
         kp_tr, kp_va = data["keypose"]
-        kp_val = fixed_batches(kp_va, tc.val_batches, tc.batch_size, seed)
-        r = fit(policy.predictor, lambda m, b, s, n: m.loss(b), kp_tr, kp_val, steps=tc.predictor_steps, preset=preset,
-                device=device, seed=seed, name="predictor", out=out, progress=progress, fingerprint=fingerprint)
-        report["predictor"] = _summary(r)
-        report["offline"] = keypose_error(policy.predictor, kp_val, norm, device)
+        fitted = fit_predictor(policy, kp_tr, kp_va, preset=preset, device=device, seed=seed, out=out,
+                               progress=progress, fingerprint=fingerprint)
+        report["predictor"], report["offline"] = fitted["predictor"], fitted["offline"]
+        if policy.predictor.head_kind != "mse":  # the paper's head records nothing new
+            report["predictor_head"] = fitted["predictor_head"]
     own = kind_spec.train_overrides(preset)  # e.g. ACT's learning rate and batch size
     gen_preset = preset.replace(train=dataclasses.replace(tc, **own)) if own else preset
     if own:
@@ -386,12 +388,19 @@ def add_arguments(p) -> None:
                    help="change one preset field for this run, e.g. consistency.sigma_max=80 (repeatable; "
                         "stored in the checkpoint)")
     p.add_argument("--overwrite", action="store_true", help="replace a policy already in --out")
+    p.add_argument("--predictor-only", action="store_true",
+                   help="BiKC: train only a new keypose predictor beside the generator of --from (its --set may change "
+                        "policy.predictor_* only; the preset is the checkpoint's)")
+    p.add_argument("--from", dest="source", default=None, metavar="DIR",
+                   help="with --predictor-only: the trained BiKC checkpoint whose generator and normalizer are kept")
     p.add_argument("--no-progress", action="store_true")
 
 
 def main(args) -> int:
     if not 0 <= args.seed <= 2**32 - 1:
         raise ValueError(f"--seed must be a whole number in 0..2**32 - 1, got {args.seed}")
+    if args.predictor_only or args.source is not None:
+        return _main_predictor_only(args)
     preset = override(get_preset(preset_name(args.preset)), args.set, TRAINING_SECTIONS)
     task_spec(args.task)  # a clear error naming the valid tasks
     if not Path(args.demos).is_dir():
@@ -407,5 +416,37 @@ def main(args) -> int:
     if "jitter" in off:
         brief["jitter_ratio"] = off["jitter"].get("ratio")
     print(f"offline (held-out windows; all measures in train.json): {brief}")
+    print(f"checkpoint: {Path(args.out).resolve()} (train.json beside it)")
+    return 0
+
+
+def _main_predictor_only(args) -> int:
+    """``train --predictor-only --from DIR``: checks, then :func:`bikc_lite.train_keypose.train_predictor_only`."""
+    from .policies.policy import read_checkpoint_meta
+    from .train_keypose import train_predictor_only
+
+    if not (args.predictor_only and args.source is not None):
+        raise ValueError("--predictor-only and --from go together: --predictor-only --from DIR trains a new keypose "
+                         "predictor beside the generator of the BiKC checkpoint DIR")
+    if args.steps is not None:
+        raise ValueError("--steps sets generator steps; with --predictor-only the generator is not trained "
+                         "(use --predictor-steps)")
+    if args.preset is not None:
+        raise ValueError("--preset does not apply with --predictor-only: the preset is the --from checkpoint's")
+    meta = read_checkpoint_meta(args.source)
+    for flag, want, have in (("--task", args.task, meta["task"]), ("--policy", args.policy, meta["kind"]),
+                             ("--obs", args.obs, meta["obs"])):
+        if want != have:
+            raise ValueError(f"{flag} {want} does not match the --from checkpoint {args.source} ({have})")
+    if not Path(args.demos).is_dir():
+        raise FileNotFoundError(f"--demos {args.demos} is not a folder of episodes")
+    _, rep = train_predictor_only(args.source, args.demos, args.out, assignments=args.set, seed=args.seed,
+                                  predictor_steps=args.predictor_steps, progress=not args.no_progress,
+                                  overwrite=args.overwrite)
+    off = rep["offline"]
+    print(f"trained a {rep['predictor_head']['kind']} keypose predictor beside {args.source}'s generator in "
+          f"{rep['predictor']['seconds']:.0f} s: loss {rep['predictor']['final_loss']:.4f} "
+          f"(val {rep['predictor']['final_val_loss']}); held-out keypose error per stage "
+          f"{ {k: round(v, 3) for k, v in off.get('keypose_l2_raw_per_stage', {}).items()} }")
     print(f"checkpoint: {Path(args.out).resolve()} (train.json beside it)")
     return 0

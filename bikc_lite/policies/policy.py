@@ -75,6 +75,8 @@ class Policy:
     """For a generator with ``open_loop_steps`` (ACT): query every step and ensemble (True) or run each chunk open-loop; None: ``eval.temporal_ensemble``."""
     sampling_steps: int | None = None
     """Network calls per chunk (consistency: k-step sampling; DP: DDIM steps); None: the objective's default (1 for BiKC and CP)."""
+    keypose_sampling: str | None = None
+    """A modal keypose head's choice of each new target: 'sample' or 'mode'; None: the preset's ``eval.keypose_sampling``."""
     keypose_intervention: object | None = None
     """A :class:`bikc_lite.interventions.KeyposeIntervention` replacing or perturbing the predicted targets (None: the predictor's)."""
 
@@ -97,6 +99,9 @@ class Policy:
             self.temporal_ensemble = self.preset.eval.temporal_ensemble
         if self.sampling_steps is not None:
             check_sampling_steps(self.sampling_steps)
+        if self.keypose_sampling is None:
+            self.keypose_sampling = self.preset.eval.keypose_sampling
+        check_keypose_sampling(self.keypose_sampling)
         self.generator.to(self.device).eval()
         if self.predictor is not None:
             self.predictor.to(self.device).eval()
@@ -106,6 +111,7 @@ class Policy:
         """Pickled (for evaluation workers) without the episode state; the torch generator cannot be pickled."""
         state = dict(self.__dict__)
         state.pop("_rng", None)
+        state.pop("_keypose_rng", None)
         return state
 
     def __setstate__(self, state):
@@ -119,6 +125,11 @@ class Policy:
         if self.predictor is not None:
             self.predictor.to(self.device)
         return self
+
+    @property
+    def modal_keypose(self) -> bool:
+        """Whether the keypose predictor has a modal head, which draws its targets (``keypose_sampling`` applies)."""
+        return self.predictor is not None and getattr(self.predictor, "head_kind", "mse") != "mse"
 
     @property
     def spec(self) -> ObsSpec:
@@ -140,6 +151,8 @@ class Policy:
         self.keypose_calls: list[bool] = []
         """Per entry of ``latencies_ms``: whether that call also ran the keypose predictor."""
         self._rng = torch.Generator().manual_seed(self.seed if seed is None else seed)
+        # a stream of its own for a modal keypose head's draws, so the generator's noise is the same whatever the head
+        self._keypose_rng = torch.Generator().manual_seed(KEYPOSE_RNG_OFFSET + (self.seed if seed is None else seed))
         iv = self.keypose_intervention
         self._intervention = iv.start(self.task, self.seed if seed is None else seed) if iv is not None else None
 
@@ -240,7 +253,7 @@ class Policy:
         obs = {k: v.unsqueeze(0).to(self.device) for k, v in cur.items()}
         last = torch.as_tensor(self.normalizer.normalize("qpos", self.last_keypose),
                                dtype=torch.float32).unsqueeze(0).to(self.device)
-        pred = self.predictor(obs, last)[0].cpu().double().numpy()
+        pred = self.predictor(obs, last, sampling=self.keypose_sampling, rng=self._keypose_rng)[0].cpu().double().numpy()
         self.target_keypose = self.normalizer.unnormalize("qpos", pred)
         self._arrival_keypose = self.target_keypose
         if self.keypose_intervention is not None:
@@ -318,6 +331,19 @@ class Policy:
             "obs": self.obs_mode, "preset": self.preset.to_dict(), "normalizer": self.normalizer.state_dict(),
             "train": self.train_info, "versions": versions()})
         return folder
+
+
+KEYPOSE_RNG_OFFSET = 7_777_777
+"""Added to an episode's seed to seed the keypose head's own generator (:meth:`Policy.reset`)."""
+
+
+def check_keypose_sampling(value) -> str:
+    """A valid keypose sampling choice: 'sample' or 'mode'."""
+    from .predictor import KEYPOSE_SAMPLING
+
+    if value not in KEYPOSE_SAMPLING:
+        raise ValueError(f"keypose sampling must be one of {', '.join(KEYPOSE_SAMPLING)}; got {value!r}")
+    return value
 
 
 KEYPOSE_JOINTS = ("all", "arms")

@@ -52,7 +52,7 @@ class PolicyKind:
 
 def _bikc(spec: ObsSpec, preset: Preset):
     gen = build_generator(spec, preset.policy, ConsistencyObjective(preset.consistency), with_keypose=True)
-    return gen, KeyposePredictor(spec, preset.policy)
+    return gen, KeyposePredictor(spec, preset.policy, preset.consistency)
 
 
 def _cp(spec: ObsSpec, preset: Preset):
@@ -66,7 +66,8 @@ def _dp(spec: ObsSpec, preset: Preset):
 
 def _kdp(spec: ObsSpec, preset: Preset):
     objective = DiffusionObjective(preset.diffusion, preset.diffusion.eval_steps)
-    return build_generator(spec, preset.policy, objective, with_keypose=True), KeyposePredictor(spec, preset.policy)
+    return (build_generator(spec, preset.policy, objective, with_keypose=True),
+            KeyposePredictor(spec, preset.policy, preset.consistency))
 
 
 def _act(spec: ObsSpec, preset: Preset):

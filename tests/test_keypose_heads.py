@@ -1,0 +1,210 @@
+"""The keypose predictor's heads: the paper's MSE regressor averages two modes, the modal heads keep them.
+
+Independent references: a two-mode target set given one and the same input (so the MSE optimum is
+their mean, in closed form), k-means on separated blobs (the blob means), and the first-target
+measures on targets placed by hand at a demonstrated keypose or at the two orders' mean.
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from bikc_lite.config import get_preset
+from bikc_lite.policies import KeyposePredictor, obs_spec
+from bikc_lite.policies.predictor import kmeans
+
+P = get_preset("smoke")
+SPEC = obs_spec("transfer_cube", "state", P.policy)
+MODES = torch.stack([torch.full((14,), 0.6), torch.full((14,), -0.6)])
+
+
+def _bimodal_batch(n=64):
+    """One input repeated; half the targets are mode 0, half mode 1: the MSE optimum is their mean, 0."""
+    torch.manual_seed(1)
+    obs = {"qpos": torch.randn(1, 14).repeat(n, 1), "object_poses": torch.randn(1, SPEC.state_dim - 14).repeat(n, 1)}
+    target = MODES[torch.arange(n) % 2]
+    return {"obs": obs, "last_keypose": torch.zeros(n, 14), "target_keypose": target,
+            "stage": torch.zeros(n, dtype=torch.long)}
+
+
+def _predictor(head, **more):
+    cfg = dataclasses.replace(P.policy, predictor_head=head, predictor_dim=32, **more)
+    torch.manual_seed(0)
+    return KeyposePredictor(SPEC, cfg, P.consistency)
+
+
+class _Targets:
+    """A minimal keypose set for :meth:`KeyposePredictor.prepare`: the distinct targets of the batch."""
+
+    def __init__(self, targets):
+        self.t = targets
+
+    class _Ep:
+        keyposes = np.array([0, 1, 2])
+
+    @property
+    def episodes(self):
+        return [self._Ep()] * (len(self.t) // 2)
+
+    def episode_start(self, e):
+        return 2 * e
+
+    def __getitem__(self, i):
+        return {"target_keypose": self.t[i]}
+
+
+def _train(p, batch, steps, lr=3e-3):
+    opt = torch.optim.Adam(p.parameters(), lr=lr)
+    p.train()
+    for k in range(steps):
+        loss = p.loss(batch, k, steps)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return p.eval()
+
+
+def _draws(p, batch, n=200, sampling="sample"):
+    g = torch.Generator().manual_seed(0)
+    one = {k: v[:1].repeat(n, 1) for k, v in batch["obs"].items()}
+    with torch.no_grad():
+        return p(one, batch["last_keypose"][:1].repeat(n, 1), sampling=sampling, rng=g)
+
+
+def _nearest_mode(x):
+    d = torch.cdist(x, MODES)
+    return d.min(1).values, d.argmin(1)
+
+
+def test_mse_head_returns_the_mean_of_two_modes():
+    b = _bimodal_batch()
+    p = _train(_predictor("mse"), b, 300)
+    with torch.no_grad():
+        out = p({k: v[:1] for k, v in b["obs"].items()}, b["last_keypose"][:1])
+    # the closed-form optimum of the squared error over {+0.6, -0.6}: 0, far from both modes
+    assert out.abs().max() < 0.1
+    assert _nearest_mode(out)[0].item() > 0.6 * MODES[0].norm().item()
+
+
+def test_bins_head_keeps_both_modes_and_commits_to_one():
+    b = _bimodal_batch()
+    p = _predictor("bins", predictor_bins=2)
+    p.prepare(_Targets(b["target_keypose"]), seed=0)
+    _train(p, b, 300)
+    out = _draws(p, b)
+    dist, which = _nearest_mode(out)
+    assert dist.max() < 0.05 * MODES[0].norm()  # every draw is one of the modes, none between them
+    share = which.float().mean().item()
+    assert 0.3 < share < 0.7  # both modes, in about the demonstrations' proportions
+    mode = _draws(p, b, n=5, sampling="mode")
+    assert torch.allclose(mode, mode[:1].expand_as(mode)) and _nearest_mode(mode)[0].max() < 0.05 * MODES[0].norm()
+
+
+@pytest.mark.slow
+def test_consistency_head_keeps_both_modes():
+    b = _bimodal_batch(128)
+    p = _train(_predictor("consistency", predictor_head_width=64), b, 3000, lr=2e-3)
+    out = _draws(p, b)
+    dist, which = _nearest_mode(out)
+    assert np.median(dist.numpy()) < 0.15 * MODES[0].norm()  # draws land on the modes ...
+    assert 0.2 < which.float().mean().item() < 0.8  # ... on both of them
+
+
+def test_kmeans_finds_separated_blobs_and_refuses_too_few_points():
+    rng = np.random.default_rng(0)
+    means = np.array([[0.0, 0.0], [5.0, 5.0], [-5.0, 5.0]])
+    x = np.concatenate([m + 0.1 * rng.standard_normal((30, 2)) for m in means])
+    c = kmeans(x, 3, seed=0)
+    # each centre is the mean of one blob's points (the fixed point of Lloyd's iteration)
+    blob_means = np.stack([x[30 * i:30 * (i + 1)].mean(0) for i in range(3)])
+    d = np.linalg.norm(c[:, None] - blob_means[None], axis=-1)
+    assert sorted(d.argmin(1).tolist()) == [0, 1, 2] and d.min(1).max() < 1e-9
+    with pytest.raises(ValueError, match="predictor_bins"):
+        kmeans(np.zeros((5, 2)), 2)
+
+
+def test_bins_loss_is_cross_entropy_plus_the_true_bins_offset_error():
+    p = _predictor("bins", predictor_bins=2, predictor_offset_weight=3.0)
+    b = _bimodal_batch(8)
+    p.prepare(_Targets(b["target_keypose"]), seed=0)
+    h, _ = p.features(b["obs"], b["last_keypose"])
+    logits, offsets = p.head.parts(h)
+    lab = torch.cdist(b["target_keypose"], p.head.centers).argmin(1)
+    ce = -torch.log_softmax(logits, 1)[torch.arange(8), lab].mean()
+    off = ((offsets[torch.arange(8), lab] - (b["target_keypose"] - p.head.centers[lab])) ** 2).mean()
+    assert torch.allclose(p.loss(b), ce + 3.0 * off, atol=1e-6)
+
+
+def test_a_bad_head_name_is_refused_with_the_valid_ones():
+    with pytest.raises(ValueError, match="predictor_head must be one of mse, bins, consistency"):
+        dataclasses.replace(P.policy, predictor_head="gmm")
+
+
+@pytest.fixture(scope="module")
+def bikc_checkpoint(tmp_path_factory):
+    from bikc_lite.__main__ import main as cli
+    from bikc_lite.sim.demos import ensure_demos
+
+    root = tmp_path_factory.mktemp("heads")
+    ensure_demos("transfer_cube", 3, 0, root / "demos", progress=False)
+    assert cli(["train", "--task", "transfer_cube", "--policy", "bikc", "--demos", str(root / "demos"),
+                "--out", str(root / "ck"), "--preset", "smoke", "--no-progress"]) == 0
+    return root
+
+
+def test_predictor_only_keeps_the_generator_and_says_where_it_came_from(bikc_checkpoint, capsys):
+    import json
+
+    from bikc_lite.__main__ import main as cli
+    from bikc_lite.policies import load_policy
+    from bikc_lite.utils import file_digests
+
+    root = bikc_checkpoint
+    src, out = root / "ck", root / "bins"
+    assert cli(["train", "--task", "transfer_cube", "--policy", "bikc", "--predictor-only", "--from", str(src),
+                "--demos", str(root / "demos"), "--out", str(out), "--set", "policy.predictor_head=bins",
+                "--set", "policy.predictor_bins=2", "--no-progress"]) == 0
+    a, b = load_policy(src), load_policy(out)
+    ga, gb = a.generator.state_dict(), b.generator.state_dict()
+    assert ga.keys() == gb.keys() and all(torch.equal(ga[k], gb[k]) for k in ga)
+    assert a.normalizer.state_dict() == b.normalizer.state_dict()
+    assert b.predictor.head_kind == "bins" and b.preset.policy.predictor_bins == 2
+    assert b.preset.replace(policy=a.preset.policy) == a.preset  # nothing but the predictor's fields changed
+    rep = json.loads((out / "train.json").read_text())
+    assert rep["generator_from"]["checkpoint"] == str(src)
+    assert rep["generator_from"]["sha256"] == file_digests([src / "policy.pt"])
+    assert rep["generator"] == json.loads((src / "train.json").read_text())["generator"]
+    assert rep["predictor_head"]["kind"] == "bins" and sum(rep["predictor_head"]["targets_per_bin"]) > 0
+    assert "keypose_l2_raw_per_stage_mode" in rep["offline"]
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--set", "consistency.sigma_max=10"], "only the predictor's fields"),
+    (["--set", "policy.horizon=8"], "only the predictor's fields"),
+    (["--preset", "smoke"], "--preset does not apply"),
+    (["--steps", "10"], "--steps sets generator steps"),
+])
+def test_predictor_only_refuses_what_would_change_the_generator(bikc_checkpoint, tmp_path, capsys, extra, message):
+    from bikc_lite.__main__ import main as cli
+
+    root = bikc_checkpoint
+    rc = cli(["train", "--task", "transfer_cube", "--policy", "bikc", "--predictor-only", "--from", str(root / "ck"),
+              "--demos", str(root / "demos"), "--out", str(tmp_path / "o"), "--no-progress", *extra])
+    assert rc == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_predictor_only_refuses_its_own_source_and_a_half_given_pair(bikc_checkpoint, capsys):
+    from bikc_lite.__main__ import main as cli
+
+    root = bikc_checkpoint
+    before = (root / "ck" / "policy.pt").read_bytes()
+    base = ["train", "--task", "transfer_cube", "--policy", "bikc", "--demos", str(root / "demos"), "--no-progress"]
+    assert cli(base + ["--predictor-only", "--from", str(root / "ck"), "--out", str(root / "ck"), "--overwrite"]) == 2
+    assert "is the --from checkpoint itself" in capsys.readouterr().err
+    assert cli(base + ["--predictor-only", "--out", str(root / "x")]) == 2
+    assert "go together" in capsys.readouterr().err
+    assert (root / "ck" / "policy.pt").read_bytes() == before
