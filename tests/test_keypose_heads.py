@@ -208,3 +208,21 @@ def test_predictor_only_refuses_its_own_source_and_a_half_given_pair(bikc_checkp
     assert cli(base + ["--predictor-only", "--out", str(root / "x")]) == 2
     assert "go together" in capsys.readouterr().err
     assert (root / "ck" / "policy.pt").read_bytes() == before
+
+
+def test_bins_keypose_inverts_the_softmax_cdf_and_takes_the_argmax_without_draws():
+    from bikc_lite.policies.predictor import bins_keypose
+
+    logits = torch.log(torch.tensor([[0.2, 0.5, 0.3]]))
+    centers = torch.arange(3.0)[:, None].repeat(1, 14)
+    offsets = torch.full((1, 3, 14), 0.25)
+    # cumulative 0.2, 0.7, 1.0: u below 0.2 -> bin 0, in [0.2, 0.7) -> bin 1, from 0.7 -> bin 2
+    for u, k in ((0.0, 0), (0.19, 0), (0.2, 1), (0.69, 1), (0.7, 2), (0.999, 2)):
+        assert torch.allclose(bins_keypose(logits, offsets, centers, torch.tensor([u])), torch.full((1, 14), k + 0.25))
+    assert torch.allclose(bins_keypose(logits, offsets, centers), torch.full((1, 14), 1.25))
+    # the draws' frequencies are the softmax (a large sample, brute force)
+    n = 20000
+    u = torch.rand(n, generator=torch.Generator().manual_seed(0))
+    ks = bins_keypose(logits.repeat(n, 1), offsets.repeat(n, 1, 1), centers, u)[:, 0] - 0.25
+    freq = torch.bincount(ks.round().long(), minlength=3).float() / n
+    assert torch.allclose(freq, torch.tensor([0.2, 0.5, 0.3]), atol=0.015)

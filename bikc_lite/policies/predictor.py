@@ -238,11 +238,25 @@ class BinsHead(nn.Module):
 
     def predict(self, h, sampling="sample", rng=None):
         logits, offsets = self.parts(h)
-        if sampling == "mode":
-            lab = logits.argmax(dim=1)
-        else:
-            lab = torch.multinomial(logits.softmax(dim=1).float().cpu(), 1, generator=rng)[:, 0].to(h.device)
-        return self.centers[lab] + offsets[torch.arange(len(lab), device=h.device), lab]
+        u = torch.rand(h.shape[0], generator=rng).to(h.device) if sampling == "sample" else None
+        return bins_keypose(logits, offsets, self.centers, u)
+
+
+def bins_keypose(logits: torch.Tensor, offsets: torch.Tensor, centers: torch.Tensor,
+                 u: torch.Tensor | None = None) -> torch.Tensor:
+    """The bins head's keypose ``(B, 14)``: bin k, then ``centers[k] + offsets[:, k]``.
+
+    logits ``(B, K)``, offsets ``(B, K, 14)``, centers ``(K, 14)``. With uniform draws ``u`` ``(B,)`` in
+    [0, 1) the bin is drawn from softmax(logits) by inverting its cumulative sum (the first k whose
+    cumulative probability exceeds u); with ``u`` None the most probable bin is taken.
+    """
+    if u is None:
+        k = logits.argmax(dim=1)
+    else:
+        cdf = logits.float().softmax(dim=1).cumsum(dim=1)
+        k = (cdf <= u.float()[:, None]).sum(dim=1).clamp(max=logits.shape[1] - 1)
+    rows = torch.arange(len(k), device=logits.device)
+    return centers[k] + offsets[rows, k]
 
 
 class KeyposeDenoiser(nn.Module):
