@@ -235,8 +235,10 @@ class PolicyConfig:
     """'bins' head: number of k-means bins K over the training keyposes."""
     predictor_offset_weight: float = 10.0
     """'bins' head: weight of the offset's squared error beside the bin's cross-entropy."""
+    predictor_offsets: str = "linear"
+    """'bins' head: each bin's offset from one linear map of the query per bin ('linear', Behavior Transformers) or from one MLP of the query and the bin shared by every bin ('conditioned')."""
     predictor_head_width: int = 256
-    """'consistency' head: hidden width of its MLP denoiser."""
+    """Hidden width of the 'consistency' head's MLP denoiser and of the 'conditioned' offsets' MLP."""
 
     def __post_init__(self):
         _require("policy", [
@@ -254,6 +256,8 @@ class PolicyConfig:
             ("predictor_bins", self.predictor_bins, isinstance(self.predictor_bins, int) and self.predictor_bins >= 2,
              "a whole number >= 2"),
             ("predictor_offset_weight", self.predictor_offset_weight, self.predictor_offset_weight >= 0, ">= 0"),
+            ("predictor_offsets", self.predictor_offsets, self.predictor_offsets in ("linear", "conditioned"),
+             "'linear' or 'conditioned'"),
             ("predictor_head_width", self.predictor_head_width, self.predictor_head_width >= 1, ">= 1")])
 
 

@@ -64,9 +64,16 @@ def read_manifest(root: Path | None = None) -> dict:
     return m
 
 
+SHIPPED_ORDERS = (None, "A", "B", "both")
+"""The demo orders a shipped policy's folder may name (``demos --order``; None: the task's own schedule)."""
+
+
 def folder_name(task: str, order: str | None = None) -> str:
     """``<task>``, or ``<task>_order_<order>`` for a policy trained on one-arm-first demos
-    (``demos --order``, :mod:`bikc_lite.sim.demos`)."""
+    (``demos --order``, :mod:`bikc_lite.sim.demos`). Any other order is refused: the name becomes a path."""
+    if order not in SHIPPED_ORDERS:
+        raise ValueError(f"demo order {order!r} is not one of A, B, both (or none); a shipped policy's folder is "
+                         f"named after it, so nothing else is accepted")
     return task if order is None else f"{task}_order_{order}"
 
 
@@ -309,6 +316,9 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
     n_demos = int(summary.get("episodes", rep["train_episodes"] + rep["val_episodes"]))
     demo_seed = int(summary.get("seed", 0))
     order = summary.get("order")
+    if order not in SHIPPED_ORDERS:
+        raise ValueError(f"{demos / 'summary.json'}: its order {order!r} is not one of A, B, both (or absent); "
+                         f"the demos summary was edited or is not this project's; nothing was shipped")
     belt = rep.get("belt_speed") if spec.belt_speed else None  # evaluated where it was trained
     final = policy_dir(task, kind, root, order)
     if final.is_dir():

@@ -35,6 +35,11 @@ def loss_summed_over_dimensions(model, batch):
     return ((model(batch["obs"], batch["last_keypose"]) - batch["target_keypose"]) ** 2).sum(1).mean()
 
 
+def bins_keypose_adding_the_offset_of_bin_zero(logits, offsets, centers, u=None):
+    k = logits.argmax(1) if u is None else (logits.softmax(1).cumsum(1) <= u[:, None]).sum(1).clamp(max=logits.shape[1] - 1)
+    return centers[k] + offsets[:, 0]
+
+
 def film_one_plus_scale(x, cond, proj):
     scale, bias = proj(cond).unsqueeze(-1).chunk(2, dim=1)
     return (1 + scale) * x + bias
@@ -54,6 +59,7 @@ CASES = [
     (checks.check_memory_tokens, checks.reference_memory_tokens, memory_without_type_embeddings),
     (checks.check_predictor_forward, checks.reference_predictor_forward, forward_without_carrying_the_query),
     (checks.check_keypose_loss, checks.reference_keypose_loss, loss_summed_over_dimensions),
+    (checks.check_bins_keypose, checks.reference_bins_keypose, bins_keypose_adding_the_offset_of_bin_zero),
     (checks.check_film, checks.reference_film, film_one_plus_scale),
     (checks.check_keypose_ct_loss, checks.reference_keypose_ct_loss, ct_loss_with_steps_reversed),
     (checks.check_keypose_ct_loss, checks.reference_keypose_ct_loss, ct_loss_without_keypose),  # crashes

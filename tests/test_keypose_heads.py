@@ -88,9 +88,10 @@ def test_mse_head_returns_the_mean_of_two_modes():
     assert _nearest_mode(out)[0].item() > 0.6 * MODES[0].norm().item()
 
 
-def test_bins_head_keeps_both_modes_and_commits_to_one():
+@pytest.mark.parametrize("offsets", ["linear", "conditioned"])
+def test_bins_head_keeps_both_modes_and_commits_to_one(offsets):
     b = _bimodal_batch()
-    p = _predictor("bins", predictor_bins=2)
+    p = _predictor("bins", predictor_bins=2, predictor_offsets=offsets)
     p.prepare(_Targets(b["target_keypose"]), seed=0)
     _train(p, b, 300)
     out = _draws(p, b)

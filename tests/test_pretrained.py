@@ -359,3 +359,60 @@ def test_remove_drops_the_entry_and_the_folder_and_refuses_a_folder_with_other_f
     assert pretrained.verify(root) == []
     with pytest.raises(ValueError, match="no shipped policy"):
         pretrained.remove("transfer_cube", "cp", root=root)
+
+
+def test_add_refuses_a_demo_order_that_would_name_a_folder_outside_the_shipped_tree(smoke_run, tmp_path):
+    """Reliability review (a52b7e6), high: the shipped folder's name came from the demos' summary.json "order"
+    unchecked, so '../../../runs/transfer_cube' renamed and deleted a checkpoint outside data/pretrained."""
+    import json
+    import shutil
+
+    demos = tmp_path / "demos"
+    shutil.copytree(smoke_run / "demos", demos)
+    train_policy("transfer_cube", "cp", demos, tmp_path / "run", progress=False)
+    summary = json.loads((demos / "summary.json").read_text())
+    summary["order"] = "../../../victim"
+    (demos / "summary.json").write_text(json.dumps(summary))
+    victim = tmp_path / "victim" / "cp"
+    victim.mkdir(parents=True)
+    (victim / "policy.pt").write_bytes(b"a user's checkpoint")
+    root = tmp_path / "a" / "b" / "pretrained"
+    with pytest.raises(ValueError, match="is not one of A, B, both"):
+        pretrained.add(tmp_path / "run", machine="test", root=root, episodes=1, second_seed=None)
+    assert (victim / "policy.pt").read_bytes() == b"a user's checkpoint" and not root.exists()
+    with pytest.raises(ValueError, match="is not one of A, B, both"):
+        pretrained.folder_name("insertion", "../x")
+
+
+def test_a_predictor_trained_beside_a_shipped_generator_ships_with_both_commands(tmp_path, monkeypatch, capsys):
+    import shlex
+
+    from bikc_lite.train_keypose import train_predictor_only
+
+    demos = ensure_demos("transfer_cube", 2, 7, tmp_path / "demos", progress=False)[0].parent
+    train_policy("transfer_cube", "bikc", demos, tmp_path / "gen", progress=False)
+    train_predictor_only(tmp_path / "gen", demos, tmp_path / "run", progress=False,
+                         assignments=["policy.predictor_head=bins", "policy.predictor_bins=2"])
+    root = tmp_path / "pretrained"
+    e = pretrained.add(tmp_path / "run", machine="test", root=root, episodes=1, second_seed=None)
+    gen_cmd = shlex.split(e["command"])
+    assert "--predictor-only" not in gen_cmd and not any("predictor_head" in t for t in gen_cmd)
+    pred = shlex.split(e["predictor_command"])
+    assert pred[pred.index("--from") + 1] == "{generator}" and "policy.predictor_head=bins" in pred
+    assert pretrained.verify(root) == []
+    # an edited predictor command is found, like an edited train command
+    m = json.loads((root / "MANIFEST.json").read_text())
+    m["policies"][0]["predictor_command"] = e["predictor_command"].replace("predictor_bins=2", "predictor_bins=3")
+    (root / "MANIFEST.json").write_text(json.dumps(m))
+    assert any("is not the train command" in p for p in pretrained.verify(root))
+    # reproduce runs the generator's command, then the predictor's beside it
+    m["policies"][0]["predictor_command"] = e["predictor_command"]
+    (root / "MANIFEST.json").write_text(json.dumps(m))
+    calls = []
+    monkeypatch.setattr("subprocess.call", lambda argv, **k: calls.append(argv[3:]) or 0)
+    monkeypatch.setattr(pretrained, "ROOT", root)
+    out = tmp_path / "again"
+    assert pretrained.reproduce("transfer_cube", "bikc", out, root=root, demos=demos) == 0
+    assert calls[0][0] == "train" and "--predictor-only" not in calls[0] and str(out / "generator") in calls[0]
+    assert "--predictor-only" in calls[1] and calls[1][calls[1].index("--from") + 1] == str(out / "generator")
+    assert calls[1][calls[1].index("--out") + 1] == str(out / "policy")

@@ -16,8 +16,8 @@ import torch.nn.functional as F
 
 from .core import adapted_check
 
-__all__ = ["check_memory_tokens", "check_predictor_forward", "check_keypose_loss",
-           "reference_memory_tokens", "reference_predictor_forward", "reference_keypose_loss"]
+__all__ = ["check_memory_tokens", "check_predictor_forward", "check_keypose_loss", "check_bins_keypose",
+           "reference_memory_tokens", "reference_predictor_forward", "reference_keypose_loss", "reference_bins_keypose"]
 
 
 # --------------------------------------------------------------------------- references
@@ -39,6 +39,15 @@ def reference_predictor_forward(model, obs: dict, last_keypose: torch.Tensor):
 def reference_keypose_loss(model, batch: dict) -> torch.Tensor:
     """Eq. keypose_loss on normalized keyposes, averaged over the batch and the 14 dimensions."""
     return F.mse_loss(model(batch["obs"], batch["last_keypose"]), batch["target_keypose"])
+
+
+def reference_bins_keypose(logits: torch.Tensor, offsets: torch.Tensor, centers: torch.Tensor, u=None) -> torch.Tensor:
+    """The bins head's keypose ``(B, 14)``: bin k drawn by inverting softmax(logits)'s cumulative sum at
+    ``u`` (the first k whose cumulative probability exceeds u; ``u`` None: the most probable bin), then
+    ``centers[k] + offsets[b, k]``."""
+    from ..policies.predictor import bins_keypose
+
+    return bins_keypose(logits, offsets, centers, u)
 
 
 # --------------------------------------------------------------------------- cases
@@ -105,3 +114,21 @@ def check_keypose_loss(fn: Callable, **kw) -> Callable:
         batch = {"obs": obs, "last_keypose": last, "target_keypose": torch.rand(4, 14, generator=g) * 2 - 1}
         cases[label] = ((m, batch), {})
     return adapted_check("keypose_loss", fn, reference_keypose_loss, cases, **kw)
+
+
+def check_bins_keypose(fn: Callable, **kw) -> Callable:
+    """Exercise: ``bins_keypose(logits (B, K), offsets (B, K, 14), centers (K, 14), u (B,) or None) -> (B, 14)``."""
+    g = torch.Generator().manual_seed(13)
+    cases = {}
+    for k, b in ((3, 6), (8, 5)):
+        logits = torch.randn(b, k, generator=g) * 2
+        offsets = torch.randn(b, k, 14, generator=g) * 0.1
+        centers = torch.randn(k, 14, generator=g)
+        u = torch.rand(b, generator=g)
+        cases[f"{k} bins, batch {b}, drawn at u = {[round(x, 2) for x in u.tolist()]}"] = ((logits, offsets, centers, u), {})
+        cases[f"{k} bins, batch {b}, the most probable bin (u None)"] = ((logits, offsets, centers, None), {})
+    # a draw on the edge: u exactly at a cumulative probability belongs to the next bin
+    edge = torch.log(torch.tensor([[0.25, 0.25, 0.5]]))
+    cases["3 bins, u = 0.25 (exactly the first bin's cumulative probability)"] = (
+        (edge, torch.zeros(1, 3, 14), torch.arange(3.0)[:, None].repeat(1, 14), torch.tensor([0.25])), {})
+    return adapted_check("bins_keypose", fn, reference_bins_keypose, cases, **kw)

@@ -13,7 +13,8 @@ The head (``policy.predictor_head``) turns h into the next keypose (normalized j
   between them that neither order passes through.
 - ``bins``: K keypose bins (k-means centres of the training targets) plus a per-bin offset,
   after Behavior Transformers: cross-entropy on the nearest bin, squared error of the offset on
-  that bin only; at inference a bin is drawn from the softmax ('sample') or the most probable
+  that bin only (``policy.predictor_offsets``: one linear map of h per bin, or one MLP of h and the
+  bin shared by all bins, so that every sample teaches every bin how the object moves a keypose); at inference a bin is drawn from the softmax ('sample') or the most probable
   one taken ('mode'), and its centre plus offset is the target.
 - ``consistency``: a consistency model over the 14-D keypose conditioned on h, trained with
   consistency training (:func:`bikc_lite.consistency.ct_loss`, the paper's CT without the
@@ -89,7 +90,8 @@ class KeyposePredictor(nn.Module):
             self.head = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, QPOS_DIM))
         elif self.head_kind == "bins":
             # NOTE(bikc): policy.predictor_head = 'bins' or 'consistency' replaces the paper's MSE keypose regressor by a head that can represent several next keyposes (beyond the paper).
-            self.head = BinsHead(d, cfg.predictor_bins, cfg.predictor_offset_weight)
+            self.head = BinsHead(d, cfg.predictor_bins, cfg.predictor_offset_weight,
+                                 getattr(cfg, "predictor_offsets", "linear"), cfg.predictor_head_width)
         elif self.head_kind == "consistency":
             if consistency_cfg is None:
                 from ..config import ConsistencyConfig
@@ -201,13 +203,17 @@ def kmeans(x: np.ndarray, k: int, seed: int = 0, iters: int = 100) -> np.ndarray
 class BinsHead(nn.Module):
     """K keypose bins plus per-bin offsets (see the module doc): logits ``(B, K)`` and offsets ``(B, K, 14)`` from h."""
 
-    def __init__(self, d: int, bins: int, offset_weight: float):
+    def __init__(self, d: int, bins: int, offset_weight: float, offsets: str = "linear", width: int = 256):
         super().__init__()
-        self.k, self.offset_weight = int(bins), float(offset_weight)
+        self.k, self.offset_weight, self.offset_kind = int(bins), float(offset_weight), offsets
         self.register_buffer("centers", torch.zeros(self.k, QPOS_DIM))
         self.norm = nn.LayerNorm(d)
         self.logits = nn.Linear(d, self.k)
-        self.offsets = nn.Linear(d, self.k * QPOS_DIM)
+        if offsets == "linear":  # one linear map of h per bin (Behavior Transformers)
+            self.offsets = nn.Linear(d, self.k * QPOS_DIM)
+        else:  # 'conditioned': one MLP of [h, one-hot bin] shared by every bin
+            self.offsets = nn.Sequential(nn.Linear(d + self.k, width), nn.SiLU(), nn.Linear(width, width), nn.SiLU(),
+                                         nn.Linear(width, QPOS_DIM))
 
     def fit_centers(self, targets: torch.Tensor, seed: int) -> dict:
         c = kmeans(targets.double().numpy(), self.k, seed)
@@ -221,8 +227,14 @@ class BinsHead(nn.Module):
         return torch.cdist(target, self.centers.to(target.dtype)).argmin(dim=1)
 
     def parts(self, h: torch.Tensor):
+        """Logits ``(B, K)`` and every bin's offset ``(B, K, 14)``."""
         h = self.norm(h)
-        return self.logits(h), self.offsets(h).view(h.shape[0], self.k, QPOS_DIM)
+        if self.offset_kind == "linear":
+            return self.logits(h), self.offsets(h).view(h.shape[0], self.k, QPOS_DIM)
+        b = h.shape[0]
+        onehot = torch.eye(self.k, dtype=h.dtype, device=h.device).expand(b, -1, -1)
+        both = torch.cat([h[:, None].expand(-1, self.k, -1), onehot], dim=-1)
+        return self.logits(h), self.offsets(both)
 
     def loss(self, h, target, step=0, total_steps=1):
         logits, offsets = self.parts(h)
