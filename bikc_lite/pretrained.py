@@ -72,8 +72,8 @@ def folder_name(task: str, order: str | None = None) -> str:
     """``<task>``, or ``<task>_order_<order>`` for a policy trained on one-arm-first demos
     (``demos --order``, :mod:`bikc_lite.sim.demos`). Any other order is refused: the name becomes a path."""
     if order not in SHIPPED_ORDERS:
-        raise ValueError(f"demo order {order!r} is not one of A, B, both (or none); a shipped policy's folder is "
-                         f"named after it, so nothing else is accepted")
+        raise ValueError(f"demo order {order!r} (a demos summary.json's 'order') is not one of A, B, both (or none); "
+                         f"a shipped policy's folder is named after it, so nothing else is accepted")
     return task if order is None else f"{task}_order_{order}"
 
 
@@ -255,23 +255,11 @@ def train_command(report: dict, steps_flag: bool) -> list[str]:
     return cmd + ["--demos", "{demos}", "--out", "{out}", "--no-progress"]
 
 
-def predictor_command(report: dict) -> list[str] | None:
-    """For a ``train --predictor-only`` run: the argv that trains its predictor beside the generator that
-    :func:`train_command` reproduces (``{generator}`` the generator's folder); None for any other run."""
-    po = report.get("predictor_only")
-    if not po:
-        return None
-    cmd = ["train", "--task", report["task"], "--policy", report["policy"], "--obs", report["obs"],
-           "--seed", str(po["seed"]), "--predictor-only", "--from", "{generator}",
-           "--predictor-steps", str(po["steps"])]
-    for o in po.get("overrides") or []:
-        cmd += ["--set", o]
-    return cmd + ["--demos", "{demos}", "--out", "{out}", "--no-progress"]
-
-
 def _command_matches(e: dict, report: dict) -> bool:
     """Whether the entry's command is the train command its ``train.json`` records (with or without --steps),
     and its predictor command (if any) the one of a predictor-only run."""
+    from .train_keypose import predictor_command
+
     pred = predictor_command(report)
     if (e.get("predictor_command") or None) != ("python -m bikc_lite " + shlex.join(pred) if pred else None):
         return False
@@ -309,16 +297,15 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
     base = get_preset(rep["preset"])
     steps_flag = stored.train.generator_steps != base.train.generator_steps
     demos = shipped_demos(Path(rep["demos"]), None if demos is None else Path(demos))
+    from .train_keypose import check_predictor_demos, predictor_command
+
     pred_cmd = predictor_command(rep)
     if pred_cmd is not None:
-        _check_predictor_demos(rep, demos)
+        check_predictor_demos(rep, demos)
     summary = json.loads((demos / "summary.json").read_text()) if (demos / "summary.json").is_file() else {}
     n_demos = int(summary.get("episodes", rep["train_episodes"] + rep["val_episodes"]))
     demo_seed = int(summary.get("seed", 0))
-    order = summary.get("order")
-    if order not in SHIPPED_ORDERS:
-        raise ValueError(f"{demos / 'summary.json'}: its order {order!r} is not one of A, B, both (or absent); "
-                         f"the demos summary was edited or is not this project's; nothing was shipped")
+    order = summary.get("order")  # folder_name refuses anything but A, B, both or None before any file is touched
     belt = rep.get("belt_speed") if spec.belt_speed else None  # evaluated where it was trained
     final = policy_dir(task, kind, root, order)
     if final.is_dir():
@@ -365,19 +352,6 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
         shutil.rmtree(folder, ignore_errors=True)  # the shipped policy and the manifest are as they were
         raise
     return e
-
-
-def _check_predictor_demos(rep: dict, demos: Path) -> None:
-    """A predictor-only run ships only when its predictor learned from the same demos as its generator (the
-    manifest records one demo set, which ``reproduce`` regenerates for both commands)."""
-    pd = Path(rep["predictor_only"]["demos"])
-    if not pd.is_dir():
-        raise FileNotFoundError(f"the predictor's demos {pd} (train.json predictor_only.demos) are not here; "
-                                f"they must be the generator's demos to ship this run")
-    mine, theirs = file_digests(sorted(pd.glob("*.hdf5"))), file_digests(sorted(Path(demos).glob("*.hdf5")))
-    if mine != theirs:
-        raise ValueError(f"the predictor was trained on {pd}, which differs from the generator's demos {demos}; "
-                         f"a shipped policy's two models learn from one demo set")
 
 
 def _demos_entry(task: str, demos: Path, n: int, seed: int, order: str | None, belt_speed: float | None = None) -> dict:

@@ -400,7 +400,9 @@ def main(args) -> int:
     if not 0 <= args.seed <= 2**32 - 1:
         raise ValueError(f"--seed must be a whole number in 0..2**32 - 1, got {args.seed}")
     if args.predictor_only or args.source is not None:
-        return _main_predictor_only(args)
+        from .train_keypose import main as predictor_only_main
+
+        return predictor_only_main(args)
     preset = override(get_preset(preset_name(args.preset)), args.set, TRAINING_SECTIONS)
     task_spec(args.task)  # a clear error naming the valid tasks
     if not Path(args.demos).is_dir():
@@ -419,34 +421,3 @@ def main(args) -> int:
     print(f"checkpoint: {Path(args.out).resolve()} (train.json beside it)")
     return 0
 
-
-def _main_predictor_only(args) -> int:
-    """``train --predictor-only --from DIR``: checks, then :func:`bikc_lite.train_keypose.train_predictor_only`."""
-    from .policies.policy import read_checkpoint_meta
-    from .train_keypose import train_predictor_only
-
-    if not (args.predictor_only and args.source is not None):
-        raise ValueError("--predictor-only and --from go together: --predictor-only --from DIR trains a new keypose "
-                         "predictor beside the generator of the BiKC checkpoint DIR")
-    if args.steps is not None:
-        raise ValueError("--steps sets generator steps; with --predictor-only the generator is not trained "
-                         "(use --predictor-steps)")
-    if args.preset is not None:
-        raise ValueError("--preset does not apply with --predictor-only: the preset is the --from checkpoint's")
-    meta = read_checkpoint_meta(args.source)
-    for flag, want, have in (("--task", args.task, meta["task"]), ("--policy", args.policy, meta["kind"]),
-                             ("--obs", args.obs, meta["obs"])):
-        if want != have:
-            raise ValueError(f"{flag} {want} does not match the --from checkpoint {args.source} ({have})")
-    if not Path(args.demos).is_dir():
-        raise FileNotFoundError(f"--demos {args.demos} is not a folder of episodes")
-    _, rep = train_predictor_only(args.source, args.demos, args.out, assignments=args.set, seed=args.seed,
-                                  predictor_steps=args.predictor_steps, progress=not args.no_progress,
-                                  overwrite=args.overwrite)
-    off = rep["offline"]
-    print(f"trained a {rep['predictor_head']['kind']} keypose predictor beside {args.source}'s generator in "
-          f"{rep['predictor']['seconds']:.0f} s: loss {rep['predictor']['final_loss']:.4f} "
-          f"(val {rep['predictor']['final_val_loss']}); held-out keypose error per stage "
-          f"{ {k: round(v, 3) for k, v in off.get('keypose_l2_raw_per_stage', {}).items()} }")
-    print(f"checkpoint: {Path(args.out).resolve()} (train.json beside it)")
-    return 0

@@ -134,3 +134,61 @@ def train_predictor_only(source, demos, out, *, assignments=(), seed: int = 0, p
     write_json(out / "train.json", report)
     (out / "resume_predictor.pt").unlink(missing_ok=True)
     return policy, report
+
+
+def predictor_command(report: dict) -> list[str] | None:
+    """For a ``train --predictor-only`` run: the argv that trains its predictor beside the generator that
+    :func:`train_command` reproduces (``{generator}`` the generator's folder); None for any other run."""
+    po = report.get("predictor_only")
+    if not po:
+        return None
+    cmd = ["train", "--task", report["task"], "--policy", report["policy"], "--obs", report["obs"],
+           "--seed", str(po["seed"]), "--predictor-only", "--from", "{generator}",
+           "--predictor-steps", str(po["steps"])]
+    for o in po.get("overrides") or []:
+        cmd += ["--set", o]
+    return cmd + ["--demos", "{demos}", "--out", "{out}", "--no-progress"]
+
+
+def check_predictor_demos(rep: dict, demos: Path) -> None:
+    """A predictor-only run ships only when its predictor learned from the same demos as its generator (the
+    manifest records one demo set, which ``reproduce`` regenerates for both commands)."""
+    pd = Path(rep["predictor_only"]["demos"])
+    if not pd.is_dir():
+        raise FileNotFoundError(f"the predictor's demos {pd} (train.json predictor_only.demos) are not here; "
+                                f"they must be the generator's demos to ship this run")
+    mine, theirs = file_digests(sorted(pd.glob("*.hdf5"))), file_digests(sorted(Path(demos).glob("*.hdf5")))
+    if mine != theirs:
+        raise ValueError(f"the predictor was trained on {pd}, which differs from the generator's demos {demos}; "
+                         f"a shipped policy's two models learn from one demo set")
+
+
+def main(args) -> int:
+    """``train --predictor-only --from DIR``: checks, then :func:`bikc_lite.train_keypose.train_predictor_only`."""
+    from .policies.policy import read_checkpoint_meta
+
+    if not (args.predictor_only and args.source is not None):
+        raise ValueError("--predictor-only and --from go together: --predictor-only --from DIR trains a new keypose "
+                         "predictor beside the generator of the BiKC checkpoint DIR")
+    if args.steps is not None:
+        raise ValueError("--steps sets generator steps; with --predictor-only the generator is not trained "
+                         "(use --predictor-steps)")
+    if args.preset is not None:
+        raise ValueError("--preset does not apply with --predictor-only: the preset is the --from checkpoint's")
+    meta = read_checkpoint_meta(args.source)
+    for flag, want, have in (("--task", args.task, meta["task"]), ("--policy", args.policy, meta["kind"]),
+                             ("--obs", args.obs, meta["obs"])):
+        if want != have:
+            raise ValueError(f"{flag} {want} does not match the --from checkpoint {args.source} ({have})")
+    if not Path(args.demos).is_dir():
+        raise FileNotFoundError(f"--demos {args.demos} is not a folder of episodes")
+    _, rep = train_predictor_only(args.source, args.demos, args.out, assignments=args.set, seed=args.seed,
+                                  predictor_steps=args.predictor_steps, progress=not args.no_progress,
+                                  overwrite=args.overwrite)
+    off = rep["offline"]
+    print(f"trained a {rep['predictor_head']['kind']} keypose predictor beside {args.source}'s generator in "
+          f"{rep['predictor']['seconds']:.0f} s: loss {rep['predictor']['final_loss']:.4f} "
+          f"(val {rep['predictor']['final_val_loss']}); held-out keypose error per stage "
+          f"{ {k: round(v, 3) for k, v in off.get('keypose_l2_raw_per_stage', {}).items()} }")
+    print(f"checkpoint: {Path(args.out).resolve()} (train.json beside it)")
+    return 0
