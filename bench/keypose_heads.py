@@ -46,7 +46,7 @@ def main(argv=None) -> int:
 
         def call(pol=pol, cur=cur, last=last):
             with torch.no_grad():
-                pol.predictor(cur, last, sampling=pol.keypose_sampling, rng=pol._keypose_rng)
+                pol.next_keypose(cur, last)
         calls.append(call)
     rounds = [[time_call(f, repeats=a.repeats, warmup=5)["median_ms"] for f in calls] for _ in range(a.rounds)]
     print(f"torch threads {torch.get_num_threads()}; {a.rounds} rounds x {a.repeats} calls, batch of one")

@@ -43,7 +43,7 @@ def first_target_draws(policy, task_env, seed: int, samples: int = 1) -> np.ndar
                            dtype=torch.float32).unsqueeze(0).to(policy.device)
     out = []
     for _ in range(samples):
-        pred = policy.predictor(cur, last, sampling=policy.keypose_sampling, rng=policy._keypose_rng)
+        pred = policy.next_keypose(cur, last)
         out.append(policy.normalizer.unnormalize("qpos", pred[0].cpu().double().numpy()))
     policy.reset(seed)
     return np.asarray(out)

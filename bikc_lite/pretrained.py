@@ -283,25 +283,19 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
     from .config import get_preset, preset_from_dict
     from .evaluate import evaluate_policy, json_report, rollout_steps
     from .policies import load_policy, read_checkpoint_meta
+    from .train_keypose import predictor_entry
 
     run, root = Path(run), Path(root or ROOT)
     check_choice("storage", storage := storage or ("float16" if half else "float32"), tuple(STORAGE))
     meta = read_checkpoint_meta(run)
-    report_path = run / "train.json"
-    if not report_path.is_file():
+    if not (run / "train.json").is_file():
         raise FileNotFoundError(f"{run} has no train.json; ship only runs made by the train command")
-    rep = json.loads(report_path.read_text())
+    rep = json.loads((run / "train.json").read_text())
     task, kind = meta["task"], meta["kind"]
-    spec = task_spec(task)
-    stored = preset_from_dict(meta["preset"])
-    base = get_preset(rep["preset"])
-    steps_flag = stored.train.generator_steps != base.train.generator_steps
+    spec, base = task_spec(task), get_preset(rep["preset"])
+    steps_flag = preset_from_dict(meta["preset"]).train.generator_steps != base.train.generator_steps
     demos = shipped_demos(Path(rep["demos"]), None if demos is None else Path(demos))
-    from .train_keypose import check_predictor_demos, predictor_command
-
-    pred_cmd = predictor_command(rep)
-    if pred_cmd is not None:
-        check_predictor_demos(rep, demos)
+    predictor_part = predictor_entry(rep, demos)  # a predictor trained on its own: its command too
     summary = json.loads((demos / "summary.json").read_text()) if (demos / "summary.json").is_file() else {}
     n_demos = int(summary.get("episodes", rep["train_episodes"] + rep["val_episodes"]))
     demo_seed = int(summary.get("seed", 0))
@@ -331,7 +325,7 @@ def add(run: Path, *, machine: str, commit: str | None = None, note: str | None 
             "task": task, "policy": kind, **({"order": order} if order else {}),
             "obs": meta["obs"], "seed": rep["seed"], "preset": rep["preset"],
             "command": "python -m bikc_lite " + shlex.join(train_command(rep, steps_flag)),
-            **({"predictor_command": "python -m bikc_lite " + shlex.join(pred_cmd)} if pred_cmd else {}),
+            **predictor_part,
             "demos": _demos_entry(task, demos, n_demos, demo_seed, order, belt),
             **({"belt_speed": belt} if belt is not None else {}),
             "commit": commit or rep.get("commit"),

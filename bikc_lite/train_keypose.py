@@ -10,6 +10,7 @@ that keeps the source's generator record and says where the generator came from 
 
 from __future__ import annotations
 
+import shlex
 import time
 from pathlib import Path
 
@@ -148,6 +149,16 @@ def predictor_command(report: dict) -> list[str] | None:
     for o in po.get("overrides") or []:
         cmd += ["--set", o]
     return cmd + ["--demos", "{demos}", "--out", "{out}", "--no-progress"]
+
+
+def predictor_entry(rep: dict, demos: Path) -> dict:
+    """``{"predictor_command": ...}`` for a ``train --predictor-only`` run (checked to have learned from the
+    generator's demos), else {}."""
+    cmd = predictor_command(rep)
+    if cmd is None:
+        return {}
+    check_predictor_demos(rep, demos)
+    return {"predictor_command": "python -m bikc_lite " + shlex.join(cmd)}
 
 
 def check_predictor_demos(rep: dict, demos: Path) -> None:

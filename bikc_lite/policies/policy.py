@@ -23,6 +23,7 @@ from ..config import Preset, preset_from_dict
 from ..utils import atomic_path, versions, write_json
 from .act import TemporalEnsemble
 from .encoders import ObsSpec, resize_images
+from .predictor import check_keypose_sampling  # noqa: F401  (re-exported)
 
 CHECKPOINT_FORMAT = 1
 
@@ -249,11 +250,19 @@ class Policy:
             return float(self.first_keypose_threshold)
         return float(self.keypose_threshold)
 
+    def next_keypose(self, obs: dict, last: torch.Tensor) -> torch.Tensor:
+        """The predictor's next keypose ``(B, 14)`` (normalized) from a batch of current observations and
+        normalized last keyposes; a modal head draws it with ``keypose_sampling`` from the policy's own
+        keypose generator (any other predictor module is called as ``predictor(obs, last)``)."""
+        if self.modal_keypose:
+            return self.predictor(obs, last, sampling=self.keypose_sampling, rng=self._keypose_rng)
+        return self.predictor(obs, last)
+
     def _predict_target(self, cur: dict, deviation: float) -> None:
         obs = {k: v.unsqueeze(0).to(self.device) for k, v in cur.items()}
         last = torch.as_tensor(self.normalizer.normalize("qpos", self.last_keypose),
                                dtype=torch.float32).unsqueeze(0).to(self.device)
-        pred = self.predictor(obs, last, sampling=self.keypose_sampling, rng=self._keypose_rng)[0].cpu().double().numpy()
+        pred = self.next_keypose(obs, last)[0].cpu().double().numpy()
         self.target_keypose = self.normalizer.unnormalize("qpos", pred)
         self._arrival_keypose = self.target_keypose
         if self.keypose_intervention is not None:
@@ -335,15 +344,6 @@ class Policy:
 
 KEYPOSE_RNG_OFFSET = 7_777_777
 """Added to an episode's seed to seed the keypose head's own generator (:meth:`Policy.reset`)."""
-
-
-def check_keypose_sampling(value) -> str:
-    """A valid keypose sampling choice: 'sample' or 'mode'."""
-    from .predictor import KEYPOSE_SAMPLING
-
-    if value not in KEYPOSE_SAMPLING:
-        raise ValueError(f"keypose sampling must be one of {', '.join(KEYPOSE_SAMPLING)}; got {value!r}")
-    return value
 
 
 KEYPOSE_JOINTS = ("all", "arms")

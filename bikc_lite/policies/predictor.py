@@ -42,6 +42,13 @@ KEYPOSE_SAMPLING = ("sample", "mode")
 """How a modal head picks the next keypose: drawn from its distribution, or its most probable answer."""
 
 
+def check_keypose_sampling(value) -> str:
+    """A valid keypose sampling choice: 'sample' or 'mode'."""
+    if value not in KEYPOSE_SAMPLING:
+        raise ValueError(f"keypose sampling must be one of {', '.join(KEYPOSE_SAMPLING)}; got {value!r}")
+    return value
+
+
 class DecoderLayer(nn.Module):
     """Pre-norm transformer decoder layer that keeps its cross-attention weights.
 
