@@ -227,3 +227,49 @@ def test_bins_keypose_inverts_the_softmax_cdf_and_takes_the_argmax_without_draws
     ks = bins_keypose(logits.repeat(n, 1), offsets.repeat(n, 1, 1), centers, u)[:, 0] - 0.25
     freq = torch.bincount(ks.round().long(), minlength=3).float() / n
     assert torch.allclose(freq, torch.tensor([0.2, 0.5, 0.3]), atol=0.015)
+
+
+class _FixedTarget(torch.nn.Module):
+    """A predictor whose first target is given per seed (raw joints; the normalizer is the identity below)."""
+
+    def __init__(self, targets):
+        super().__init__()
+        self.targets, self.seed = targets, None
+
+    def forward(self, obs, last):
+        return torch.tensor(np.array(self.targets[self.seed]), dtype=torch.float32)[None]
+
+
+def test_first_targets_measure_distances_to_each_order_and_to_their_mean(monkeypatch):
+    from bikc_lite import first_targets
+    from bikc_lite.normalizer import Normalizer
+    from bikc_lite.aloha import task_spec
+    from bikc_lite.policies import build_policy
+
+    d = task_spec("insertion").state_dim - 14
+    ident = Normalizer({"qpos": {"min": -np.ones(14), "max": np.ones(14)},
+                        "action": {"min": -np.ones(14), "max": np.ones(14)},
+                        "object_poses": {"min": -np.ones(d), "max": np.ones(d)}})
+    pol = build_policy("bikc", "insertion", "state", ident, P)
+    seeds = (2000, 2001)
+    refs = {s: first_targets.order_keyposes("insertion", s) for s in seeds}
+    # brute-force references: seed 2000 answers order A's keypose itself, seed 2001 the two orders' mean
+    fixed = _FixedTarget({2000: refs[2000]["A"], 2001: (refs[2001]["A"] + refs[2001]["B"]) / 2})
+    pol.predictor = fixed
+    real_reset = pol.reset
+
+    def reset(seed=None):
+        fixed.seed = seed
+        real_reset(seed)
+    monkeypatch.setattr(pol, "reset", reset)
+    rep = first_targets.first_target_report(pol, "insertion", seeds)
+    a, m = rep["per_seed"]
+    arms = list(range(6)) + list(range(7, 13))
+    apart = np.linalg.norm(refs[2000]["A"][arms] - refs[2000]["B"][arms])
+    assert a["nearest"] == pytest.approx(0, abs=1e-5) and a["order"] == "A" and a["hit"] and not a["closer_to_mean"]
+    assert a["to_mean"] == pytest.approx(apart / 2, rel=1e-5) and a["orders_apart"] == pytest.approx(apart, rel=1e-5)
+    half = np.linalg.norm(refs[2001]["A"][arms] - refs[2001]["B"][arms]) / 2
+    assert m["to_mean"] == pytest.approx(0, abs=1e-5) and m["nearest"] == pytest.approx(half, rel=1e-5)
+    assert m["closer_to_mean"] and not m["hit"]
+    s = rep["summary"]
+    assert s["closer_to_mean"] == 0.5 and s["hit_rate"] == 0.5 and s["first_order_A"] + s["first_order_B"] == 2
