@@ -364,8 +364,10 @@ def load_demo_episodes(paths: Sequence, obs_keys: Sequence[str] = ("qpos",), cfg
                 if arr is None:
                     raise ValueError(f"{path}: no {key!r} array (observation {key!r} requested)")
                 obs[key] = np.asarray(arr, dtype=np.float64).reshape(len(arr), -1)
+        attrs = {k: (int(v) if k == "seed" else str(v)) for k, v in (getattr(ep, "attrs", None) or {}).items()
+                 if k in ("seed", "order")}
         out.append(StagedEpisode(ep.qpos, ep.action, kp, obs, name=str(path), keypose_config=kp_cfg,
-                                 keypose_source=source))
+                                 keypose_source=source, attrs=attrs))
     return out
 
 

@@ -29,6 +29,8 @@ class StagedEpisode:
     """The keypose settings that found :attr:`keyposes` (None: unknown)."""
     keypose_source: str = "given"
     """'stored' (read from the file), 'computed' (found while loading) or 'given'."""
+    attrs: dict = field(default_factory=dict)
+    """What the file records of how it was made: its ``seed`` and, for two-order demos, its ``order``."""
 
     def __post_init__(self):
         try:

@@ -45,7 +45,26 @@ def fit_predictor(policy, kp_train, kp_val, *, preset: Preset, device: str, seed
         mode = keypose_error(policy.predictor, kp_val_b, policy.normalizer, device, sampling="mode")
         offline["keypose_l2_raw_per_stage_mode"] = mode.get("keypose_l2_raw_per_stage", {})
     torch.set_rng_state(torch_state)
+    targets = heldout_first_targets(policy, kp_val)
+    if targets is not None:
+        offline["first_targets"] = targets
     return {"predictor": _summary(r), "predictor_head": head, "offline": offline}
+
+
+def heldout_first_targets(policy, kp_val, samples: int = 10) -> dict | None:
+    """:func:`bikc_lite.first_targets.first_target_report`'s summary from the initial states of the held-out
+    episodes when they were demonstrated in more than one order (None otherwise): where the first target lies
+    against each order's first keypose and their mean, from states the predictor did not learn from."""
+    from .aloha import task_spec
+    from .first_targets import first_target_report
+
+    episodes = getattr(kp_val, "episodes", None) or []
+    orders = {ep.attrs.get("order") for ep in episodes}
+    if not task_spec(policy.task).orders or len(orders - {None}) < 2 or any("seed" not in ep.attrs for ep in episodes):
+        return None
+    seeds = [ep.attrs["seed"] for ep in episodes]
+    policy.predictor.eval()
+    return first_target_report(policy, policy.task, seeds, samples)["summary"]
 
 
 def predictor_preset(source: Preset, assignments) -> Preset:

@@ -273,3 +273,23 @@ def test_first_targets_measure_distances_to_each_order_and_to_their_mean(monkeyp
     assert m["closer_to_mean"] and not m["hit"]
     s = rep["summary"]
     assert s["closer_to_mean"] == 0.5 and s["hit_rate"] == 0.5 and s["first_order_A"] + s["first_order_B"] == 2
+
+
+def test_train_json_measures_first_targets_only_on_held_out_episodes_of_two_orders():
+    from types import SimpleNamespace
+
+    from bikc_lite.normalizer import Normalizer
+    from bikc_lite.aloha import task_spec
+    from bikc_lite.policies import build_policy
+    from bikc_lite.train_keypose import heldout_first_targets
+
+    d = task_spec("insertion").state_dim - 14
+    ident = Normalizer({"qpos": {"min": -np.ones(14), "max": np.ones(14)},
+                        "action": {"min": -np.ones(14), "max": np.ones(14)},
+                        "object_poses": {"min": -np.ones(d), "max": np.ones(d)}})
+    pol = build_policy("bikc", "insertion", "state", ident, P)
+    ep = lambda seed, order: SimpleNamespace(attrs={"seed": seed, "order": order})  # noqa: E731
+    one_order = SimpleNamespace(episodes=[ep(3, "A"), ep(5, "A")])
+    assert heldout_first_targets(pol, one_order) is None
+    rep = heldout_first_targets(pol, SimpleNamespace(episodes=[ep(3, "A"), ep(4, "B")]), samples=2)
+    assert rep["seeds"] == [3, 4] and rep["samples_per_seed"] == 2 and 0 <= rep["hit_rate"] <= 1
