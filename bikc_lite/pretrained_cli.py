@@ -49,6 +49,9 @@ def markdown_table(root: Path | None = None) -> str:
         second = r.get("second_block")
         cmd = e["command"]
         recipe = e["preset"] + "".join(f", `{t}`" for t in shlex.split(cmd) if t.startswith(("consistency.", "train.")))
+        pred = shlex.split(e.get("predictor_command") or "")  # a predictor trained on its own beside the generator
+        if pred:
+            recipe += "; predictor " + " ".join(f"`{t}`" for t in pred if t.startswith("policy.predictor_"))
         lines.append("| " + " | ".join([
             _task_cell(e), e["policy"], recipe, str(e["steps"]["generator"]),
             e["weights"].split(" ")[0], f"{e['train_seconds'] / 60:.0f} min",

@@ -400,6 +400,9 @@ def test_a_predictor_trained_beside_a_shipped_generator_ships_with_both_commands
     pred = shlex.split(e["predictor_command"])
     assert pred[pred.index("--from") + 1] == "{generator}" and "policy.predictor_head=bins" in pred
     assert pretrained.verify(root) == []
+    from bikc_lite.pretrained_cli import markdown_table
+
+    assert "predictor `policy.predictor_head=bins` `policy.predictor_bins=2`" in markdown_table(root)
     # an edited predictor command is found, like an edited train command
     m = json.loads((root / "MANIFEST.json").read_text())
     m["policies"][0]["predictor_command"] = e["predictor_command"].replace("predictor_bins=2", "predictor_bins=3")
