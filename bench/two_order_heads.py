@@ -27,8 +27,8 @@ sys.path.insert(0, str(ROOT))
 
 from bikc_lite.report import wilson_interval  # noqa: E402
 
-GEN = {0: "data/pretrained/insertion_order_both/bikc (shipped generator, seed 0)",
-       1: "train --preset reference --task insertion --policy bikc --seed 1 --set consistency.denoise_weight=1 "
+GEN = {0: "data/pretrained/insertion_order_both/bikc (shipped generator, seed 0; CP: data/pretrained/insertion_order_both/cp)",
+       1: "train --preset reference --task insertion --policy bikc|cp --seed 1 --set consistency.denoise_weight=1 "
           "--demos data/demos/insertion_order_both"}
 BINS = "--set policy.predictor_head=bins --set policy.predictor_bins=8 --set policy.predictor_offset_weight={w}"
 HEADS = {
@@ -36,10 +36,16 @@ HEADS = {
     "bins8_w10": ("bins, K = 8, offset weight 10, 3 000 steps", BINS.format(w=10)),
     "bins8_w100": ("bins, K = 8, offset weight 100, 3 000 steps", BINS.format(w=100)),
     "bins8_w100_10k": ("bins, K = 8, offset weight 100, 10 000 steps", BINS.format(w=100) + " --predictor-steps 10000"),
+    "bins8_w100_20k": ("bins, K = 8, offset weight 100, 20 000 steps", BINS.format(w=100) + " --predictor-steps 20000"),
+    "bins8_w100_40k": ("bins, K = 8, offset weight 100, 40 000 steps", BINS.format(w=100) + " --predictor-steps 40000"),
     "consistency": ("consistency model over the keypose, 3 000 steps", "--set policy.predictor_head=consistency"),
+    "shipped": ("the shipped two-order BiKC (bins, 10 000 steps, float16)", BINS.format(w=100) + " --predictor-steps 10000"),
+    "cp": ("CP: the generator without a keypose (its own training)", "train --policy cp, the same recipe"),
 }
-ROWS = [  # (head, generator seed, calls per chunk, keypose sampling, eval report name without _s<block>.json)
-    ("mse", 0, 1, None, "shipped:insertion_order_both/bikc"),
+ROWS = [  # (head, generator seed, calls per chunk, keypose sampling, reports: eval report name without _s<block>.json)
+    ("mse", 0, 1, None, "recorded:two_orders:bikc"),  # the float32 run of docs/keypose_conditions.json
+    ("consistency", 0, 1, "sample", "cons_k1"),
+    ("consistency", 0, 2, "sample", "cons_k2"),
     ("bins8_w10", 0, 1, "sample", "bins8_k1"),
     ("bins8_w10", 0, 2, "sample", "bins8_k2"),
     ("bins8_w100", 0, 1, "sample", "b8w100_k1"),
@@ -47,13 +53,47 @@ ROWS = [  # (head, generator seed, calls per chunk, keypose sampling, eval repor
     ("bins8_w100_10k", 0, 1, "sample", "st10k_k1"),
     ("bins8_w100_10k", 0, 2, "sample", "st10k_k2"),
     ("bins8_w100_10k", 0, 2, "mode", "st10km_k2"),
+    ("bins8_w100_20k", 0, 1, "sample", "st20k_k1"),
+    ("bins8_w100_20k", 0, 2, "sample", "st20k_k2"),
+    ("bins8_w100_40k", 0, 2, "sample", "st40k_k2"),
+    ("mse", 1, 1, None, "s1mse_k1"),
     ("bins8_w100_10k", 1, 1, "sample", "s1_k1"),
     ("bins8_w100_10k", 1, 2, "sample", "s1_k2"),
-    ("mse", 1, 1, None, "s1mse_k1"),
+    ("bins8_w100_20k", 1, 1, "sample", "s1st20k_k1"),
+    ("bins8_w100_20k", 1, 2, "sample", "s1st20k_k2"),
+    ("shipped", 0, 1, "sample", "shipped:insertion_order_both/bikc"),
+    ("shipped", 0, 2, "sample", "ship_k2"),
+    ("cp", 0, 1, None, "recorded:two_orders:cp"),
+    ("cp", 0, 2, None, "cp0_k2"),
+    ("cp", 1, 1, None, "cp1_k1"),
+    ("cp", 1, 2, None, "cp1_k2"),
 ]
-FIRST_TARGETS = {"mse": "ft_mse", "bins8_w10": "ft_bins8_w10", "bins8_w100_10k": "ft_st10k", "consistency": "ft_consistency",
-                 "bins8_w100_10k seed 1": "ft_s1"}
+POOLED = [  # (label, rows pooled): the adopted recipe over both generator seeds
+    ("bins, K = 8, offset weight 100, 10 000 steps, seeds 0 + 1", 1, ("st10k_k1", "s1_k1")),
+    ("bins, K = 8, offset weight 100, 10 000 steps, seeds 0 + 1", 2, ("st10k_k2", "s1_k2")),
+    ("bins, K = 8, offset weight 100, 20 000 steps, seeds 0 + 1", 1, ("st20k_k1", "s1st20k_k1")),
+    ("bins, K = 8, offset weight 100, 20 000 steps, seeds 0 + 1", 2, ("st20k_k2", "s1st20k_k2")),
+    ("the paper's MSE regressor, seeds 0 + 1", 1, ("recorded:two_orders:bikc", "s1mse_k1")),
+    ("CP, seeds 0 + 1", 1, ("recorded:two_orders:cp", "cp1_k1")),
+    ("CP, seeds 0 + 1", 2, ("cp0_k2", "cp1_k2")),
+]
+FIRST_TARGETS = {"mse": "ft_mse", "consistency": "ft_consistency", "bins8_w10": "ft_bins8_w10",
+                 "bins8_w100_10k": "ft_st10k", "bins8_w100_20k": "ft_st20k", "bins8_w100_40k": "ft_st40k",
+                 "bins8_w100_10k, seed 1": "ft_s1", "bins8_w100_20k, seed 1": "ft_s1st20k"}
 BLOCKS = (1000, 5000)
+
+
+def _recorded(name: str) -> dict:
+    """A two-order run recorded in docs/keypose_conditions.json (``recorded:two_orders:<policy>``), as one report of
+    both blocks pooled."""
+    kind = name.split(":")[2]
+    x = next(r for r in json.loads((ROOT / "docs" / "keypose_conditions.json").read_text())["two_orders"]
+             if r["policy"] == kind)
+    run = x["runs"][0]
+    return {"per_block": [100 * run["blocks"][str(b)][0] / run["blocks"][str(b)][1] for b in BLOCKS],
+            "successes": x["successes"],
+            "episodes": x["episodes"], "both_held": 100 * x["first_stage"][0] / x["first_stage"][1],
+            "grasp_order": x["grasp"], "reach_order": x["reach"]}
 
 
 def _read(evals: Path, name: str, block: int) -> dict | None:
@@ -74,6 +114,11 @@ def _read(evals: Path, name: str, block: int) -> dict | None:
 
 
 def row_numbers(evals: Path, head: str, seed: int, calls: int, sampling, name: str) -> dict | None:
+    if name.startswith("recorded:"):
+        r = _recorded(name)
+        lo, hi = wilson_interval(r["successes"], r["episodes"])
+        return {"head": head, "generator_seed": seed, "calls": calls, "sampling": sampling, "reports": name,
+                "overall": 100 * r["successes"] / r["episodes"], "ci95": [100 * lo, 100 * hi], **r}
     reps = [_read(evals, name, b) for b in BLOCKS]
     if any(r is None for r in reps):
         return None
@@ -108,7 +153,7 @@ def first_target_numbers(evals: Path) -> dict:
 
 
 def markdown(table: dict) -> str:
-    lines = ["| predictor head (beside the generator of seed) | calls per chunk | overall, 1000 / 5000 -> pooled | both held | reach order A / B / mixed | grasp order A / B / mixed / neither |",
+    lines = ["| targets (generator training seed) | calls per chunk | overall, 1000 / 5000 -> pooled | both held | reach order A / B / mixed | grasp order A / B / mixed / neither |",
              "|---|---|---|---|---|---|"]
     for r in table["rows"]:
         if r.get("missing"):
@@ -117,15 +162,27 @@ def markdown(table: dict) -> str:
         reach = r.get("reach_order", {})
         grasp = r.get("grasp_order", {})
         samp = f", {r['sampling']}" if r["sampling"] else ""
-        lines.append(f"| {HEADS[r['head']][0]}{samp} (seed {r['generator_seed']}){' (carried)' if r.get('carried') else ''} | "
+        lines.append(f"| {HEADS[r['head']][0]}{samp} (seed {r['generator_seed']}) | "
                      f"{r['calls']} | {' / '.join(f'{x:.0f}' for x in r['per_block'])}% -> **{r['overall']:.0f}% "
                      f"[{r['ci95'][0]:.0f}, {r['ci95'][1]:.0f}]** | {r['both_held']:.0f}% | "
                      + (" / ".join(str(reach.get(m, 0)) for m in ("A", "B", "mixed")) if reach else "-") + " | "
                      + (" / ".join(str(grasp.get(m, 0)) for m in ("A", "B", "mixed", "neither")) if grasp else "-") + " |")
+    lines += ["", "| pooled over the generator's two training seeds | calls per chunk | overall | both held | reach order A / B / mixed | grasp order A / B / mixed / neither |",
+              "|---|---|---|---|---|---|"]
+    for r in table.get("pooled", []):
+        if r.get("missing"):
+            lines.append(f"| {r['label']} | {r['calls']} | not measured | | | |")
+            continue
+        reach, grasp = r.get("reach_order", {}), r.get("grasp_order", {})
+        lines.append(f"| {r['label']} | {r['calls']} | **{r['overall']:.0f}% [{r['ci95'][0]:.0f}, {r['ci95'][1]:.0f}]** "
+                     f"({r['successes']}/{r['episodes']}) | {r['both_held']:.0f}% | "
+                     + " / ".join(str(reach.get(m, 0)) for m in ("A", "B", "mixed")) + " | "
+                     + " / ".join(str(grasp.get(m, 0)) for m in ("A", "B", "mixed", "neither")) + " |")
     lines += ["", "| first targets from seeds 2000-2049 | median to the nearer order's first keypose | to the orders' mean | closer to the mean | within epsilon | nearer order A / B | A over 20 draws per state |",
               "|---|---|---|---|---|---|---|"]
     for head, s in table["first_targets"].items():
-        name = HEADS.get(head, (head,))[0] if head in HEADS else head
+        base, _, seed = head.partition(", ")
+        name = HEADS[base][0] + (f" ({seed} generator)" if seed else " (seed-0 generator)")
         lines.append(f"| {name} | {s['median_nearest_rad']:.3f} rad | {s['median_to_mean_rad']:.3f} rad | "
                      f"{100 * s['closer_to_mean']:.0f}% | {100 * s['hit_rate']:.0f}% | {s['first_order_A']} / {s['first_order_B']} | "
                      + (f"{100 * s['share_A_over_samples']:.0f}%" if "share_A_over_samples" in s else "-") + " |")
@@ -147,10 +204,26 @@ def main(argv=None) -> int:
             r = {**kept[name], "carried": True}
         rows.append(r or {"head": head, "generator_seed": seed, "calls": calls, "sampling": sampling, "reports": name,
                           "missing": True})
+    by_name = {r["reports"]: r for r in rows}
+    pooled = []
+    for label, calls, names in POOLED:
+        parts = [by_name.get(n) for n in names]
+        if any(p is None or p.get("missing") for p in parts):
+            pooled.append({"label": label, "calls": calls, "rows": list(names), "missing": True})
+            continue
+        k, n = sum(p["successes"] for p in parts), sum(p["episodes"] for p in parts)
+        lo, hi = wilson_interval(k, n)
+        entry = {"label": label, "calls": calls, "rows": list(names), "successes": k, "episodes": n,
+                 "overall": 100 * k / n, "ci95": [100 * lo, 100 * hi],
+                 "both_held": sum(p["both_held"] * p["episodes"] for p in parts) / n}
+        for key in ("reach_order", "grasp_order"):
+            if all(key in p for p in parts):
+                entry[key] = {m: sum(p[key].get(m, 0) for p in parts) for m in ("A", "B", "mixed", "neither")}
+        pooled.append(entry)
     ft = first_target_numbers(a.evals)
     if a.keep and a.keep.is_file():
         ft = {**json.loads(a.keep.read_text()).get("first_targets", {}), **ft}
-    table = {"rows": rows, "first_targets": ft, "heads": {k: {"label": v[0], "train": v[1]} for k, v in HEADS.items()},
+    table = {"rows": rows, "pooled": pooled, "first_targets": ft, "heads": {k: {"label": v[0], "train": v[1]} for k, v in HEADS.items()},
              "generators": GEN,
              "commands": {"predictor": "python -m bikc_lite train --task insertion --policy bikc --predictor-only --from GEN "
                                        "--demos data/demos/insertion_order_both --out DIR [HEAD's --set]",
