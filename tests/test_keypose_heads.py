@@ -6,6 +6,7 @@ measures on targets placed by hand at a demonstrated keypose or at the two order
 """
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -293,3 +294,35 @@ def test_train_json_measures_first_targets_only_on_held_out_episodes_of_two_orde
     assert heldout_first_targets(pol, one_order) is None
     rep = heldout_first_targets(pol, SimpleNamespace(episodes=[ep(3, "A"), ep(4, "B")]), samples=2)
     assert rep["seeds"] == [3, 4] and rep["samples_per_seed"] == 2 and 0 <= rep["hit_rate"] <= 1
+
+
+def test_the_two_order_head_table_in_results_md_is_the_scripts_rendering_of_its_json(tmp_path):
+    """docs/results.md quotes bench/two_order_heads.py's tables; with the reports gone (an empty --evals) the
+    committed JSON stands in for them and renders the same markdown, row for row."""
+    import importlib.util
+    import io
+    from contextlib import redirect_stdout
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("two_order_heads", root / "bench" / "two_order_heads.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = io.StringIO()
+    with redirect_stdout(out):
+        assert mod.main(["--evals", str(tmp_path), "--keep", str(root / "docs" / "two_order_heads.json"),
+                         "--markdown"]) == 0
+    results = (root / "docs" / "results.md").read_text()
+    for part in out.getvalue().strip().split("\n\n"):
+        assert part in results, part[:120]
+    table = json.loads((root / "docs" / "two_order_heads.json").read_text())
+    for r in table["pooled"]:   # a pooled row is the sum of its rows
+        if not r.get("missing"):
+            rows = {x["reports"]: x for x in table["rows"]}
+            assert r["successes"] == sum(rows[n]["successes"] for n in r["rows"])
+
+
+def test_a_bins_head_trained_without_its_centres_says_what_to_call():
+    p = _predictor("bins", predictor_bins=2)
+    with pytest.raises(RuntimeError, match="prepare"):
+        p.loss(_bimodal_batch(4))

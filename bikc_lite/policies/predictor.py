@@ -244,6 +244,9 @@ class BinsHead(nn.Module):
         return self.logits(h), self.offsets(both)
 
     def loss(self, h, target, step=0, total_steps=1):
+        if not bool((self.centers != 0).any()):
+            raise RuntimeError("the bins head has no bin centres yet: call KeyposePredictor.prepare(keypose_set) "
+                               "on the training set before training it (train does)")
         logits, offsets = self.parts(h)
         lab = self.nearest(target)
         ce = F.cross_entropy(logits, lab)
