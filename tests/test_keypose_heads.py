@@ -100,8 +100,10 @@ def test_bins_head_keeps_both_modes_and_commits_to_one(offsets):
     assert dist.max() < 0.05 * MODES[0].norm()  # every draw is one of the modes, none between them
     share = which.float().mean().item()
     assert 0.3 < share < 0.7  # both modes, in about the demonstrations' proportions
-    mode = _draws(p, b, n=5, sampling="mode")
-    assert torch.allclose(mode, mode[:1].expand_as(mode)) and _nearest_mode(mode)[0].max() < 0.05 * MODES[0].norm()
+    # the most probable bin: one of the modes, the same one at every call (the two are near a tie here, so
+    # rows of one batch may round to different bins; one row asked again may not)
+    mode = torch.cat([_draws(p, b, n=1, sampling="mode") for _ in range(3)])
+    assert torch.equal(mode, mode[:1].expand_as(mode)) and _nearest_mode(mode)[0].max() < 0.05 * MODES[0].norm()
 
 
 @pytest.mark.slow
